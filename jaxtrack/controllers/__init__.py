@@ -1,0 +1,14 @@
+"""Controllers behind one interface (SPEC §6): ``init(params, key) -> state`` and
+``apply(params, state, measurement, reference_sample) -> (u, state)``."""
+
+from jaxtrack.controllers.base import Controller
+from jaxtrack.controllers.fusion import fuse, fusion_weights
+from jaxtrack.controllers.kanayama import kanayama
+from jaxtrack.controllers.lqr import lqr
+from jaxtrack.controllers.pd import pd
+from jaxtrack.controllers.smc import smc
+
+#: Controllers that ``evaluate.py`` can build by name, with their documented defaults.
+REGISTRY = {"kanayama": kanayama, "smc": smc, "lqr": lqr}
+
+__all__ = ["Controller", "REGISTRY", "fuse", "fusion_weights", "kanayama", "lqr", "pd", "smc"]

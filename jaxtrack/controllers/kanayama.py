@@ -1,0 +1,62 @@
+"""Kanayama's tracking law (Kanayama et al. 1990), the classic baseline (SPEC §6).
+
+``v = v_d cos e3 + kx e1``, ``w = w_d + v_d (ky e2 + ktheta sin e3)`` on the robot-frame
+errors of eq. 6. With ``V = (e1^2 + e2^2)/2 + (1 - cos e3)/ky``,
+``dV/dt = -kx e1^2 - v_d ktheta sin^2(e3)/ky <= 0`` along eq. 7-9 (limits lifted).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxtrack.controllers.base import Controller, gain_array, stateless_init
+from jaxtrack.references import ReferenceSample
+from jaxtrack.tracking import Measurement, tracking_error
+
+Array = jax.Array
+
+
+@struct.dataclass
+class KanayamaGains:
+    kx: Array
+    ky: Array
+    ktheta: Array
+
+
+def kanayama_command(gains: KanayamaGains, error: Array, ref: ReferenceSample) -> Array:
+    """Kanayama's law for robot-frame error ``error``."""
+    e1, e2, e3 = error[0], error[1], error[2]
+    v = ref.v * jnp.cos(e3) + gains.kx * e1
+    w = ref.w + ref.v * (gains.ky * e2 + gains.ktheta * jnp.sin(e3))
+    return jnp.stack([v, w])
+
+
+def lyapunov(gains: KanayamaGains, error: Array) -> Array:
+    """Kanayama's Lyapunov function ``(e1^2 + e2^2)/2 + (1 - cos e3)/ky``."""
+    return (error[0] ** 2 + error[1] ** 2) / 2 + (1 - jnp.cos(error[2])) / gains.ky
+
+
+def _apply(
+    gains: KanayamaGains, state: tuple, measurement: Measurement, ref: ReferenceSample
+) -> tuple[Array, tuple]:
+    return kanayama_command(gains, tracking_error(measurement.pose, ref), ref), state
+
+
+#: Defaults from the vectorised gain search (docs/TUNING.md, ``python -m jaxtrack.tuning``).
+DEFAULT_GAINS = {"kx": 1.0, "ky": 8.0, "ktheta": 3.0}
+
+
+def kanayama(
+    kx: float = DEFAULT_GAINS["kx"],
+    ky: float = DEFAULT_GAINS["ky"],
+    ktheta: float = DEFAULT_GAINS["ktheta"],
+) -> Controller:
+    """Kanayama's controller; ``kx`` (1/s), ``ky`` (1/m^2), ``ktheta`` (1/m)."""
+    gains = KanayamaGains(
+        kx=gain_array("kx", kx),
+        ky=gain_array("ky", ky, positive=True),
+        ktheta=gain_array("ktheta", ktheta),
+    )
+    return Controller(gains, stateless_init, _apply, "kanayama")

@@ -1,0 +1,120 @@
+"""Scheduled discrete LQR on the linearised tracking-error dynamics (SPEC §6).
+
+Linearising eq. 7-9 about ``e = 0`` with ``u = (v_d + dv, w_d + dw)`` gives
+``de/dt = A e + B du`` with ``A = [[0, w_d, 0], [-w_d, 0, v_d], [0, 0, 0]]`` and
+``B = [[-1, 0], [0, 0], [0, -1]]``. Both are discretised with a zero-order hold at ``Ts``
+(a truncated series of the augmented matrix exponential, exact to float32 since
+``|A Ts| < 0.02``), the discrete algebraic Riccati equation is solved by the
+structure-preserving doubling algorithm, and ``du = -K e``. The gain is recomputed at
+every sample from the current ``(v_d, w_d)`` (gain scheduling). The command is
+``[v_d cos e3, w_d] - K e`` (the nonlinear feed-forward, as Kanayama's law).
+
+For ``v_d -> 0`` the pair (A, B) loses stabilisability (``e2`` is uncontrollable at
+rest); the schedule uses ``max(v_d, v_floor)``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxtrack.controllers.base import Controller, gain_array, stateless_init
+from jaxtrack.references import ReferenceSample
+from jaxtrack.robot import RobotParams
+from jaxtrack.tracking import Measurement, tracking_error
+
+Array = jax.Array
+
+#: Riccati doubling iterations: convergence is quadratic, 2^30 effective steps.
+DOUBLING_ITERATIONS = 30
+#: Terms of the matrix-exponential series used for the zero-order hold.
+EXPM_TERMS = 8
+
+
+@struct.dataclass
+class LQRParams:
+    q: Array
+    r: Array
+    ts: float = struct.field(pytree_node=False)
+    v_floor: float = struct.field(pytree_node=False, default=0.05)
+
+
+def error_dynamics(v_d: Array, w_d: Array) -> tuple[Array, Array]:
+    """Continuous-time ``(A, B)`` of the linearised eq. 7-9."""
+    zero = jnp.zeros_like(v_d)
+    a = jnp.stack(
+        [jnp.stack([zero, w_d, zero]), jnp.stack([-w_d, zero, v_d]), jnp.stack([zero, zero, zero])]
+    )
+    b = jnp.array([[-1.0, 0.0], [0.0, 0.0], [0.0, -1.0]], dtype=a.dtype)
+    return a, b
+
+
+def zero_order_hold(a: Array, b: Array, ts: float) -> tuple[Array, Array]:
+    """``Ad = exp(A Ts)``, ``Bd = int_0^Ts exp(A s) ds B`` via the augmented exponential."""
+    n, m = b.shape
+    augmented = jnp.zeros((n + m, n + m), a.dtype).at[:n, :n].set(a).at[:n, n:].set(b) * ts
+    term, total = jnp.eye(n + m, dtype=a.dtype), jnp.eye(n + m, dtype=a.dtype)
+    for k in range(1, EXPM_TERMS):
+        term = term @ augmented / k
+        total = total + term
+    return total[:n, :n], total[:n, n:]
+
+
+def solve_dare(ad: Array, bd: Array, q: Array, r: Array) -> Array:
+    """Stabilising solution ``X`` of ``X = A'XA - A'XB (R + B'XB)^-1 B'XA + Q`` by the
+    structure-preserving doubling algorithm (fixed iteration count, jittable)."""
+    n = ad.shape[0]
+    eye = jnp.eye(n, dtype=ad.dtype)
+    g = bd @ jnp.linalg.solve(r, bd.T)
+
+    def body(carry, _):
+        a_k, g_k, h_k = carry
+        w = eye + g_k @ h_k
+        w_inv_a = jnp.linalg.solve(w, a_k)
+        w_inv_g = jnp.linalg.solve(w, g_k)
+        return (a_k @ w_inv_a, g_k + a_k @ w_inv_g @ a_k.T, h_k + a_k.T @ h_k @ w_inv_a), None
+
+    (_, _, x), _ = jax.lax.scan(body, (ad, g, q), None, length=DOUBLING_ITERATIONS)
+    return (x + x.T) / 2
+
+
+def lqr_gain(v_d: Array, w_d: Array, q: Array, r: Array, ts: float) -> Array:
+    """Discrete LQR gain ``K`` (2 x 3) at the operating point ``(v_d, w_d)``."""
+    ad, bd = zero_order_hold(*error_dynamics(v_d, w_d), ts)
+    x = solve_dare(ad, bd, q, r)
+    return jnp.linalg.solve(r + bd.T @ x @ bd, bd.T @ x @ ad)
+
+
+def lqr_command(params: LQRParams, error: Array, ref: ReferenceSample) -> Array:
+    """Scheduled LQR command at the current reference speeds."""
+    v_sched = jnp.maximum(ref.v, params.v_floor)
+    gain = lqr_gain(v_sched, ref.w, jnp.diag(params.q), jnp.diag(params.r), params.ts)
+    feedforward = jnp.stack([ref.v * jnp.cos(error[2]), ref.w])
+    return feedforward - gain @ error
+
+
+def _apply(params: LQRParams, state, measurement: Measurement, ref: ReferenceSample):
+    return lqr_command(params, tracking_error(measurement.pose, ref), ref), state
+
+
+#: Defaults from the vectorised gain search (docs/TUNING.md, ``python -m jaxtrack.tuning``).
+DEFAULT_WEIGHTS = {"q": (1.0, 4.0, 1.0), "r": (1.0, 1.0)}
+
+
+def lqr(
+    q=DEFAULT_WEIGHTS["q"],
+    r=DEFAULT_WEIGHTS["r"],
+    robot: RobotParams | None = None,
+    v_floor: float = 0.05,
+) -> Controller:
+    """Scheduled discrete LQR with diagonal weights ``q`` (on e1, e2, e3) and ``r``
+    (on dv, dw), discretised at the robot's ``Ts``."""
+    robot = RobotParams() if robot is None else robot
+    params = LQRParams(
+        q=gain_array("q", q, 3, positive=True),
+        r=gain_array("r", r, 2, positive=True),
+        ts=float(robot.ts),
+        v_floor=float(v_floor),
+    )
+    return Controller(params, stateless_init, _apply, "lqr")

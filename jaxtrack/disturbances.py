@@ -1,0 +1,177 @@
+"""Disturbance scenarios of the paper's section 5.4 (SPEC §5), sampled per robot.
+
+A :class:`Scenario` holds the magnitudes (pytree leaves) and which components are on
+(static flags, so a component that is off costs nothing). Per robot, :func:`draw`
+samples one realisation from a key: the true mass and inertia scales, the impulse
+schedule and the measurement-noise key. Inside the rollout, :func:`body_load` gives the
+force and moment on the true plant at time ``t`` and :func:`measure` the noisy pose.
+
+Defaults (section 5.4 and SPEC §5):
+
+* ``force``: 5 N in a uniformly random world direction, held 0.1 s, at intervals drawn
+  from U[2, 3] s, acting at a lateral offset from U[-0.1, 0.1] m. The component along
+  the heading accelerates the robot, the offset gives the yaw moment ``-offset F_long``,
+  the lateral component is taken by the no-slip constraint.
+* ``params``: true mass and inertia each scaled by U[0.8, 1.2]; the controllers and
+  the low-level loop keep the nominal values.
+* ``noise``: Gaussian on the measured pose, 0.05 m on x and y, 0.1 rad on theta.
+* ``combined``: all three.
+
+The ``force`` and ``params`` components act on the dynamic plant only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxtrack.robot import BodyLoad, RobotParams, wrap_angle
+
+Array = jax.Array
+
+
+@struct.dataclass
+class Scenario:
+    """Disturbance magnitudes (leaves) and the components that are on (static)."""
+
+    force_magnitude: float = 5.0
+    force_duration: float = 0.1
+    force_interval: tuple[float, float] = struct.field(pytree_node=False, default=(2.0, 3.0))
+    force_offset: float = 0.1
+    param_spread: float = 0.2
+    noise_position: float = 0.05
+    noise_heading: float = 0.1
+    force: bool = struct.field(pytree_node=False, default=False)
+    params: bool = struct.field(pytree_node=False, default=False)
+    noise: bool = struct.field(pytree_node=False, default=False)
+    name: str = struct.field(pytree_node=False, default="custom")
+
+    @property
+    def needs_dynamics(self) -> bool:
+        """Forces and parameter changes only exist on the dynamic plant."""
+        return self.force or self.params
+
+
+def scenario(name: str) -> Scenario:
+    """A named scenario of section 5.4: nominal, force, params, noise or combined."""
+    flags = {
+        "nominal": (False, False, False),
+        "force": (True, False, False),
+        "params": (False, True, False),
+        "noise": (False, False, True),
+        "combined": (True, True, True),
+    }
+    if name not in flags:
+        raise ValueError(f"unknown scenario {name!r}; choose from {', '.join(flags)}.")
+    force, params, noise = flags[name]
+    return Scenario(force=force, params=params, noise=noise, name=name)
+
+
+SCENARIOS = ("nominal", "force", "params", "noise", "combined")
+
+
+def as_superset(scenario_: Scenario, template: Scenario) -> Scenario:
+    """``scenario_`` expressed with ``template``'s flags, components it lacks set to zero.
+
+    Lets one compiled sweep run several scenarios: a switched-off component becomes a
+    zero-magnitude one, which gives bitwise the same result (zero force, unit scales,
+    zero noise) through the same code.
+    """
+    return scenario_.replace(
+        force_magnitude=scenario_.force_magnitude if scenario_.force else 0.0,
+        param_spread=scenario_.param_spread if scenario_.params else 0.0,
+        noise_position=scenario_.noise_position if scenario_.noise else 0.0,
+        noise_heading=scenario_.noise_heading if scenario_.noise else 0.0,
+        force=template.force,
+        params=template.params,
+        noise=template.noise,
+        name=scenario_.name,
+    )
+
+
+def union_flags(scenarios: list[Scenario]) -> Scenario:
+    """A template whose flags are on wherever any of ``scenarios`` has them on."""
+    return Scenario(
+        force=any(s.force for s in scenarios),
+        params=any(s.params for s in scenarios),
+        noise=any(s.noise for s in scenarios),
+        name="union",
+    )
+
+
+@struct.dataclass
+class DisturbanceDraw:
+    """One robot's realisation of a scenario."""
+
+    mass_scale: Array
+    inertia_scale: Array
+    impulse_start: Array
+    impulse_direction: Array
+    impulse_offset: Array
+    noise_key: Array
+
+
+def impulse_count(scenario_: Scenario, duration: float) -> int:
+    """Static number of impulses that can fall within ``duration``."""
+    if not scenario_.force:
+        return 0
+    return int(math.ceil(duration / float(scenario_.force_interval[0]))) + 1
+
+
+def draw(scenario_: Scenario, key: Array, duration: float) -> DisturbanceDraw:
+    """Sample one robot's disturbances for an episode of ``duration`` seconds."""
+    k_mass, k_inertia, k_gap, k_dir, k_off, k_noise = jax.random.split(key, 6)
+    spread = jnp.asarray(scenario_.param_spread, jnp.float32)
+    unit = lambda k: jax.random.uniform(k, (), minval=-1.0, maxval=1.0)  # noqa: E731
+    n = impulse_count(scenario_, duration)
+    lo, hi = scenario_.force_interval
+    gaps = jax.random.uniform(k_gap, (n,), minval=lo, maxval=hi)
+    offset = jnp.asarray(scenario_.force_offset, jnp.float32)
+    return DisturbanceDraw(
+        mass_scale=1.0 + spread * unit(k_mass) if scenario_.params else jnp.float32(1.0),
+        inertia_scale=1.0 + spread * unit(k_inertia) if scenario_.params else jnp.float32(1.0),
+        impulse_start=jnp.cumsum(gaps),
+        impulse_direction=jax.random.uniform(k_dir, (n,), minval=-jnp.pi, maxval=jnp.pi),
+        impulse_offset=offset * jax.random.uniform(k_off, (n,), minval=-1.0, maxval=1.0),
+        noise_key=k_noise,
+    )
+
+
+def world_force(scenario_: Scenario, d: DisturbanceDraw, t: Array) -> tuple[Array, Array]:
+    """World-frame force ``(Fx, Fy)`` and its lateral offset at time ``t``."""
+    if not scenario_.force:
+        zero = jnp.zeros((), jnp.float32)
+        return jnp.stack([zero, zero]), zero
+    active = (t >= d.impulse_start) & (t < d.impulse_start + scenario_.force_duration)
+    magnitude = scenario_.force_magnitude * active
+    fx = jnp.sum(magnitude * jnp.cos(d.impulse_direction))
+    fy = jnp.sum(magnitude * jnp.sin(d.impulse_direction))
+    return jnp.stack([fx, fy]), jnp.sum(active * d.impulse_offset)
+
+
+def body_load(
+    scenario_: Scenario, d: DisturbanceDraw, robot: RobotParams, t: Array, heading: Array
+) -> BodyLoad:
+    """True mass and inertia, force along the heading and yaw moment at time ``t``."""
+    force, offset = world_force(scenario_, d, t)
+    longitudinal = force[0] * jnp.cos(heading) + force[1] * jnp.sin(heading)
+    return BodyLoad(
+        mass=robot.mass * d.mass_scale,
+        inertia=robot.inertia * d.inertia_scale,
+        force=longitudinal,
+        moment=-offset * longitudinal,
+    )
+
+
+def measure(scenario_: Scenario, d: DisturbanceDraw, pose: Array, step: Array) -> Array:
+    """The pose the controllers see at control step ``step`` (noisy under ``noise``)."""
+    if not scenario_.noise:
+        return pose
+    sigma = jnp.stack(
+        [jnp.asarray(scenario_.noise_position)] * 2 + [jnp.asarray(scenario_.noise_heading)]
+    )
+    noisy = pose + sigma * jax.random.normal(jax.random.fold_in(d.noise_key, step), (3,))
+    return noisy.at[2].set(wrap_angle(noisy[2]))

@@ -1,0 +1,358 @@
+"""Reference trajectories: pure curves ``t -> (x_d, y_d)`` with autodiff derivatives.
+
+SPEC §3. A :class:`Reference` is a pytree: its ``params`` (sizes, rates, the time scale
+``k``) are arrays, so a batch of references of one family can be ``vmap``-ed, and its
+curve function is static. Heading, speeds and their rates come from ``jax.jvp`` of the
+curve, never from hand derivations:
+
+``theta_d = atan2(dy, dx)``, ``v_d = |(dx, dy)|``, ``w_d = d theta_d/dt``
+(which autodiff gives as ``(dx ddy - dy ddx)/v_d^2``), ``dv_d`` and ``dw_d``.
+
+Built in: :func:`circle` (eq. 41), :func:`figure_eight` (eq. 42), :func:`line`,
+:func:`lemniscate`, :func:`random_smooth` (training family) and :func:`custom` for any
+jittable ``t -> (x, y)``. :func:`check_feasibility` compares the peaks with the robot's
+limits; the paper's references are not feasible for the Waffle Pi (SPEC §3).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jaxtrack.robot import RobotParams
+
+Array = jax.Array
+Curve = Callable[[dict, Array], tuple[Array, Array]]
+
+#: Fraction of each actuator limit that the ``feasible`` variant may use (SPEC §3).
+FEASIBLE_MARGIN = 0.9
+
+
+@struct.dataclass
+class Reference:
+    """A reference curve. ``position(t) = curve(params, time_scale * t)``.
+
+    ``base_period`` is the period at ``time_scale = 1`` (``None`` if not periodic).
+    """
+
+    params: dict[str, Any]
+    curve: Curve = struct.field(pytree_node=False)
+    name: str = struct.field(pytree_node=False)
+    base_period: float | None = struct.field(pytree_node=False, default=None)
+
+    @property
+    def time_scale(self) -> Array:
+        return self.params["time_scale"]
+
+    def position(self, t: Array) -> Array:
+        """``(x_d(t), y_d(t))`` as one array of shape ``(2,)``."""
+        x, y = self.curve(self.params, self.params["time_scale"] * t)
+        return jnp.stack([x, y])
+
+    def period(self) -> float | None:
+        """Period in seconds at the current time scale (needs concrete params)."""
+        if self.base_period is None:
+            return None
+        return self.base_period / float(self.params["time_scale"])
+
+    def with_time_scale(self, time_scale: float) -> Reference:
+        """The same curve traversed ``time_scale`` times as fast."""
+        return self.replace(params={**self.params, "time_scale": _f32(time_scale)})
+
+
+@struct.dataclass
+class ReferenceSample:
+    """The reference at one instant: pose, speeds and their rates (SPEC §3)."""
+
+    x: Array
+    y: Array
+    theta: Array
+    v: Array
+    w: Array
+    dv: Array
+    dw: Array
+
+    @property
+    def pose(self) -> Array:
+        return jnp.stack([self.x, self.y, self.theta])
+
+
+def _derivative(f: Callable[[Array], Array]) -> Callable[[Array], Array]:
+    """``t -> df/dt`` by forward-mode autodiff."""
+    return lambda t: jax.jvp(f, (t,), (jnp.ones_like(t),))[1]
+
+
+def sample(reference: Reference, t: Array) -> ReferenceSample:
+    """Evaluate the reference and its derivatives at time ``t`` (a scalar)."""
+    t = jnp.asarray(t, jnp.float32)
+    velocity = _derivative(reference.position)
+    speed = lambda s: jnp.linalg.norm(velocity(s))  # noqa: E731
+    heading = lambda s: jnp.arctan2(velocity(s)[1], velocity(s)[0])  # noqa: E731
+    turn_rate = _derivative(heading)
+    xy = reference.position(t)
+    return ReferenceSample(
+        x=xy[0],
+        y=xy[1],
+        theta=heading(t),
+        v=speed(t),
+        w=turn_rate(t),
+        dv=_derivative(speed)(t),
+        dw=_derivative(turn_rate)(t),
+    )
+
+
+def _f32(value: float | Array) -> Array:
+    return jnp.asarray(value, jnp.float32)
+
+
+def _check_positive(**values: float) -> None:
+    for name, value in values.items():
+        if isinstance(value, jax.Array) and not isinstance(value, jax.core.Tracer):
+            value = float(value)
+        if isinstance(value, float | int) and not (math.isfinite(value) and value > 0):
+            raise ValueError(
+                f"reference parameter {name} must be a positive finite number, got {value}."
+            )
+
+
+# --------------------------------------------------------------------------------------
+# Built-in curves
+# --------------------------------------------------------------------------------------
+
+
+def _circle_curve(p: dict, s: Array) -> tuple[Array, Array]:
+    return p["radius"] * jnp.cos(p["rate"] * s), p["radius"] * jnp.sin(p["rate"] * s)
+
+
+def circle(radius: float = 2.0, rate: float = 0.2, time_scale: float = 1.0) -> Reference:
+    """Eq. 41: ``x = R cos(rate k t)``, ``y = R sin(rate k t)``, heading ``rate k t + pi/2``.
+
+    At ``time_scale = 1`` it needs ``v_d = R rate = 0.4 m/s``, 1.54 x the Waffle Pi's
+    ``v_max``; ``check_feasibility`` gives the largest feasible time scale (0.585).
+    """
+    _check_positive(radius=radius, rate=rate, time_scale=time_scale)
+    params = {"radius": _f32(radius), "rate": _f32(rate), "time_scale": _f32(time_scale)}
+    return Reference(params, _circle_curve, "circle", 2 * math.pi / float(rate))
+
+
+def _figure_eight_curve(p: dict, s: Array) -> tuple[Array, Array]:
+    return p["width"] * jnp.sin(p["rate"] * s), p["height"] * jnp.sin(2 * p["rate"] * s)
+
+
+def figure_eight(
+    width: float = 2.0, height: float = 1.0, rate: float = 0.2, time_scale: float = 1.0
+) -> Reference:
+    """Eq. 42: ``x = 2 sin(0.2 k t)``, ``y = sin(0.4 k t)``, heading ``atan2(dy, dx)``.
+
+    At ``time_scale = 1`` the speed peaks at 0.566 m/s (2.18 x ``v_max``) and never drops
+    below 0.265 m/s; the largest feasible time scale is 0.414 (SPEC §3).
+    """
+    _check_positive(width=width, height=height, rate=rate, time_scale=time_scale)
+    params = {
+        "width": _f32(width),
+        "height": _f32(height),
+        "rate": _f32(rate),
+        "time_scale": _f32(time_scale),
+    }
+    return Reference(params, _figure_eight_curve, "figure_eight", 2 * math.pi / float(rate))
+
+
+def _line_curve(p: dict, s: Array) -> tuple[Array, Array]:
+    return (
+        p["x0"] + p["speed"] * jnp.cos(p["heading"]) * s,
+        p["y0"] + p["speed"] * jnp.sin(p["heading"]) * s,
+    )
+
+
+def line(
+    speed: float = 0.2,
+    heading: float = 0.0,
+    start: tuple[float, float] = (0.0, 0.0),
+    time_scale: float = 1.0,
+) -> Reference:
+    """A straight line at constant ``speed`` (m/s) and ``heading`` (rad)."""
+    _check_positive(speed=speed, time_scale=time_scale)
+    params = {
+        "speed": _f32(speed),
+        "heading": _f32(heading),
+        "x0": _f32(start[0]),
+        "y0": _f32(start[1]),
+        "time_scale": _f32(time_scale),
+    }
+    return Reference(params, _line_curve, "line", None)
+
+
+def _lemniscate_curve(p: dict, s: Array) -> tuple[Array, Array]:
+    phase = p["rate"] * s
+    denominator = 1 + jnp.sin(phase) ** 2
+    return (
+        p["size"] * jnp.cos(phase) / denominator,
+        p["size"] * jnp.sin(phase) * jnp.cos(phase) / denominator,
+    )
+
+
+def lemniscate(size: float = 2.0, rate: float = 0.1, time_scale: float = 1.0) -> Reference:
+    """Lemniscate of Bernoulli ``x = a cos p/(1 + sin^2 p)``, ``y = a sin p cos p/(1 + sin^2 p)``,
+    ``p = rate k t``."""
+    _check_positive(size=size, rate=rate, time_scale=time_scale)
+    params = {"size": _f32(size), "rate": _f32(rate), "time_scale": _f32(time_scale)}
+    return Reference(params, _lemniscate_curve, "lemniscate", 2 * math.pi / float(rate))
+
+
+#: Number of Fourier terms in the random smooth family.
+RANDOM_TERMS = 3
+
+
+def _random_smooth_curve(p: dict, s: Array) -> tuple[Array, Array]:
+    waves_x = jnp.sum(p["ax"] * jnp.sin(p["freq"] * s + p["phase_x"]))
+    waves_y = jnp.sum(p["ay"] * jnp.sin(p["freq"] * s + p["phase_y"]))
+    along = p["speed"] * s + waves_x
+    c, si = jnp.cos(p["heading"]), jnp.sin(p["heading"])
+    return c * along - si * waves_y, si * along + c * waves_y
+
+
+def random_smooth(
+    key: Array, speed: float = 0.15, max_freq: float = 0.3, time_scale: float = 1.0
+) -> Reference:
+    """A random smooth curve for training: forward motion at ``speed`` along a random
+    heading plus ``RANDOM_TERMS`` random sinusoids (frequencies up to ``max_freq`` rad/s).
+
+    The along-track wiggle's rate is bounded by ``speed/2``, so the speed along the base
+    direction never drops below ``speed/2``: the curve never stops and ``theta_d`` is
+    always defined. Jittable and vmappable in ``key``.
+    """
+    k = jax.random.split(key, 6)
+    freq = jax.random.uniform(k[0], (RANDOM_TERMS,), minval=0.3 * max_freq, maxval=max_freq)
+    weights_x = jax.random.dirichlet(k[1], jnp.ones(RANDOM_TERMS))
+    weights_y = jax.random.uniform(k[2], (RANDOM_TERMS,), minval=0.0, maxval=1.0)
+    params = {
+        "speed": _f32(speed),
+        "ax": 0.5 * speed * weights_x / freq,
+        "ay": 1.5 * speed * weights_y / (RANDOM_TERMS * freq),
+        "freq": freq,
+        "phase_x": jax.random.uniform(k[3], (RANDOM_TERMS,), maxval=2 * jnp.pi),
+        "phase_y": jax.random.uniform(k[4], (RANDOM_TERMS,), maxval=2 * jnp.pi),
+        "heading": jax.random.uniform(k[5], (), minval=-jnp.pi, maxval=jnp.pi),
+        "time_scale": jnp.broadcast_to(_f32(time_scale), ()),
+    }
+    return Reference(params, _random_smooth_curve, "random_smooth", None)
+
+
+def custom(
+    fn: Callable[[Array], tuple[Array, Array]],
+    name: str = "custom",
+    period: float | None = None,
+    time_scale: float = 1.0,
+) -> Reference:
+    """Wrap any jittable ``t -> (x, y)``; heading, speeds, rates and the feasibility check
+    come for free. ``period`` (s, at ``time_scale = 1``) is optional."""
+    if not callable(fn):
+        raise ValueError(f"custom reference needs a callable t -> (x, y), got {type(fn).__name__}.")
+    _check_positive(time_scale=time_scale)
+    return Reference({"time_scale": _f32(time_scale)}, lambda p, s: fn(s), name, period)
+
+
+#: Built-in references by name (constructors with the paper's defaults).
+BUILTIN = {"circle": circle, "figure_eight": figure_eight, "line": line, "lemniscate": lemniscate}
+
+
+# --------------------------------------------------------------------------------------
+# Feasibility (SPEC §3)
+# --------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class Feasibility:
+    """Peak demands of a reference against the robot's limits.
+
+    ``max_time_scale`` is the largest time scale at which every peak stays within
+    ``margin`` of its limit: speeds scale with ``k``, accelerations with ``k^2``.
+    """
+
+    peak_v: float
+    peak_w: float
+    peak_dv: float
+    peak_dw: float
+    min_v: float
+    ratio_v: float
+    ratio_w: float
+    ratio_dv: float
+    ratio_dw: float
+    feasible: bool
+    max_time_scale: float
+    margin: float
+
+    def describe(self) -> str:
+        """One line for logs and warnings."""
+        return (
+            f"peak v {self.peak_v:.3f} m/s ({self.ratio_v:.2f} x v_max), "
+            f"|w| {self.peak_w:.3f} rad/s ({self.ratio_w:.2f} x), "
+            f"|dv| {self.peak_dv:.3f} m/s^2 ({self.ratio_dv:.2f} x), "
+            f"|dw| {self.peak_dw:.3f} rad/s^2 ({self.ratio_dw:.2f} x); "
+            f"largest time scale within {self.margin:.0%} of the limits: "
+            f"{self.max_time_scale:.3f}"
+        )
+
+
+def check_feasibility(
+    reference: Reference,
+    robot: RobotParams | None = None,
+    duration: float | None = None,
+    samples: int = 20001,
+    margin: float = FEASIBLE_MARGIN,
+) -> Feasibility:
+    """Peak ``v_d, |w_d|, |dv_d|, |dw_d|`` over one period (or ``duration`` seconds,
+    default 120 s for aperiodic curves) against the robot's limits, and the largest time
+    scale within ``margin`` of every limit."""
+    robot = RobotParams() if robot is None else robot
+    if duration is None:
+        duration = reference.period() or 120.0
+    if not (duration > 0 and samples >= 2):
+        raise ValueError("check_feasibility needs a positive duration and at least 2 samples.")
+    times = jnp.linspace(0.0, duration, samples, dtype=jnp.float32)
+    s = jax.jit(jax.vmap(sample, in_axes=(None, 0)))(reference, times)
+    peak_v, peak_w = float(jnp.max(s.v)), float(jnp.max(jnp.abs(s.w)))
+    peak_dv, peak_dw = float(jnp.max(jnp.abs(s.dv))), float(jnp.max(jnp.abs(s.dw)))
+    ratios = np.array(
+        [
+            peak_v / robot.v_max,
+            peak_w / robot.w_max,
+            peak_dv / robot.a_max,
+            peak_dw / robot.alpha_max,
+        ]
+    )
+    with np.errstate(divide="ignore"):
+        factor = min(
+            margin / ratios[0],
+            margin / ratios[1],
+            math.sqrt(margin / ratios[2]) if ratios[2] > 0 else math.inf,
+            math.sqrt(margin / ratios[3]) if ratios[3] > 0 else math.inf,
+        )
+    return Feasibility(
+        peak_v=peak_v,
+        peak_w=peak_w,
+        peak_dv=peak_dv,
+        peak_dw=peak_dw,
+        min_v=float(jnp.min(s.v)),
+        ratio_v=float(ratios[0]),
+        ratio_w=float(ratios[1]),
+        ratio_dv=float(ratios[2]),
+        ratio_dw=float(ratios[3]),
+        feasible=bool(np.all(ratios <= 1.0)),
+        max_time_scale=float(reference.time_scale) * factor,
+        margin=margin,
+    )
+
+
+def feasible_variant(
+    reference: Reference, robot: RobotParams | None = None, margin: float = FEASIBLE_MARGIN
+) -> Reference:
+    """The reference time-scaled so every peak is within ``margin`` of the limits."""
+    report = check_feasibility(reference, robot, margin=margin)
+    return reference.with_time_scale(report.max_time_scale)

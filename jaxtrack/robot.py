@@ -1,0 +1,322 @@
+"""The robot plant: TurtleBot3 Waffle Pi parameters, actuator limits and two plant models.
+
+Paper references: kinematics eq. 1-3, dynamics eq. 4, limits eq. 11-12, Table 1.
+Design decisions (SPEC §2, documented in docs/DESIGN.md):
+
+* ``kinematic``: the saturated, rate-limited command *is* the body velocity; the pose is
+  integrated exactly for a velocity held over one sample (zero-order hold) or with RK4.
+* ``dynamic``: eq. 4 reduced to body velocities about the axle centre,
+  ``m (dv/dt - d w^2) = (tau_R + tau_L)/r - b_v v + F_long`` and
+  ``(I + m d^2) dw/dt + m d v w = (L/r)(tau_R - tau_L) - b_w w + M_ext`` (``L`` half the
+  wheel separation, ``d`` the centre-of-mass offset ahead of the axle, 0 by default, which
+  gives SPEC §2's equations). A computed-torque PI velocity loop designed with the NOMINAL
+  mass and inertia turns the command into wheel torques, clipped at ``torque_max``; the
+  true plant may carry perturbed mass and inertia (the ``params`` scenario).
+
+Everything here is per robot (scalars); batching is by ``jax.vmap`` outside.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+Array = jax.Array
+
+
+@struct.dataclass
+class RobotParams:
+    """Physical and actuator parameters (Table 1; SI units).
+
+    ``inertia`` (yaw, about the centre of mass) is an estimate: the URDF gives about
+    0.02 kg m^2, the Gazebo model about 0.09; 0.03 sits between (SPEC §2). The viscous
+    friction coefficients ``b_v`` (N s/m) and ``b_w`` (N m s/rad) give free-rolling time
+    constants ``m/b_v = 3.6 s`` and ``I/b_w = 0.6 s``; ``torque_max`` (N m per wheel) is
+    below the Dynamixel XM430's 3 N m stall torque. ``loop_bandwidth`` (rad/s) sets the
+    low-level velocity PI loop. ``latency_steps`` (command delay in control steps) and
+    ``velocity_lag`` (first-order lag time constant of the velocity loop on the
+    kinematic plant, s) are off by default; both are static (they change array shapes or
+    code paths).
+    """
+
+    mass: float = 1.8
+    wheel_radius: float = 0.033
+    wheel_separation: float = 0.287
+    v_max: float = 0.26
+    w_max: float = 1.82
+    a_max: float = 0.5
+    alpha_max: float = 2.0
+    ts: float = struct.field(pytree_node=False, default=0.01)
+    inertia: float = 0.03
+    com_offset: float = 0.0
+    b_v: float = 0.5
+    b_w: float = 0.05
+    torque_max: float = 1.0
+    loop_bandwidth: float = 20.0
+    latency_steps: int = struct.field(pytree_node=False, default=0)
+    velocity_lag: float = struct.field(pytree_node=False, default=0.0)
+
+    @property
+    def half_track(self) -> float:
+        """``L`` of SPEC §2: half the wheel separation (m)."""
+        return self.wheel_separation / 2
+
+    def unlimited(self) -> RobotParams:
+        """The same robot with the actuator limits (eq. 11-12) lifted, for analysis."""
+        return self.replace(v_max=math.inf, w_max=math.inf, a_max=math.inf, alpha_max=math.inf)
+
+
+def validate_robot(robot: RobotParams) -> None:
+    """Raise ``ValueError`` with one sentence when a robot parameter is out of range."""
+    for name in (
+        "mass",
+        "wheel_radius",
+        "wheel_separation",
+        "v_max",
+        "w_max",
+        "a_max",
+        "alpha_max",
+        "ts",
+        "inertia",
+        "torque_max",
+        "loop_bandwidth",
+    ):
+        value = float(getattr(robot, name))
+        if not (value > 0) or math.isnan(value):
+            raise ValueError(f"robot parameter {name} must be positive, got {value}.")
+    for name in ("b_v", "b_w", "velocity_lag"):
+        value = float(getattr(robot, name))
+        if not (value >= 0) or math.isnan(value) or math.isinf(value):
+            raise ValueError(f"robot parameter {name} must be finite and >= 0, got {value}.")
+    if not math.isfinite(float(robot.com_offset)):
+        raise ValueError(f"robot parameter com_offset must be finite, got {robot.com_offset}.")
+    if int(robot.latency_steps) < 0:
+        raise ValueError(f"latency_steps must be >= 0, got {robot.latency_steps}.")
+
+
+def wrap_angle(angle: Array) -> Array:
+    """Wrap to (-pi, pi] with ``atan2(sin, cos)`` (SPEC §1)."""
+    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
+
+
+# --------------------------------------------------------------------------------------
+# Actuator limits and command pipeline (eq. 11-12, latency)
+# --------------------------------------------------------------------------------------
+
+
+def saturate(robot: RobotParams, u: Array) -> Array:
+    """Eq. 11: ``|v| <= v_max``, ``|w| <= w_max``."""
+    limits = jnp.stack([jnp.asarray(robot.v_max), jnp.asarray(robot.w_max)]).astype(u.dtype)
+    return jnp.clip(u, -limits, limits)
+
+
+def rate_limit(robot: RobotParams, u: Array, u_prev: Array) -> Array:
+    """Eq. 12 in discrete time: each sample moves at most ``(a_max, alpha_max) * Ts``."""
+    step = jnp.stack([jnp.asarray(robot.a_max), jnp.asarray(robot.alpha_max)]) * robot.ts
+    step = step.astype(u.dtype)
+    return u_prev + jnp.clip(u - u_prev, -step, step)
+
+
+@struct.dataclass
+class ActuatorState:
+    """The last applied command (for eq. 12) and the latency line (oldest first)."""
+
+    u_prev: Array
+    delay_line: Array
+
+
+def actuator_init(robot: RobotParams, u0: Array | None = None) -> ActuatorState:
+    """Actuators at rest (or at ``u0``)."""
+    u0 = jnp.zeros(2, jnp.float32) if u0 is None else jnp.asarray(u0, jnp.float32)
+    return ActuatorState(u_prev=u0, delay_line=jnp.tile(u0, (robot.latency_steps, 1)))
+
+
+def actuate(robot: RobotParams, state: ActuatorState, u_raw: Array) -> tuple[Array, ActuatorState]:
+    """Command pipeline shared by every controller: saturation, rate limit, latency.
+
+    Returns the command that reaches the robot this sample and the new actuator state.
+    ``u_prev`` is the limited command before the delay line, so the rate limit holds
+    on what the robot receives whatever the latency.
+    """
+    u_limited = rate_limit(robot, saturate(robot, u_raw), state.u_prev)
+    if robot.latency_steps == 0:
+        return u_limited, ActuatorState(u_prev=u_limited, delay_line=state.delay_line)
+    line = jnp.concatenate([state.delay_line, u_limited[None]], axis=0)
+    return line[0], ActuatorState(u_prev=u_limited, delay_line=line[1:])
+
+
+# --------------------------------------------------------------------------------------
+# Kinematic plant (eq. 1-3)
+# --------------------------------------------------------------------------------------
+
+
+def unicycle_rates(pose: Array, v: Array, w: Array) -> Array:
+    """Eq. 1-3: ``(dx, dy, dtheta) = (v cos theta, v sin theta, w)``."""
+    return jnp.stack([v * jnp.cos(pose[2]), v * jnp.sin(pose[2]), w])
+
+
+def integrate_pose_exact(pose: Array, v: Array, w: Array, dt: float) -> Array:
+    """Exact solution of eq. 1-3 for ``(v, w)`` held over ``dt``.
+
+    ``dx = v dt cos(theta + w dt/2) sinc(w dt/2)`` (and ``sin`` for ``dy``) is the
+    closed-form arc, written with ``sinc`` so it is smooth through ``w = 0``.
+    """
+    half = w * dt / 2
+    chord = v * dt * jnp.sinc(half / jnp.pi)
+    heading = pose[2] + half
+    return jnp.stack(
+        [
+            pose[0] + chord * jnp.cos(heading),
+            pose[1] + chord * jnp.sin(heading),
+            wrap_angle(pose[2] + w * dt),
+        ]
+    )
+
+
+def rk4(f, y: Array, dt: float) -> Array:
+    """One classic Runge-Kutta step of ``dy/dt = f(y)``."""
+    k1 = f(y)
+    k2 = f(y + dt / 2 * k1)
+    k3 = f(y + dt / 2 * k2)
+    k4 = f(y + dt * k3)
+    return y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+@struct.dataclass
+class PlantState:
+    """True robot state: pose ``(x, y, theta)``, body velocity ``(v, w)``, the
+    integrators of the low-level velocity loop (dynamic plant only) and the command
+    applied at the previous sample (the loop's acceleration feed-forward)."""
+
+    pose: Array
+    velocity: Array
+    loop_integral: Array
+    last_command: Array
+
+
+def plant_init(pose: Array, velocity: Array | None = None) -> PlantState:
+    """A robot at ``pose``, at rest unless ``velocity`` is given (SPEC §2)."""
+    pose = jnp.asarray(pose, jnp.float32)
+    velocity = jnp.zeros(2, jnp.float32) if velocity is None else jnp.asarray(velocity)
+    velocity = velocity.astype(jnp.float32)
+    return PlantState(
+        pose=pose, velocity=velocity, loop_integral=jnp.zeros(2, jnp.float32), last_command=velocity
+    )
+
+
+def kinematic_step(
+    robot: RobotParams, state: PlantState, u: Array, integrator: str = "exact"
+) -> PlantState:
+    """Advance the kinematic plant one sample with the applied command ``u = (v, w)``.
+
+    With ``robot.velocity_lag > 0`` the body velocity follows ``u`` through a first-order
+    lag (discretised exactly); otherwise it equals ``u``.
+    """
+    if robot.velocity_lag > 0:
+        blend = 1.0 - math.exp(-robot.ts / robot.velocity_lag)
+        velocity = state.velocity + blend * (u - state.velocity)
+    else:
+        velocity = u
+    v, w = velocity[0], velocity[1]
+    if integrator == "exact":
+        pose = integrate_pose_exact(state.pose, v, w, robot.ts)
+    elif integrator == "rk4":
+        pose = rk4(lambda q: unicycle_rates(q, v, w), state.pose, robot.ts)
+        pose = pose.at[2].set(wrap_angle(pose[2]))
+    else:
+        raise ValueError(f"unknown integrator {integrator!r}; use 'exact' or 'rk4'.")
+    return state.replace(pose=pose, velocity=velocity, last_command=u)
+
+
+# --------------------------------------------------------------------------------------
+# Dynamic plant (eq. 4 reduced to body velocities) and its low-level loop
+# --------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class BodyLoad:
+    """What acts on the true plant this sample besides the wheels: the true mass and
+    inertia (perturbed under the ``params`` scenario) and the external force along the
+    heading and yaw moment (the ``force`` scenario)."""
+
+    mass: Array
+    inertia: Array
+    force: Array
+    moment: Array
+
+
+def nominal_load(robot: RobotParams) -> BodyLoad:
+    """No disturbance: the true plant has the nominal mass and inertia."""
+    zero = jnp.zeros((), jnp.float32)
+    return BodyLoad(
+        mass=jnp.asarray(robot.mass, jnp.float32),
+        inertia=jnp.asarray(robot.inertia, jnp.float32),
+        force=zero,
+        moment=zero,
+    )
+
+
+def wheel_torques(robot: RobotParams, force: Array, moment: Array) -> Array:
+    """Split a body force and yaw moment into (right, left) wheel torques, each clipped
+    at ``torque_max``: ``tau_R + tau_L = r F``, ``tau_R - tau_L = r M / L``."""
+    r, half = robot.wheel_radius, robot.half_track
+    tau = jnp.stack([r / 2 * (force + moment / half), r / 2 * (force - moment / half)])
+    return jnp.clip(tau, -robot.torque_max, robot.torque_max)
+
+
+def body_accelerations(robot: RobotParams, velocity: Array, tau: Array, load: BodyLoad) -> Array:
+    """``(dv/dt, dw/dt)`` of the reduced eq. 4 for wheel torques ``tau = (tau_R, tau_L)``."""
+    r, half, d = robot.wheel_radius, robot.half_track, robot.com_offset
+    v, w = velocity[0], velocity[1]
+    force = (tau[0] + tau[1]) / r - robot.b_v * v + load.force
+    moment = half / r * (tau[0] - tau[1]) - robot.b_w * w + load.moment
+    dv = force / load.mass + d * w**2
+    dw = (moment - load.mass * d * v * w) / (load.inertia + load.mass * d**2)
+    return jnp.stack([dv, dw])
+
+
+def dynamic_rates(robot: RobotParams, y: Array, tau: Array, load: BodyLoad) -> Array:
+    """Time derivative of ``y = (x, y, theta, v, w)`` under constant torques and load."""
+    return jnp.concatenate(
+        [unicycle_rates(y[:3], y[3], y[4]), body_accelerations(robot, y[3:], tau, load)]
+    )
+
+
+def plant_step_torque(
+    robot: RobotParams, state: PlantState, tau: Array, load: BodyLoad
+) -> PlantState:
+    """RK4 step of the dynamic plant with wheel torques held over the sample."""
+    y = jnp.concatenate([state.pose, state.velocity])
+    y = rk4(lambda z: dynamic_rates(robot, z, tau, load), y, robot.ts)
+    return state.replace(pose=y[:3].at[2].set(wrap_angle(y[2])), velocity=y[3:])
+
+
+def velocity_loop(robot: RobotParams, state: PlantState, u: Array) -> tuple[Array, Array]:
+    """Computed-torque PI velocity loop designed with the NOMINAL mass and inertia.
+
+    ``F = m (a_ff + kp e_v + ki int e_v) + b_v v`` (and likewise the moment with ``I``),
+    where ``a_ff = (u - u_prev)/Ts`` is the rate-limited command's own acceleration
+    (``u_prev = state.last_command``) and
+    ``kp = 2 wc``, ``ki = wc^2`` place both closed-loop poles at ``-wc``
+    (``wc = loop_bandwidth``). Returns the clipped wheel torques and the new integrals.
+    """
+    wc = robot.loop_bandwidth
+    error = u - state.velocity
+    integral = state.loop_integral + error * robot.ts
+    accel = (u - state.last_command) / robot.ts + 2 * wc * error + wc**2 * integral
+    force = robot.mass * accel[0] + robot.b_v * state.velocity[0]
+    moment = (robot.inertia + robot.mass * robot.com_offset**2) * accel[
+        1
+    ] + robot.b_w * state.velocity[1]
+    return wheel_torques(robot, force, moment), integral
+
+
+def dynamic_step(robot: RobotParams, state: PlantState, u: Array, load: BodyLoad) -> PlantState:
+    """One sample of the dynamic plant: velocity loop, torque limit, RK4 of eq. 4."""
+    tau, integral = velocity_loop(robot, state, u)
+    return plant_step_torque(robot, state, tau, load).replace(
+        loop_integral=integral, last_command=u
+    )

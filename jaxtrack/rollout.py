@@ -1,0 +1,329 @@
+"""Closed-loop simulation: ``lax.scan`` over time, ``vmap`` over robots (SPEC §1, §11).
+
+One control sample at time ``t_k = k Ts``:
+
+1. sample the reference (``references.sample``);
+2. record the true pose and its tracking error (metrics use the TRUE pose);
+3. the controller sees the measured pose (noisy under the ``noise`` scenario) and the
+   body velocities, and returns a raw command;
+4. saturation, rate limit and latency (``robot.actuate``), shared by every controller;
+5. the plant advances one sample (kinematic, or dynamic under the scenario's load).
+
+A robot whose state becomes NaN or infinite is frozen at its last finite state and
+flagged in ``Rollout.diverged``, so it cannot poison the averages (SPEC §12).
+"""
+
+from __future__ import annotations
+
+import math
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxtrack import disturbances as dist
+from jaxtrack.controllers.base import Controller
+from jaxtrack.references import Reference, ReferenceSample, sample
+from jaxtrack.robot import (
+    ActuatorState,
+    PlantState,
+    RobotParams,
+    actuate,
+    actuator_init,
+    dynamic_step,
+    kinematic_step,
+    nominal_load,
+    plant_init,
+    validate_robot,
+    wrap_angle,
+)
+from jaxtrack.tracking import Measurement, tracking_error
+
+Array = jax.Array
+
+PLANTS = ("kinematic", "dynamic")
+
+#: Evaluation initial conditions (SPEC §9): position uniform in a disc of this radius
+#: around the reference's start (m) and heading offset uniform in +- this (rad).
+OFFSET_RADIUS = 0.3
+HEADING_OFFSET = 0.3
+
+
+@struct.dataclass
+class RobotState:
+    """Everything one robot carries from one sample to the next."""
+
+    plant: PlantState
+    actuator: ActuatorState
+    controller: Any
+    disturbance: dist.DisturbanceDraw
+    step: Array
+    diverged: Array
+
+
+@struct.dataclass
+class Step:
+    """What one sample records (true pose, reference, applied command, true error)."""
+
+    pose: Array
+    reference: Array
+    reference_velocity: Array
+    command: Array
+    error: Array
+    velocity: Array
+
+
+@struct.dataclass
+class Rollout:
+    """A batch of closed-loop runs. Arrays are ``(robots, steps, ...)``; ``time`` is
+    ``(steps,)``. ``command`` is what reached the robot (after limits); ``error`` is the
+    robot-frame error (eq. 6) of the TRUE pose."""
+
+    time: Array
+    pose: Array
+    reference: Array
+    reference_velocity: Array
+    command: Array
+    error: Array
+    velocity: Array
+    diverged: Array
+    ts: float = struct.field(pytree_node=False)
+
+    @property
+    def position_error(self) -> Array:
+        """``e_p = |(x_d - x, y_d - y)|`` per robot and step (SPEC §9)."""
+        return jnp.linalg.norm(self.reference[..., :2] - self.pose[..., :2], axis=-1)
+
+
+def initial_pose(reference: Reference, offset: Array) -> Array:
+    """The robot's start pose: the reference's start pose plus ``offset``
+    ``(dx, dy, dtheta)`` in the world frame."""
+    start = sample(reference, jnp.float32(0.0)).pose
+    pose = start + offset
+    return pose.at[2].set(wrap_angle(pose[2]))
+
+
+def random_offsets(
+    key: Array, robots: int, radius: float = OFFSET_RADIUS, heading: float = HEADING_OFFSET
+) -> Array:
+    """SPEC §9 initial offsets: uniform in a disc of ``radius`` and in ``+-heading``."""
+    k_r, k_a, k_h = jax.random.split(key, 3)
+    r = radius * jnp.sqrt(jax.random.uniform(k_r, (robots,)))
+    angle = jax.random.uniform(k_a, (robots,), minval=-jnp.pi, maxval=jnp.pi)
+    dtheta = jax.random.uniform(k_h, (robots,), minval=-heading, maxval=heading)
+    return jnp.stack([r * jnp.cos(angle), r * jnp.sin(angle), dtheta], axis=-1)
+
+
+def _finite(tree: Any) -> Array:
+    leaves = [
+        jnp.all(jnp.isfinite(x))
+        for x in jax.tree_util.tree_leaves(tree)
+        if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
+    ]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
+
+
+def control_step(
+    controller: Controller,
+    scenario: dist.Scenario,
+    robot: RobotParams,
+    plant: str,
+    state: RobotState,
+    ref: ReferenceSample,
+) -> tuple[RobotState, Array]:
+    """Advance one robot by one control sample; returns the new state and the applied
+    command. ``ref`` is the reference sampled at this step's time."""
+    t = state.step.astype(jnp.float32) * robot.ts
+    measured = dist.measure(scenario, state.disturbance, state.plant.pose, state.step)
+    u_raw, ctrl_state = controller.apply(
+        state.controller, Measurement(pose=measured, velocity=state.plant.velocity), ref
+    )
+    u, actuator = actuate(robot, state.actuator, u_raw)
+    if plant == "kinematic":
+        plant_state = kinematic_step(robot, state.plant, u)
+    else:
+        load = (
+            dist.body_load(scenario, state.disturbance, robot, t, state.plant.pose[2])
+            if scenario.needs_dynamics
+            else nominal_load(robot)
+        )
+        plant_state = dynamic_step(robot, state.plant, u, load)
+    new = state.replace(
+        plant=plant_state, actuator=actuator, controller=ctrl_state, step=state.step + 1
+    )
+    ok = _finite((new.plant, new.controller)) & ~state.diverged
+    frozen = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state)
+    return frozen.replace(step=state.step + 1, diverged=~ok), u
+
+
+def init_robot(
+    controller: Controller,
+    reference: Reference,
+    scenario: dist.Scenario,
+    robot: RobotParams,
+    offset: Array,
+    key: Array,
+    duration: float,
+) -> RobotState:
+    """A robot at rest at the reference's start plus ``offset``, with its own draws."""
+    k_dist, k_ctrl = jax.random.split(key)
+    return RobotState(
+        plant=plant_init(initial_pose(reference, offset)),
+        actuator=actuator_init(robot),
+        controller=controller.init(k_ctrl),
+        disturbance=dist.draw(scenario, k_dist, duration),
+        step=jnp.int32(0),
+        diverged=jnp.bool_(False),
+    )
+
+
+def run_robot(
+    controller: Controller,
+    reference: Reference,
+    scenario: dist.Scenario,
+    robot: RobotParams,
+    offset: Array,
+    key: Array,
+    *,
+    steps: int,
+    plant: str,
+    record: bool,
+) -> tuple[RobotState, Step | None]:
+    """One robot, ``steps`` samples. With ``record`` the per-step :class:`Step` is
+    stacked over time; without, only the final state is returned."""
+    state = init_robot(controller, reference, scenario, robot, offset, key, steps * robot.ts)
+
+    def body(state, _):
+        ref = sample(reference, state.step.astype(jnp.float32) * robot.ts)
+        pose, velocity = state.plant.pose, state.plant.velocity
+        new, u = control_step(controller, scenario, robot, plant, state, ref)
+        if not record:
+            return new, None
+        return new, Step(
+            pose=pose,
+            reference=ref.pose,
+            reference_velocity=jnp.stack([ref.v, ref.w]),
+            command=u,
+            error=tracking_error(pose, ref),
+            velocity=velocity,
+        )
+
+    return jax.lax.scan(body, state, None, length=steps)
+
+
+def _batched_axes(tree: Any, batched: bool) -> Any:
+    return jax.tree_util.tree_map(lambda _: 0 if batched else None, tree)
+
+
+@partial(jax.jit, static_argnames=("steps", "plant", "record", "batched"))
+def _simulate_batch(
+    controller, reference, scenario, robot, offsets, keys, *, steps, plant, record, batched
+):
+    axes = tuple(
+        _batched_axes(x, b)
+        for x, b in zip((controller, reference, scenario, robot), batched, strict=True)
+    )
+    run = partial(run_robot, steps=steps, plant=plant, record=record)
+    return jax.vmap(run, in_axes=(*axes, 0, 0))(
+        controller, reference, scenario, robot, offsets, keys
+    )
+
+
+def _leading(tree: Any) -> int | None:
+    leaves = jax.tree_util.tree_leaves(tree)
+    return int(jnp.shape(leaves[0])[0]) if leaves and jnp.ndim(leaves[0]) > 0 else None
+
+
+def simulate(
+    controller: Controller,
+    reference: Reference,
+    duration: float = 60.0,
+    plant: str = "dynamic",
+    scenario: str | dist.Scenario = "nominal",
+    initial_offset: Any = None,
+    robots: int = 1,
+    key: Array | None = None,
+    robot: RobotParams | None = None,
+    record: bool = True,
+    batched_controller: bool = False,
+    batched_reference: bool = False,
+    batched_scenario: bool = False,
+) -> Rollout | RobotState:
+    """Simulate ``robots`` robots tracking ``reference`` with ``controller``.
+
+    ``initial_offset`` is the start pose minus the reference's start pose in the world
+    frame: ``(dx, dy, dtheta)`` for every robot, an array ``(robots, 3)``, or ``None`` for
+    SPEC §9's random draws (disc of 0.3 m, +-0.3 rad) from ``key``. Each robot draws its
+    own disturbances from ``key``; the same key gives the same draws whatever the
+    controller (paired comparisons) and bitwise-identical results.
+
+    ``batched_*`` marks a controller, reference or scenario whose leaves carry a leading
+    robot axis (a gain search, a training family). Returns a :class:`Rollout`, or with
+    ``record=False`` only the final per-robot :class:`RobotState` (for benchmarks).
+    """
+    robot = RobotParams() if robot is None else robot
+    validate_robot(robot)
+    if plant not in PLANTS:
+        raise ValueError(f"unknown plant {plant!r}; choose 'kinematic' or 'dynamic'.")
+    if isinstance(scenario, str):
+        scenario = dist.scenario(scenario)
+    if scenario.needs_dynamics and plant != "dynamic":
+        raise ValueError(
+            f"scenario {scenario.name!r} acts on forces and masses and needs plant='dynamic'."
+        )
+    if not isinstance(robots, int) or isinstance(robots, bool) or robots < 1:
+        raise ValueError(f"robots must be a positive integer, got {robots!r}.")
+    if not (isinstance(duration, int | float) and math.isfinite(duration) and duration > 0):
+        raise ValueError(f"duration must be a positive number of seconds, got {duration!r}.")
+    steps = int(round(duration / robot.ts))
+    if steps < 1:
+        raise ValueError(f"duration {duration} s is shorter than one sample ({robot.ts} s).")
+    key = jax.random.key(0) if key is None else key
+    k_offset, k_robots = jax.random.split(key)
+    if initial_offset is None:
+        offsets = random_offsets(k_offset, robots)
+    else:
+        offsets = jnp.asarray(initial_offset, jnp.float32)
+        if offsets.shape == (3,):
+            offsets = jnp.tile(offsets, (robots, 1))
+        if offsets.shape != (robots, 3) or not bool(jnp.all(jnp.isfinite(offsets))):
+            raise ValueError(
+                "initial_offset must be finite (dx, dy, dtheta) or an array of "
+                f"shape ({robots}, 3), got shape {tuple(offsets.shape)}."
+            )
+    batched = (batched_controller, batched_reference, batched_scenario, False)
+    for flag, tree, what in zip(
+        batched,
+        (controller, reference, scenario),
+        ("controller", "reference", "scenario"),
+        strict=False,
+    ):
+        if flag and _leading(tree) != robots:
+            raise ValueError(f"a batched {what} needs a leading axis of {robots} robots.")
+    final, steps_out = _simulate_batch(
+        controller,
+        reference,
+        scenario,
+        robot,
+        offsets,
+        jax.random.split(k_robots, robots),
+        steps=steps,
+        plant=plant,
+        record=record,
+        batched=batched,
+    )
+    if not record:
+        return final
+    return Rollout(
+        time=jnp.arange(steps, dtype=jnp.float32) * robot.ts,
+        pose=steps_out.pose,
+        reference=steps_out.reference,
+        reference_velocity=steps_out.reference_velocity,
+        command=steps_out.command,
+        error=steps_out.error,
+        velocity=steps_out.velocity,
+        diverged=final.diverged,
+        ts=float(robot.ts),
+    )

@@ -78,7 +78,8 @@ def as_superset(scenario_: Scenario, template: Scenario) -> Scenario:
 
     Lets one compiled sweep run several scenarios: a switched-off component becomes a
     zero-magnitude one, which gives bitwise the same result (zero force, unit scales,
-    zero noise) through the same code.
+    zero noise) through the same code. It takes the template's name too, so that every
+    scenario shares one compiled rollout (the name is static).
     """
     return scenario_.replace(
         force_magnitude=scenario_.force_magnitude if scenario_.force else 0.0,
@@ -88,7 +89,7 @@ def as_superset(scenario_: Scenario, template: Scenario) -> Scenario:
         force=template.force,
         params=template.params,
         noise=template.noise,
-        name=scenario_.name,
+        name=template.name,
     )
 
 

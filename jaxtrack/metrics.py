@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -128,10 +129,23 @@ def robot_metrics(
     }
 
 
+@partial(jax.jit, static_argnames=("ts", "threshold", "transient"))
+def _batch_metrics(position_error, error, command, *, ts, threshold, transient):
+    return jax.vmap(lambda p, e, u: robot_metrics(p, e, u, ts, threshold, transient))(
+        position_error, error, command
+    )
+
+
 def summarize(rollout, threshold: float = THRESHOLD, transient: float = TRANSIENT) -> dict:
     """Per-robot metrics of a rollout: ``{name: array (robots,)}`` plus ``diverged``."""
-    fn = jax.jit(jax.vmap(lambda p, e, u: robot_metrics(p, e, u, rollout.ts, threshold, transient)))
-    out = fn(rollout.position_error, rollout.error, rollout.command)
+    out = _batch_metrics(
+        rollout.position_error,
+        rollout.error,
+        rollout.command,
+        ts=rollout.ts,
+        threshold=threshold,
+        transient=transient,
+    )
     out["diverged"] = rollout.diverged
     return out
 

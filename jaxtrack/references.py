@@ -300,6 +300,9 @@ class Feasibility:
         )
 
 
+_sample_times = jax.jit(jax.vmap(sample, in_axes=(None, 0)))
+
+
 def check_feasibility(
     reference: Reference,
     robot: RobotParams | None = None,
@@ -316,7 +319,7 @@ def check_feasibility(
     if not (duration > 0 and samples >= 2):
         raise ValueError("check_feasibility needs a positive duration and at least 2 samples.")
     times = jnp.linspace(0.0, duration, samples, dtype=jnp.float32)
-    s = jax.jit(jax.vmap(sample, in_axes=(None, 0)))(reference, times)
+    s = _sample_times(reference, times)
     peak_v, peak_w = float(jnp.max(s.v)), float(jnp.max(jnp.abs(s.w)))
     peak_dv, peak_dw = float(jnp.max(jnp.abs(s.dv))), float(jnp.max(jnp.abs(s.dw)))
     ratios = np.array(

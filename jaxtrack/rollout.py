@@ -250,6 +250,7 @@ def simulate(
     batched_controller: bool = False,
     batched_reference: bool = False,
     batched_scenario: bool = False,
+    robot_keys: Array | None = None,
 ) -> Rollout | RobotState:
     """Simulate ``robots`` robots tracking ``reference`` with ``controller``.
 
@@ -260,8 +261,10 @@ def simulate(
     controller (paired comparisons) and bitwise-identical results.
 
     ``batched_*`` marks a controller, reference or scenario whose leaves carry a leading
-    robot axis (a gain search, a training family). Returns a :class:`Rollout`, or with
-    ``record=False`` only the final per-robot :class:`RobotState` (for benchmarks).
+    robot axis (a gain search, a training family). ``robot_keys`` (shape ``(robots,)``)
+    overrides the per-robot keys split from ``key`` (to pair runs across a grid).
+    Returns a :class:`Rollout`, or with ``record=False`` only the final per-robot
+    :class:`RobotState` (for benchmarks).
     """
     robot = RobotParams() if robot is None else robot
     validate_robot(robot)
@@ -269,6 +272,8 @@ def simulate(
         raise ValueError(f"unknown plant {plant!r}; choose 'kinematic' or 'dynamic'.")
     if isinstance(scenario, str):
         scenario = dist.scenario(scenario)
+    # Leaves as float32 arrays: Python floats would be weakly typed and compile apart.
+    scenario = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), scenario)
     if scenario.needs_dynamics and plant != "dynamic":
         raise ValueError(
             f"scenario {scenario.name!r} acts on forces and masses and needs plant='dynamic'."
@@ -302,13 +307,17 @@ def simulate(
     ):
         if flag and _leading(tree) != robots:
             raise ValueError(f"a batched {what} needs a leading axis of {robots} robots.")
+    if robot_keys is None:
+        robot_keys = jax.random.split(k_robots, robots)
+    elif robot_keys.shape != (robots,):
+        raise ValueError(f"robot_keys must have shape ({robots},), got {robot_keys.shape}.")
     final, steps_out = _simulate_batch(
         controller,
         reference,
         scenario,
         robot,
         offsets,
-        jax.random.split(k_robots, robots),
+        robot_keys,
         steps=steps,
         plant=plant,
         record=record,

@@ -1,0 +1,192 @@
+"""Evaluate controllers on the paper's references and disturbance scenarios.
+
+One jitted sweep over controllers x references (``paper`` and ``feasible`` variants) x
+scenarios x robots; prints Tables 4, 5 and 6 as Markdown (mean ± 95 % CI over robots,
+the paper's numbers beside ours), and optionally writes the JSON (schema in
+docs/EVALUATION.md) and figures.
+
+    python evaluate.py --robots 1024
+    python evaluate.py --controllers smc lqr --references circle --scenarios nominal noise \
+        --robots 256 --duration 30 --json results/sweep.json --figures results/figures
+    python evaluate.py --gain kanayama.kx=2.0 --gain smc.eta=0.05,0.5
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+
+@dataclass
+class EvaluateConfig:
+    """Command-line options of ``evaluate.py``. Lists take space- or comma-separated names."""
+
+    controllers: tuple[str, ...] = ("kanayama", "smc", "lqr")
+    """Controllers to evaluate (registry names; see jaxtrack.controllers.REGISTRY)."""
+    references: tuple[str, ...] = ("circle", "figure_eight")
+    """Evaluation references: circle (eq. 41), figure_eight (eq. 42)."""
+    variants: tuple[str, ...] = ("paper", "feasible")
+    """paper: eq. 41-42 exactly (infeasible for the Waffle Pi); feasible: time-scaled."""
+    scenarios: tuple[str, ...] = ("nominal", "force", "params", "noise", "combined")
+    """Disturbance scenarios of section 5.4."""
+    robots: int = 256
+    """Robots per cell (random initial offsets: disc of 0.3 m, heading +-0.3 rad)."""
+    duration: float = 60.0
+    """Episode length in seconds."""
+    seed: int = 0
+    """Root seed; the same seed gives bitwise-identical results."""
+    gain: tuple[str, ...] = ()
+    """Gain overrides CONTROLLER.PARAM=VALUE[,VALUE...], e.g. smc.eta=0.05,0.5."""
+    json: Path | None = None
+    """Write the results as JSON here."""
+    figures: Path | None = None
+    """Write figures (PNG) into this directory."""
+    markdown: Path | None = None
+    """Also write the tables as Markdown here."""
+    overwrite: bool = False
+    """Allow replacing existing output files."""
+
+
+def split_names(values: tuple[str, ...]) -> list[str]:
+    """Accept both ``a b`` and ``a,b``."""
+    return [name for value in values for name in value.split(",") if name]
+
+
+def parse_gains(items: list[str], controllers: list[str]) -> dict[str, dict]:
+    """``["smc.eta=0.05,0.5"]`` -> ``{"smc": {"eta": (0.05, 0.5)}}``."""
+    gains: dict[str, dict] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        controller, dot, param = name.partition(".")
+        if not (sep and dot and controller and param and value):
+            raise ValueError(f"gain override {item!r} must look like CONTROLLER.PARAM=VALUE.")
+        if controller not in controllers:
+            raise ValueError(
+                f"gain override {item!r} names controller {controller!r}, which "
+                "is not being evaluated."
+            )
+        try:
+            numbers = tuple(float(x) for x in value.split(","))
+        except ValueError:
+            raise ValueError(f"gain override {item!r} has a value that is not a number.") from None
+        if not all(math.isfinite(x) for x in numbers):
+            raise ValueError(f"gain {controller}.{param} must be finite, got {value}.")
+        gains.setdefault(controller, {})[param] = numbers[0] if len(numbers) == 1 else numbers
+    return gains
+
+
+def check_output(path: Path | None, overwrite: bool, directory: bool = False) -> None:
+    """Fail before any work if ``path`` cannot be written or would overwrite a result."""
+    if path is None:
+        return
+    target = path if directory else path.parent
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=target):
+            pass
+    except OSError as error:
+        raise ValueError(f"cannot write to {target}: {error.strerror or error}.") from None
+    if not directory and path.is_dir():
+        raise ValueError(f"output path {path} is a directory; give a file name.")
+    exists = any(path.iterdir()) if directory else path.exists()
+    if exists and not overwrite:
+        raise ValueError(f"{path} already exists; pass --overwrite to replace it.")
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write via a temporary file and rename, so a crash never leaves half a file."""
+    with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
+        f.write(text)
+    os.replace(f.name, path)
+
+
+def build_controllers(names: list[str], gains: dict[str, dict]):
+    from jaxtrack.controllers import REGISTRY
+
+    built = {}
+    for name in names:
+        try:
+            built[name] = REGISTRY[name](**gains.get(name, {}))
+        except TypeError as error:
+            raise ValueError(f"controller {name!r} does not take those gains ({error}).") from None
+    return built
+
+
+def run(config: EvaluateConfig) -> int:
+    from jaxtrack import evaluation, plotting
+    from jaxtrack.controllers import REGISTRY
+    from jaxtrack.disturbances import SCENARIOS
+
+    controllers = split_names(config.controllers)
+    references, variants = split_names(config.references), split_names(config.variants)
+    scenarios = split_names(config.scenarios)
+    evaluation.validate_names("controllers", controllers, tuple(REGISTRY))
+    evaluation.validate_names("references", references, tuple(evaluation.REFERENCES))
+    evaluation.validate_names("variants", variants, evaluation.VARIANTS)
+    evaluation.validate_names("scenarios", scenarios, SCENARIOS)
+    if config.robots < 1:
+        raise ValueError(f"--robots must be a positive integer, got {config.robots}.")
+    if not (math.isfinite(config.duration) and config.duration > 0):
+        raise ValueError(f"--duration must be a positive number of seconds, got {config.duration}.")
+    check_output(config.json, config.overwrite)
+    check_output(config.markdown, config.overwrite)
+    check_output(config.figures, config.overwrite, directory=True)
+    built = build_controllers(controllers, parse_gains(split_names(config.gain), controllers))
+
+    started = time.perf_counter()
+    for reference in references:
+        if "paper" in variants:
+            report = evaluation.check_feasibility(evaluation.REFERENCES[reference]())
+            if not report.feasible:
+                print(
+                    f"WARNING: the paper's {reference} is infeasible for the TurtleBot3 Waffle "
+                    f"Pi ({report.describe()}); its 'paper' rows saturate the actuators.",
+                    file=sys.stderr,
+                )
+    result = evaluation.sweep(
+        built,
+        references,
+        variants,
+        scenarios,
+        robots=config.robots,
+        duration=config.duration,
+        seed=config.seed,
+        progress=lambda cell: print(f"  running {cell}", file=sys.stderr, flush=True),
+    )
+    wall = time.perf_counter() - started
+    tables = evaluation.markdown_tables(result)
+    print(tables)
+    print(
+        f"{len(result.cells)} cells x {config.robots} robots x {config.duration:g} s in "
+        f"{wall:.1f} s wall (compilation included)."
+    )
+    if config.json:
+        payload = evaluation.to_json(result)
+        payload["wall_seconds"] = wall
+        write_atomic(config.json, json.dumps(payload, indent=1))
+    if config.markdown:
+        write_atomic(config.markdown, tables)
+    if config.figures:
+        plotting.sweep_figures(result, config.figures)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    config = tyro.cli(EvaluateConfig, args=argv, description=__doc__.split("\n\n")[0])
+    try:
+        return run(config)
+    except (ValueError, OSError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,85 @@
+"""Figures shared by ``evaluate.py`` and the notebooks (matplotlib, no display needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def _cells(result, reference, variant, scenario):
+    return [
+        c
+        for c in result.cells
+        if (c.reference, c.variant, c.scenario) == (reference, variant, scenario)
+    ]
+
+
+def sweep_figures(result, directory: Path, scenario: str = "nominal") -> list[Path]:
+    """For each reference and variant: trajectories over the reference, mean position
+    and orientation error over time, mean control effort rate over time."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    if scenario not in result.config["scenarios"]:
+        scenario = result.config["scenarios"][0]
+    written = []
+    t = result.time
+    for reference in result.config["references"]:
+        for variant in result.config["variants"]:
+            cells = _cells(result, reference, variant, scenario)
+            stem = f"{reference}_{variant}_{scenario}"
+            fig, ax = plt.subplots(figsize=(6, 5))
+            ax.plot(*cells[0].reference_path.T, "k--", lw=1.5, label="reference")
+            for i, cell in enumerate(cells):
+                for j, trace in enumerate(cell.traces):
+                    ax.plot(
+                        *trace.T,
+                        color=f"C{i}",
+                        lw=0.8,
+                        alpha=0.8,
+                        label=cell.controller if j == 0 else None,
+                    )
+            ax.set(
+                xlabel="x (m)",
+                ylabel="y (m)",
+                aspect="equal",
+                title=f"{reference} ({variant}, {scenario}): trajectories",
+            )
+            ax.legend(fontsize=8)
+            written.append(_save(fig, directory / f"{stem}_trajectories.png"))
+            for attr, label, name in [
+                ("mean_position_error", "mean position error (m)", "position_error"),
+                ("mean_heading_error", "mean |e3| (rad)", "orientation_error"),
+                ("mean_effort_rate", "mean v² + w²", "effort"),
+            ]:
+                fig, ax = plt.subplots(figsize=(7, 3.5))
+                for i, cell in enumerate(cells):
+                    ax.plot(t, getattr(cell, attr), color=f"C{i}", lw=1, label=cell.controller)
+                ax.set(xlabel="t (s)", ylabel=label, title=f"{reference} ({variant}, {scenario})")
+                if attr == "mean_position_error":
+                    ax.set_yscale("log")
+                ax.legend(fontsize=8)
+                written.append(_save(fig, directory / f"{stem}_{name}.png"))
+    return written
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def trajectory_figure(rollout, robots: int = 8, ax=None):
+    """Quick look at a :class:`~jaxtrack.rollout.Rollout`: paths over the reference."""
+    if ax is None:
+        _, ax = plt.subplots(figsize=(5, 5))
+    ax.plot(*np.asarray(rollout.reference[0, :, :2]).T, "k--", label="reference")
+    for path in np.asarray(rollout.pose[:robots, :, :2]):
+        ax.plot(*path.T, lw=0.8)
+    ax.set(xlabel="x (m)", ylabel="y (m)", aspect="equal")
+    return ax

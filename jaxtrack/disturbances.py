@@ -77,8 +77,8 @@ def as_superset(scenario_: Scenario, template: Scenario) -> Scenario:
     """``scenario_`` expressed with ``template``'s flags, components it lacks set to zero.
 
     Lets one compiled sweep run several scenarios: a switched-off component becomes a
-    zero-magnitude one, which gives bitwise the same result (zero force, unit scales,
-    zero noise) through the same code. It takes the template's name too, so that every
+    zero-magnitude one, which gives the same result (zero force, unit scales, zero
+    noise; equal to float32 rounding, as XLA fuses the code differently). It takes the template's name too, so that every
     scenario shares one compiled rollout (the name is static).
     """
     return scenario_.replace(

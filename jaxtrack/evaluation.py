@@ -2,7 +2,7 @@
 
 SPEC §9-§10. Each (controller, reference) pair is compiled once: the five scenarios run
 through the same compiled rollout with the union of their components switched on and
-the absent ones at zero magnitude (bitwise the same as switching them off), and the two
+the absent ones at zero magnitude (the same as switching them off, to float32 rounding), and the two
 variants differ only in the time scale (a pytree leaf). Every cell uses the same initial
 offsets and disturbance draws for every controller (a paired comparison): the cell key
 depends on (reference, variant, scenario) and the seed only.

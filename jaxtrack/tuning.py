@@ -28,23 +28,19 @@ from jaxtrack.rollout import random_offsets, simulate
 #: Gain grids searched per controller: ``{argument: candidate values}``.
 GRIDS = {
     "kanayama": {
-        "kx": [0.5, 1.0, 2.0, 4.0],
-        "ky": [2.0, 4.0, 8.0, 16.0, 32.0],
-        "ktheta": [1.0, 2.0, 3.0, 5.0, 8.0],
+        "kx": [2.0, 4.0, 8.0],
+        "ky": [16.0, 32.0, 64.0, 128.0],
+        "ktheta": [3.0, 5.0, 8.0, 12.0],
     },
     "smc": {
-        "lam": [(a, b) for a in (0.5, 1.0, 2.0) for b in (1.0, 2.0, 4.0, 8.0)],
-        "eta": [(a, b) for a in (0.02, 0.05, 0.1) for b in (0.1, 0.3, 1.0)],
-        "phi": [(a, b) for a in (0.05, 0.2) for b in (0.1, 0.5)],
+        "lam": [(a, b) for a in (1.0, 2.0, 4.0) for b in (0.5, 1.0, 2.0)],
+        "eta": [(a, b) for a in (0.0, 0.02, 0.05) for b in (0.5, 1.0, 2.0)],
+        "phi": [(a, b) for a in (0.2, 0.5) for b in (0.05, 0.1, 0.2)],
     },
     "lqr": {
-        "q": [
-            (a, b, c)
-            for a in (1.0, 4.0, 16.0)
-            for b in (1.0, 4.0, 16.0, 64.0)
-            for c in (0.25, 1.0, 4.0)
-        ],
-        "r": [(1.0, a) for a in (0.25, 1.0, 4.0)],
+        "q": [(a, b, c) for a in (8.0, 16.0, 32.0) for b in (8.0, 16.0, 32.0, 64.0)
+              for c in (0.0625, 0.25, 1.0)],
+        "r": [(1.0, a) for a in (0.0625, 0.25, 1.0)],
     },
 }
 BUILDERS = {"kanayama": kanayama, "smc": smc, "lqr": lqr}

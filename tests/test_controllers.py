@@ -110,6 +110,20 @@ def test_lqr_gain_matches_scipy_riccati(v_d, w_d):
         np.testing.assert_allclose(np.asarray(got64), expected, rtol=1e-9, atol=1e-12)
 
 
+def test_lqr_gain_table_interpolation_is_close_to_the_exact_schedule():
+    from jaxtrack.controllers.lqr import interpolate_gain
+
+    ctrl = jt.controllers.lqr()
+    points = jax.random.uniform(
+        jax.random.key(0), (64, 2), minval=jnp.array([0.06, -1.9]), maxval=jnp.array([0.59, 1.9])
+    )
+    p = ctrl.params
+    exact = jax.vmap(lambda x: lqr_gain(x[0], x[1], jnp.diag(p.q), jnp.diag(p.r), p.ts))(points)
+    table = jax.vmap(lambda x: interpolate_gain(p, x[0], x[1]))(points)
+    rel = jnp.linalg.norm(table - exact, axis=(1, 2)) / jnp.linalg.norm(exact, axis=(1, 2))
+    assert float(rel.max()) < 1e-3, float(rel.max())
+
+
 def test_lqr_tracks_both_feasible_references(feasible_references):
     for ref in feasible_references.values():
         run = jt.simulate(

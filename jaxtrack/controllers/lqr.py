@@ -5,15 +5,24 @@ Linearising eq. 7-9 about ``e = 0`` with ``u = (v_d + dv, w_d + dw)`` gives
 ``B = [[-1, 0], [0, 0], [0, -1]]``. Both are discretised with a zero-order hold at ``Ts``
 (a truncated series of the augmented matrix exponential, exact to float32 since
 ``|A Ts| < 0.02``), the discrete algebraic Riccati equation is solved by the
-structure-preserving doubling algorithm, and ``du = -K e``. The gain is recomputed at
-every sample from the current ``(v_d, w_d)`` (gain scheduling). The command is
+structure-preserving doubling algorithm, and ``du = -K e``. The command is
 ``[v_d cos e3, w_d] - K e`` (the nonlinear feed-forward, as Kanayama's law).
+
+Gain scheduling: ``K`` follows the current ``(v_d, w_d)``. By default (``schedule="table"``)
+the Riccati equation is solved once, at construction, on a grid of operating points
+(``v_d`` in [v_floor, 0.6] m/s, ``w_d`` in [-2, 2] rad/s, covering the paper's references)
+and ``K`` is interpolated bilinearly at every sample (points outside are clamped to the
+grid); the interpolation error is below 1e-3 relative (tests/test_controllers.py).
+``schedule="exact"`` solves the Riccati equation at every sample instead, about 60x
+slower per robot-step (the doubling iterations dominate).
 
 For ``v_d -> 0`` the pair (A, B) loses stabilisability (``e2`` is uncontrollable at
 rest); the schedule uses ``max(v_d, v_floor)``.
 """
 
 from __future__ import annotations
+
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -32,12 +41,19 @@ DOUBLING_ITERATIONS = 30
 EXPM_TERMS = 8
 
 
+#: Operating-point grid of the gain table.
+TABLE_V = (0.6, 56)
+TABLE_W = (2.0, 81)
+
+
 @struct.dataclass
 class LQRParams:
     q: Array
     r: Array
+    table: Array
     ts: float = struct.field(pytree_node=False)
     v_floor: float = struct.field(pytree_node=False, default=0.05)
+    schedule: str = struct.field(pytree_node=False, default="table")
 
 
 def error_dynamics(v_d: Array, w_d: Array) -> tuple[Array, Array]:
@@ -86,10 +102,49 @@ def lqr_gain(v_d: Array, w_d: Array, q: Array, r: Array, ts: float) -> Array:
     return jnp.linalg.solve(r + bd.T @ x @ bd, bd.T @ x @ ad)
 
 
+def table_axes(v_floor: float) -> tuple[Array, Array]:
+    """The ``(v_d, w_d)`` grid of the gain table."""
+    return (
+        jnp.linspace(v_floor, TABLE_V[0], TABLE_V[1]),
+        jnp.linspace(-TABLE_W[0], TABLE_W[0], TABLE_W[1]),
+    )
+
+
+@partial(jax.jit, static_argnames=("ts", "v_floor"))
+def gain_table(q: Array, r: Array, ts: float, v_floor: float) -> Array:
+    """``K`` on the operating-point grid, shape ``(len(v), len(w), 2, 3)``."""
+    vs, ws = table_axes(v_floor)
+    solve = lambda v, w: lqr_gain(v, w, jnp.diag(q), jnp.diag(r), ts)  # noqa: E731
+    return jax.vmap(lambda v: jax.vmap(lambda w: solve(v, w))(ws))(vs)
+
+
+def interpolate_gain(params: LQRParams, v_d: Array, w_d: Array) -> Array:
+    """Bilinear interpolation of the gain table at ``(v_d, w_d)`` (clamped to the grid)."""
+    vs, ws = table_axes(params.v_floor)
+
+    def locate(axis, x):
+        x = jnp.clip(x, axis[0], axis[-1])
+        i = jnp.clip(jnp.searchsorted(axis, x) - 1, 0, axis.shape[0] - 2)
+        return i, (x - axis[i]) / (axis[i + 1] - axis[i])
+
+    i, a = locate(vs, v_d)
+    j, b = locate(ws, w_d)
+    t = params.table
+    return (
+        (1 - a) * (1 - b) * t[i, j]
+        + a * (1 - b) * t[i + 1, j]
+        + (1 - a) * b * t[i, j + 1]
+        + a * b * t[i + 1, j + 1]
+    )
+
+
 def lqr_command(params: LQRParams, error: Array, ref: ReferenceSample) -> Array:
     """Scheduled LQR command at the current reference speeds."""
     v_sched = jnp.maximum(ref.v, params.v_floor)
-    gain = lqr_gain(v_sched, ref.w, jnp.diag(params.q), jnp.diag(params.r), params.ts)
+    if params.schedule == "exact":
+        gain = lqr_gain(v_sched, ref.w, jnp.diag(params.q), jnp.diag(params.r), params.ts)
+    else:
+        gain = interpolate_gain(params, v_sched, ref.w)
     feedforward = jnp.stack([ref.v * jnp.cos(error[2]), ref.w])
     return feedforward - gain @ error
 
@@ -99,7 +154,7 @@ def _apply(params: LQRParams, state, measurement: Measurement, ref: ReferenceSam
 
 
 #: Defaults from the vectorised gain search (docs/TUNING.md, ``python -m jaxtrack.tuning``).
-DEFAULT_WEIGHTS = {"q": (1.0, 4.0, 1.0), "r": (1.0, 1.0)}
+DEFAULT_WEIGHTS = {"q": (16.0, 16.0, 0.25), "r": (1.0, 0.25)}
 
 
 def lqr(
@@ -107,14 +162,16 @@ def lqr(
     r=DEFAULT_WEIGHTS["r"],
     robot: RobotParams | None = None,
     v_floor: float = 0.05,
+    schedule: str = "table",
 ) -> Controller:
     """Scheduled discrete LQR with diagonal weights ``q`` (on e1, e2, e3) and ``r``
-    (on dv, dw), discretised at the robot's ``Ts``."""
+    (on dv, dw), discretised at the robot's ``Ts``; ``schedule`` is ``"table"``
+    (interpolated, default) or ``"exact"`` (Riccati solve every sample)."""
     robot = RobotParams() if robot is None else robot
-    params = LQRParams(
-        q=gain_array("q", q, 3, positive=True),
-        r=gain_array("r", r, 2, positive=True),
-        ts=float(robot.ts),
-        v_floor=float(v_floor),
-    )
+    if schedule not in ("table", "exact"):
+        raise ValueError(f"unknown LQR schedule {schedule!r}; use 'table' or 'exact'.")
+    q, r = gain_array("q", q, 3, positive=True), gain_array("r", r, 2, positive=True)
+    ts, v_floor = float(robot.ts), float(v_floor)
+    table = gain_table(q, r, ts=ts, v_floor=v_floor) if schedule == "table" else jnp.zeros(())
+    params = LQRParams(q=q, r=r, table=table, ts=ts, v_floor=v_floor, schedule=schedule)
     return Controller(params, stateless_init, _apply, "lqr")

@@ -1,0 +1,130 @@
+"""The rollout: batching, determinism, divergence flags, scenario handling."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxtrack as jt
+from jaxtrack import disturbances as dist
+
+DURATION, ROBOTS = 5.0, 4
+
+
+def test_vmapped_batch_equals_per_robot_runs(feasible_references):
+    ref = feasible_references["figure_eight"]
+    ctrl = jt.controllers.smc()
+    key = jax.random.key(7)
+    offsets = jt.rollout.random_offsets(key, ROBOTS)
+    keys = jax.random.split(key, ROBOTS)
+    batch = jt.simulate(
+        ctrl,
+        ref,
+        duration=DURATION,
+        scenario="combined",
+        robots=ROBOTS,
+        initial_offset=offsets,
+        robot_keys=keys,
+    )
+    for i in range(ROBOTS):
+        single = jt.simulate(
+            ctrl,
+            ref,
+            duration=DURATION,
+            scenario="combined",
+            robots=1,
+            initial_offset=offsets[i : i + 1],
+            robot_keys=keys[i : i + 1],
+        )
+        np.testing.assert_allclose(single.pose[0], batch.pose[i], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(single.command[0], batch.command[i], rtol=1e-5, atol=1e-6)
+
+
+def test_same_seed_gives_bitwise_identical_results(feasible_references):
+    run = lambda: jt.simulate(
+        jt.controllers.lqr(),
+        feasible_references["circle"],  # noqa: E731
+        duration=DURATION,
+        scenario="combined",
+        robots=ROBOTS,
+        key=jax.random.key(11),
+    )
+    a, b = run(), run()
+    for name in ("pose", "command", "error"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    c = jt.simulate(
+        jt.controllers.lqr(),
+        feasible_references["circle"],
+        duration=DURATION,
+        scenario="combined",
+        robots=ROBOTS,
+        key=jax.random.key(12),
+    )
+    assert not np.array_equal(a.pose, c.pose)
+
+
+def test_switched_off_component_equals_zero_magnitude_superset(feasible_references):
+    """The sweep runs every scenario through the union's code; it must not change them."""
+    ref, ctrl = feasible_references["circle"], jt.controllers.kanayama()
+    template = dist.union_flags([dist.scenario(s) for s in dist.SCENARIOS])
+    for name in ("nominal", "noise"):
+        plain = jt.simulate(
+            ctrl, ref, duration=DURATION, scenario=name, robots=ROBOTS, key=jax.random.key(2)
+        )
+        superset = jt.simulate(
+            ctrl,
+            ref,
+            duration=DURATION,
+            robots=ROBOTS,
+            key=jax.random.key(2),
+            scenario=dist.as_superset(dist.scenario(name), template),
+        )
+        # Same maths, differently fused code: equal to float32 rounding.
+        np.testing.assert_allclose(plain.pose, superset.pose, rtol=1e-5, atol=2e-6)
+
+
+def test_disturbances_change_the_run_and_impulses_follow_the_schedule(feasible_references):
+    ref, ctrl = feasible_references["circle"], jt.controllers.kanayama()
+    base = jt.simulate(ctrl, ref, duration=DURATION, robots=ROBOTS, key=jax.random.key(2))
+    for name in ("force", "params", "noise"):
+        run = jt.simulate(
+            ctrl, ref, duration=DURATION, scenario=name, robots=ROBOTS, key=jax.random.key(2)
+        )
+        assert not np.allclose(run.pose, base.pose), name
+    d = dist.draw(dist.scenario("force"), jax.random.key(0), 60.0)
+    gaps = np.diff(np.concatenate([[0.0], np.asarray(d.impulse_start)]))
+    assert np.all((gaps >= 2.0) & (gaps <= 3.0)) and d.impulse_start[-1] > 60.0
+    force, _ = dist.world_force(dist.scenario("force"), d, d.impulse_start[0] + 0.05)
+    assert float(jnp.linalg.norm(force)) == pytest.approx(5.0, rel=1e-5)
+    force, _ = dist.world_force(dist.scenario("force"), d, d.impulse_start[0] + 0.15)
+    assert float(jnp.linalg.norm(force)) == 0.0
+
+
+def test_nan_state_is_flagged_and_frozen(feasible_references):
+    ref = feasible_references["circle"]
+    good = jt.controllers.kanayama()
+    params = jax.tree_util.tree_map(lambda x: jnp.full((ROBOTS,), x), good.params)
+    bad = good.replace(params=params.replace(kx=params.kx.at[1].set(jnp.nan)))
+    run = jt.simulate(
+        bad, ref, duration=DURATION, robots=ROBOTS, key=jax.random.key(2), batched_controller=True
+    )
+    np.testing.assert_array_equal(run.diverged, [False, True, False, False])
+    assert bool(jnp.all(jnp.isfinite(run.pose)))
+    summary = jt.metrics.aggregate(jt.metrics.summarize(run))
+    assert summary["diverged"]["count"] == 1 and summary["rmse"]["n"] == 3
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(robots=0), "robots must be a positive integer"),
+        (dict(duration=-1.0), "duration must be a positive number"),
+        (dict(plant="wheeled"), "unknown plant"),
+        (dict(scenario="storm"), "unknown scenario 'storm'"),
+        (dict(scenario="force", plant="kinematic"), "needs plant='dynamic'"),
+        (dict(initial_offset=(0.1, float("nan"), 0.0)), "initial_offset must be finite"),
+    ],
+)
+def test_bad_simulate_arguments_fail_with_one_sentence(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        jt.simulate(jt.controllers.smc(), jt.references.circle(), **kwargs)

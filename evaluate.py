@@ -139,7 +139,7 @@ def run(config: EvaluateConfig) -> int:
     check_output(config.json, config.overwrite)
     check_output(config.markdown, config.overwrite)
     check_output(config.figures, config.overwrite, directory=True)
-    built = build_controllers(controllers, parse_gains(split_names(config.gain), controllers))
+    built = build_controllers(controllers, parse_gains(list(config.gain), controllers))
 
     started = time.perf_counter()
     for reference in references:

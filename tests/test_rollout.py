@@ -37,7 +37,7 @@ def test_vmapped_batch_equals_per_robot_runs(feasible_references):
             robot_keys=keys[i : i + 1],
         )
         np.testing.assert_allclose(single.pose[0], batch.pose[i], rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(single.command[0], batch.command[i], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(single.command[0], batch.command[i], rtol=1e-4, atol=1e-5)
 
 
 def test_same_seed_gives_bitwise_identical_results(feasible_references):

@@ -84,7 +84,7 @@ def _apply_literal(gains, state, measurement: Measurement, ref: ReferenceSample)
 
 
 #: Defaults from the vectorised gain search (docs/TUNING.md, ``python -m jaxtrack.tuning``).
-DEFAULT_GAINS = {"lam": (1.0, 4.0), "eta": (0.05, 0.5), "phi": (0.05, 0.1)}
+DEFAULT_GAINS = {"lam": (2.0, 1.0), "eta": (0.0, 2.0), "phi": (0.2, 0.2)}
 #: Table 2's values, for the paper-literal form.
 PAPER_GAINS = {"lam": (5.0, 8.0), "eta": (10.0, 15.0), "phi": (0.1, 0.1)}
 

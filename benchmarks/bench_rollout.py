@@ -81,7 +81,7 @@ def numpy_rollout(pose, steps, radius, rate):
         f_body = (tau_r + tau_l) / rad
         m_body = half / rad * (tau_r - tau_l)
 
-        def rates(state):
+        def rates(state, f_body=f_body, m_body=m_body):
             xs, ys, ths, vs, ws = state
             return np.stack(
                 [
@@ -109,14 +109,17 @@ def numpy_rollout(pose, steps, radius, rate):
 def time_jax(robots, steps, reference, controller, repeats):
     duration = steps * ROBOT.ts
     offsets = jt.rollout.random_offsets(jax.random.key(0), robots)
-    run = lambda: jt.simulate(
-        controller,
-        reference,
-        duration=duration,
-        robots=robots,  # noqa: E731
-        initial_offset=offsets,
-        record=False,
-    ).plant.pose.block_until_ready()
+
+    def run():
+        return jt.simulate(
+            controller,
+            reference,
+            duration=duration,
+            robots=robots,
+            initial_offset=offsets,
+            record=False,
+        ).plant.pose.block_until_ready()
+
     start = time.perf_counter()
     run()
     compile_s = time.perf_counter() - start

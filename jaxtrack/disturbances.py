@@ -78,8 +78,9 @@ def as_superset(scenario_: Scenario, template: Scenario) -> Scenario:
 
     Lets one compiled sweep run several scenarios: a switched-off component becomes a
     zero-magnitude one, which gives the same result (zero force, unit scales, zero
-    noise; equal to float32 rounding, as XLA fuses the code differently). It takes the template's name too, so that every
-    scenario shares one compiled rollout (the name is static).
+    noise; equal to float32 rounding, as XLA fuses the code differently). It takes the
+    template's name too, so that every scenario shares one compiled rollout (the name
+    is static).
     """
     return scenario_.replace(
         force_magnitude=scenario_.force_magnitude if scenario_.force else 0.0,

@@ -41,14 +41,16 @@ def test_vmapped_batch_equals_per_robot_runs(feasible_references):
 
 
 def test_same_seed_gives_bitwise_identical_results(feasible_references):
-    run = lambda: jt.simulate(
-        jt.controllers.lqr(),
-        feasible_references["circle"],  # noqa: E731
-        duration=DURATION,
-        scenario="combined",
-        robots=ROBOTS,
-        key=jax.random.key(11),
-    )
+    def run():
+        return jt.simulate(
+            jt.controllers.lqr(),
+            feasible_references["circle"],
+            duration=DURATION,
+            scenario="combined",
+            robots=ROBOTS,
+            key=jax.random.key(11),
+        )
+
     a, b = run(), run()
     for name in ("pose", "command", "error"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))

@@ -98,8 +98,15 @@ def validate_robot(robot: RobotParams) -> None:
 
 
 def wrap_angle(angle: Array) -> Array:
-    """Wrap to (-pi, pi] with ``atan2(sin, cos)`` (SPEC §1)."""
-    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
+    """Wrap to (-pi, pi] (SPEC §1).
+
+    Computed as ``angle - 2 pi round(angle / 2 pi)`` (with -pi sent to pi), which equals
+    SPEC §1's ``atan2(sin, cos)`` to float rounding but is exact for small angles and
+    about 10x cheaper on XLA's CPU backend, where ``atan2`` dominated the rollout step
+    (docs/PERFORMANCE.md). ``tests/test_robot.py`` checks it against ``atan2``.
+    """
+    wrapped = angle - 2 * jnp.pi * jnp.round(angle / (2 * jnp.pi))
+    return jnp.where(wrapped <= -jnp.pi, wrapped + 2 * jnp.pi, wrapped)
 
 
 # --------------------------------------------------------------------------------------
@@ -176,13 +183,14 @@ def integrate_pose_exact(pose: Array, v: Array, w: Array, dt: float) -> Array:
     )
 
 
-def rk4(f, y: Array, dt: float) -> Array:
-    """One classic Runge-Kutta step of ``dy/dt = f(y)``."""
+def rk4(f, y, dt: float):
+    """One classic Runge-Kutta step of ``dy/dt = f(y)`` for an array or a pytree ``y``."""
+    tm = jax.tree_util.tree_map
     k1 = f(y)
-    k2 = f(y + dt / 2 * k1)
-    k3 = f(y + dt / 2 * k2)
-    k4 = f(y + dt * k3)
-    return y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    k2 = f(tm(lambda a, k: a + dt / 2 * k, y, k1))
+    k3 = f(tm(lambda a, k: a + dt / 2 * k, y, k2))
+    k4 = f(tm(lambda a, k: a + dt * k, y, k3))
+    return tm(lambda a, b, c, d, e: a + dt / 6 * (b + 2 * c + 2 * d + e), y, k1, k2, k3, k4)
 
 
 @struct.dataclass
@@ -278,20 +286,21 @@ def body_accelerations(robot: RobotParams, velocity: Array, tau: Array, load: Bo
     return jnp.stack([dv, dw])
 
 
-def dynamic_rates(robot: RobotParams, y: Array, tau: Array, load: BodyLoad) -> Array:
-    """Time derivative of ``y = (x, y, theta, v, w)`` under constant torques and load."""
-    return jnp.concatenate(
-        [unicycle_rates(y[:3], y[3], y[4]), body_accelerations(robot, y[3:], tau, load)]
-    )
+def dynamic_rates(robot: RobotParams, y: tuple, tau: Array, load: BodyLoad) -> tuple:
+    """Time derivative of ``y = (x, y, theta, v, w)`` (a tuple of scalars, which XLA's
+    CPU backend fuses better than a stacked vector) under constant torques and load."""
+    x, y_, theta, v, w = y
+    dv, dw = body_accelerations(robot, jnp.stack([v, w]), tau, load)
+    return (v * jnp.cos(theta), v * jnp.sin(theta), w, dv, dw)
 
 
 def plant_step_torque(
     robot: RobotParams, state: PlantState, tau: Array, load: BodyLoad
 ) -> PlantState:
     """RK4 step of the dynamic plant with wheel torques held over the sample."""
-    y = jnp.concatenate([state.pose, state.velocity])
-    y = rk4(lambda z: dynamic_rates(robot, z, tau, load), y, robot.ts)
-    return state.replace(pose=y[:3].at[2].set(wrap_angle(y[2])), velocity=y[3:])
+    y = (*state.pose, *state.velocity)
+    x, y_, theta, v, w = rk4(lambda z: dynamic_rates(robot, z, tau, load), y, robot.ts)
+    return state.replace(pose=jnp.stack([x, y_, wrap_angle(theta)]), velocity=jnp.stack([v, w]))
 
 
 def velocity_loop(robot: RobotParams, state: PlantState, u: Array) -> tuple[Array, Array]:

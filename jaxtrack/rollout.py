@@ -21,6 +21,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from jaxtrack import disturbances as dist
@@ -134,7 +135,11 @@ def control_step(
     ref: ReferenceSample,
 ) -> tuple[RobotState, Array]:
     """Advance one robot by one control sample; returns the new state and the applied
-    command. ``ref`` is the reference sampled at this step's time."""
+    command. ``ref`` is the reference sampled at this step's time.
+
+    A non-finite plant state or command freezes the plant at its last finite state and
+    sets ``diverged`` for good (the other robots are untouched: they are separate lanes
+    of the ``vmap``)."""
     t = state.step.astype(jnp.float32) * robot.ts
     measured = dist.measure(scenario, state.disturbance, state.plant.pose, state.step)
     u_raw, ctrl_state = controller.apply(
@@ -150,12 +155,16 @@ def control_step(
             else nominal_load(robot)
         )
         plant_state = dynamic_step(robot, state.plant, u, load)
+    ok = _finite((plant_state, u)) & ~state.diverged
+    plant_state = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), plant_state, state.plant)
     new = state.replace(
-        plant=plant_state, actuator=actuator, controller=ctrl_state, step=state.step + 1
+        plant=plant_state,
+        actuator=actuator,
+        controller=ctrl_state,
+        step=state.step + 1,
+        diverged=~ok,
     )
-    ok = _finite((new.plant, new.controller)) & ~state.diverged
-    frozen = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state)
-    return frozen.replace(step=state.step + 1, diverged=~ok), u
+    return new, u
 
 
 def init_robot(
@@ -179,56 +188,88 @@ def init_robot(
     )
 
 
-def run_robot(
-    controller: Controller,
-    reference: Reference,
-    scenario: dist.Scenario,
-    robot: RobotParams,
-    offset: Array,
-    key: Array,
-    *,
-    steps: int,
-    plant: str,
-    record: bool,
-) -> tuple[RobotState, Step | None]:
-    """One robot, ``steps`` samples. With ``record`` the per-step :class:`Step` is
-    stacked over time; without, only the final state is returned."""
-    state = init_robot(controller, reference, scenario, robot, offset, key, steps * robot.ts)
-
-    def body(state, _):
-        ref = sample(reference, state.step.astype(jnp.float32) * robot.ts)
-        pose, velocity = state.plant.pose, state.plant.velocity
-        new, u = control_step(controller, scenario, robot, plant, state, ref)
-        if not record:
-            return new, None
-        return new, Step(
-            pose=pose,
-            reference=ref.pose,
-            reference_velocity=jnp.stack([ref.v, ref.w]),
-            command=u,
-            error=tracking_error(pose, ref),
-            velocity=velocity,
-        )
-
-    return jax.lax.scan(body, state, None, length=steps)
-
-
 def _batched_axes(tree: Any, batched: bool) -> Any:
     return jax.tree_util.tree_map(lambda _: 0 if batched else None, tree)
 
 
+def _time_major_to_robot_major(tree: Any) -> Any:
+    return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), tree)
+
+
 @partial(jax.jit, static_argnames=("steps", "plant", "record", "batched"))
-def _simulate_batch(
-    controller, reference, scenario, robot, offsets, keys, *, steps, plant, record, batched
-):
-    axes = tuple(
+def run_batch(
+    controller: Controller,
+    reference: Reference,
+    scenario: dist.Scenario,
+    robot: RobotParams,
+    offsets: Array,
+    keys: Array,
+    *,
+    steps: int,
+    plant: str,
+    record: bool,
+    batched: tuple[bool, bool, bool, bool],
+) -> tuple[RobotState, Step | None]:
+    """A batch of robots for ``steps`` samples: ``lax.scan`` over time of the
+    ``vmap``-ed per-robot :func:`control_step`.
+
+    ``batched`` says which of (controller, reference, scenario, robot) carry a leading
+    robot axis. A shared reference is sampled once per step for all robots. With
+    ``record`` the per-step :class:`Step` comes back as ``(robots, steps, ...)``;
+    without, only the final states."""
+    c_ax, r_ax, s_ax, p_ax = (
         _batched_axes(x, b)
         for x, b in zip((controller, reference, scenario, robot), batched, strict=True)
     )
-    run = partial(run_robot, steps=steps, plant=plant, record=record)
-    return jax.vmap(run, in_axes=(*axes, 0, 0))(
-        controller, reference, scenario, robot, offsets, keys
+    duration = steps * robot.ts
+    states = jax.vmap(init_robot, in_axes=(c_ax, r_ax, s_ax, p_ax, 0, 0, None))(
+        controller, reference, scenario, robot, offsets, keys, duration
     )
+    ref_ax = 0 if batched[1] else None
+    sample_at = jax.vmap(sample, in_axes=(0, None)) if batched[1] else sample
+
+    def step_one(c, s, r, state, ref):
+        return control_step(c, s, r, plant, state, ref)
+
+    step_all = jax.vmap(step_one, in_axes=(c_ax, s_ax, p_ax, 0, ref_ax))
+    error_all = jax.vmap(tracking_error, in_axes=(0, ref_ax))
+
+    def body(states, k):
+        ref = sample_at(reference, k.astype(jnp.float32) * robot.ts)
+        pose, velocity = states.plant.pose, states.plant.velocity
+        new, u = step_all(controller, scenario, robot, states, ref)
+        if not record:
+            return new, None
+        n = pose.shape[0]
+        ref_pose = jnp.broadcast_to(ref.pose.T if batched[1] else ref.pose, (n, 3))
+        ref_vel = jnp.broadcast_to(jnp.stack([ref.v, ref.w], -1), (n, 2))
+        return new, Step(
+            pose=pose,
+            reference=ref_pose,
+            reference_velocity=ref_vel,
+            command=u,
+            error=error_all(pose, ref),
+            velocity=velocity,
+        )
+
+    final, steps_out = jax.lax.scan(body, states, jnp.arange(steps))
+    return final, (_time_major_to_robot_major(steps_out) if record else None)
+
+
+def shard_robots(tree: Any, robots: int) -> Any:
+    """Place the leading (robot) axis of every leaf across all local devices (SPEC §11).
+
+    With one device, or a robot count the devices do not divide, the tree is returned
+    as it is. The rollout is data-parallel over robots, so ``jit`` partitions it without
+    communication; on a CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` gives
+    N devices, one per core.
+    """
+    devices = jax.local_devices()
+    if len(devices) < 2 or robots % len(devices):
+        return tree
+    mesh = jax.sharding.Mesh(np.array(devices), ("robots",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("robots"))
+    return jax.device_put(tree, sharding)
 
 
 def _leading(tree: Any) -> int | None:
@@ -311,7 +352,12 @@ def simulate(
         robot_keys = jax.random.split(k_robots, robots)
     elif robot_keys.shape != (robots,):
         raise ValueError(f"robot_keys must have shape ({robots},), got {robot_keys.shape}.")
-    final, steps_out = _simulate_batch(
+    offsets, robot_keys = shard_robots((offsets, robot_keys), robots)
+    controller, reference, scenario = (
+        shard_robots(tree, robots) if flag else tree
+        for tree, flag in zip((controller, reference, scenario), batched, strict=False)
+    )
+    final, steps_out = run_batch(
         controller,
         reference,
         scenario,

@@ -5,6 +5,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -110,3 +111,18 @@ def test_latency_delays_the_command_by_n_samples():
         u, state = rb.actuate(robot, state, jnp.array([0.1 * (k + 1), 0.0]))
         seen.append(float(u[0]))
     np.testing.assert_allclose(seen, [0, 0, 0, 0.1, 0.2, 0.3], atol=1e-7)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-1e3, 1e3, allow_nan=False))
+def test_wrap_angle_equals_atan2_form_in_minus_pi_pi(angle):
+    wrapped = float(rb.wrap_angle(jnp.float32(angle)))
+    reference = math.atan2(math.sin(float(jnp.float32(angle))), math.cos(float(jnp.float32(angle))))
+    assert -math.pi < wrapped <= math.pi + 1e-6
+    assert abs(math.remainder(wrapped - reference, 2 * math.pi)) < 1e-4
+
+
+def test_wrap_angle_is_exact_for_small_angles_and_maps_minus_pi_to_pi():
+    small = jnp.array([1e-7, -3e-6, 0.5, -2.0], jnp.float32)
+    np.testing.assert_array_equal(rb.wrap_angle(small), small)
+    assert float(rb.wrap_angle(jnp.float32(-jnp.pi))) == pytest.approx(math.pi)

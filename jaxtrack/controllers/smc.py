@@ -59,11 +59,15 @@ def sliding_surface(gains: SMCGains, error: Array, velocity: Array, ref: Referen
     return error_rates(error, velocity, ref)[:2] + gains.lam * error[:2]
 
 
+def _switched(gains: SMCGains, u_eq: Array, s: Array, sign: float) -> Array:
+    """``u_eq + sign * [eta1 sat(s1/phi1), eta2 sat(s2/phi2)]``, channel by channel."""
+    return jnp.stack([u_eq[i] + sign * gains.eta[i] * sat(s[i] / gains.phi[i]) for i in (0, 1)])
+
+
 def smc_command(gains: SMCGains, error: Array, ref: ReferenceSample) -> Array:
     """The corrected SMC law (see the module docstring)."""
     u_eq = equivalent_control(gains, error, ref)
-    s = sliding_surface(gains, error, u_eq, ref)
-    return u_eq + gains.eta * sat(s / gains.phi)
+    return _switched(gains, u_eq, sliding_surface(gains, error, u_eq, ref), 1.0)
 
 
 def smc_literal_command(
@@ -71,7 +75,7 @@ def smc_literal_command(
 ) -> Array:
     """Eq. 25-30 as printed, with the error rates from the measured ``velocity``."""
     s = sliding_surface(gains, error, velocity, ref)
-    return equivalent_control(gains, error, ref) - gains.eta * sat(s / gains.phi)
+    return _switched(gains, equivalent_control(gains, error, ref), s, -1.0)
 
 
 def _apply_corrected(gains, state, measurement: Measurement, ref: ReferenceSample):

@@ -130,3 +130,28 @@ def test_nan_state_is_flagged_and_frozen(feasible_references):
 def test_bad_simulate_arguments_fail_with_one_sentence(kwargs, message):
     with pytest.raises(ValueError, match=message):
         jt.simulate(jt.controllers.smc(), jt.references.circle(), **kwargs)
+
+
+def test_results_do_not_depend_on_the_number_of_devices(tmp_path):
+    """SPEC §11: the robot axis sharded over 2 CPU devices gives the same rollout."""
+    import os
+    import subprocess
+    import sys
+
+    script = (
+        "import sys, numpy as np, jax, jaxtrack as jt\n"
+        "assert jax.device_count() == int(sys.argv[2])\n"
+        "ref = jt.references.feasible_variant(jt.references.figure_eight())\n"
+        "r = jt.simulate(jt.controllers.smc(), ref, duration=5.0, robots=8, scenario='combined',"
+        " key=jax.random.key(4))\n"
+        "np.save(sys.argv[1], np.asarray(r.pose))\n"
+    )
+    poses = []
+    for devices in (1, 2):
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
+        out = tmp_path / f"pose{devices}.npy"
+        subprocess.run(
+            [sys.executable, "-c", script, str(out), str(devices)], env=env, check=True, timeout=300
+        )
+        poses.append(np.load(out))
+    np.testing.assert_allclose(poses[0], poses[1], rtol=1e-5, atol=1e-5)

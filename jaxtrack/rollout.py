@@ -77,18 +77,13 @@ class Step:
 
 
 @struct.dataclass
-class Rollout:
-    """A batch of closed-loop runs. Arrays are ``(robots, steps, ...)``; ``time`` is
-    ``(steps,)``. ``command`` is what reached the robot (after limits); ``error`` is the
-    robot-frame error (eq. 6) of the TRUE pose."""
+class Rollout(Step):
+    """A batch of closed-loop runs: the :class:`Step` fields as ``(robots, steps, ...)``
+    arrays, ``time`` ``(steps,)`` and the per-robot ``diverged`` flags. ``command`` is
+    what reached the robot (after limits); ``error`` is the robot-frame error (eq. 6) of
+    the TRUE pose."""
 
     time: Array
-    pose: Array
-    reference: Array
-    reference_velocity: Array
-    command: Array
-    error: Array
-    velocity: Array
     diverged: Array
     ts: float = struct.field(pytree_node=False)
 
@@ -372,13 +367,8 @@ def simulate(
     if not record:
         return final
     return Rollout(
+        **vars(steps_out),
         time=jnp.arange(steps, dtype=jnp.float32) * robot.ts,
-        pose=steps_out.pose,
-        reference=steps_out.reference,
-        reference_velocity=steps_out.reference_velocity,
-        command=steps_out.command,
-        error=steps_out.error,
-        velocity=steps_out.velocity,
         diverged=final.diverged,
         ts=float(robot.ts),
     )

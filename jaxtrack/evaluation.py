@@ -185,18 +185,28 @@ def sweep(
 
 
 @jax.jit
-def _mean_curves(position_error, error, command):
+def _mean_curves(position_error, error, command, diverged):
+    """Means over the robots that did not diverge, per time step."""
+    keep = ~diverged[:, None]
+    count = jnp.maximum(jnp.sum(keep), 1)
+
+    def mean(x):
+        return jnp.sum(jnp.where(keep, x, 0.0), 0) / count
+
     return (
-        jnp.mean(position_error, 0),
-        jnp.mean(jnp.abs(error[..., 2]), 0),
-        jnp.mean(command[..., 0] ** 2 + command[..., 1] ** 2, 0),
+        mean(position_error),
+        mean(jnp.abs(error[..., 2])),
+        mean(command[..., 0] ** 2 + command[..., 1] ** 2),
     )
 
 
 def _cell(controller, reference, variant, scenario, rollout) -> Cell:
     summary = metrics.aggregate(metrics.summarize(rollout))
     pe, he, eff = (
-        np.asarray(x) for x in _mean_curves(rollout.position_error, rollout.error, rollout.command)
+        np.asarray(x)
+        for x in _mean_curves(
+            rollout.position_error, rollout.error, rollout.command, rollout.diverged
+        )
     )
     return Cell(
         controller,

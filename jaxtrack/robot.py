@@ -267,60 +267,91 @@ def nominal_load(robot: RobotParams) -> BodyLoad:
     )
 
 
-def wheel_torques(robot: RobotParams, force: Array, moment: Array) -> Array:
+def wheel_torques(robot: RobotParams, force: Array, moment: Array) -> tuple[Array, Array]:
     """Split a body force and yaw moment into (right, left) wheel torques, each clipped
     at ``torque_max``: ``tau_R + tau_L = r F``, ``tau_R - tau_L = r M / L``."""
-    r, half = robot.wheel_radius, robot.half_track
-    tau = jnp.stack([r / 2 * (force + moment / half), r / 2 * (force - moment / half)])
-    return jnp.clip(tau, -robot.torque_max, robot.torque_max)
+    r, half, limit = robot.wheel_radius, robot.half_track, robot.torque_max
+    right = jnp.clip(r / 2 * (force + moment / half), -limit, limit)
+    left = jnp.clip(r / 2 * (force - moment / half), -limit, limit)
+    return right, left
 
 
-def body_accelerations(robot: RobotParams, velocity: Array, tau: Array, load: BodyLoad) -> Array:
-    """``(dv/dt, dw/dt)`` of the reduced eq. 4 for wheel torques ``tau = (tau_R, tau_L)``."""
+def body_accelerations(
+    robot: RobotParams, v: Array, w: Array, tau: tuple[Array, Array], load: BodyLoad
+) -> tuple[Array, Array]:
+    """``(dv/dt, dw/dt)`` of the reduced eq. 4 for wheel torques ``tau = (tau_R, tau_L)``.
+
+    The plant's hot path works on scalars (tuples), not stacked vectors: on XLA's CPU
+    backend the ``(robots, 2)`` intermediates of a stacked form cost layout copies that
+    halved the rollout's throughput (docs/PERFORMANCE.md)."""
     r, half, d = robot.wheel_radius, robot.half_track, robot.com_offset
-    v, w = velocity[0], velocity[1]
     force = (tau[0] + tau[1]) / r - robot.b_v * v + load.force
     moment = half / r * (tau[0] - tau[1]) - robot.b_w * w + load.moment
     dv = force / load.mass + d * w**2
     dw = (moment - load.mass * d * v * w) / (load.inertia + load.mass * d**2)
-    return jnp.stack([dv, dw])
+    return dv, dw
 
 
-def dynamic_rates(robot: RobotParams, y: tuple, tau: Array, load: BodyLoad) -> tuple:
-    """Time derivative of ``y = (x, y, theta, v, w)`` (a tuple of scalars, which XLA's
-    CPU backend fuses better than a stacked vector) under constant torques and load."""
-    x, y_, theta, v, w = y
-    dv, dw = body_accelerations(robot, jnp.stack([v, w]), tau, load)
-    return (v * jnp.cos(theta), v * jnp.sin(theta), w, dv, dw)
+def cos_sin_small(angle: Array) -> tuple[Array, Array]:
+    """``(cos, sin)`` of a small angle by Taylor polynomials to 7th order: float32-exact
+    for ``|angle| < 0.3`` (truncation below 2e-9), and a handful of multiply-adds instead
+    of two transcendental calls."""
+    a2 = angle * angle
+    cos = 1 - a2 / 2 * (1 - a2 / 12 * (1 - a2 / 30))
+    sin = angle * (1 - a2 / 6 * (1 - a2 / 20 * (1 - a2 / 42)))
+    return cos, sin
+
+
+def dynamic_rates(
+    robot: RobotParams, y: tuple, heading: tuple[Array, Array], tau: Array, load: BodyLoad
+) -> tuple:
+    """Time derivative of ``y = (x, y, dtheta, v, w)`` under constant torques and load.
+
+    ``dtheta`` is the heading change since the start of the sample, whose ``(cos, sin)``
+    are ``heading``; ``cos/sin(theta0 + dtheta)`` then follow from the angle-sum formulas
+    with :func:`cos_sin_small` (``|dtheta| <= |w| Ts``), so the four RK4 stages need no
+    transcendental calls. ``y`` is a tuple of scalars: XLA's CPU backend fuses those
+    better than a stacked vector."""
+    x, y_, dtheta, v, w = y
+    c, s = cos_sin_small(dtheta)
+    cos_theta = heading[0] * c - heading[1] * s
+    sin_theta = heading[1] * c + heading[0] * s
+    return (v * cos_theta, v * sin_theta, w, *body_accelerations(robot, v, w, tau, load))
 
 
 def plant_step_torque(
     robot: RobotParams, state: PlantState, tau: Array, load: BodyLoad
 ) -> PlantState:
     """RK4 step of the dynamic plant with wheel torques held over the sample."""
-    y = (*state.pose, *state.velocity)
-    x, y_, theta, v, w = rk4(lambda z: dynamic_rates(robot, z, tau, load), y, robot.ts)
-    return state.replace(pose=jnp.stack([x, y_, wrap_angle(theta)]), velocity=jnp.stack([v, w]))
+    theta0 = state.pose[2]
+    heading = (jnp.cos(theta0), jnp.sin(theta0))
+    y = (state.pose[0], state.pose[1], jnp.zeros_like(theta0), *state.velocity)
+    x, y_, dtheta, v, w = rk4(lambda z: dynamic_rates(robot, z, heading, tau, load), y, robot.ts)
+    pose = jnp.stack([x, y_, wrap_angle(theta0 + dtheta)])
+    return state.replace(pose=pose, velocity=jnp.stack([v, w]))
 
 
-def velocity_loop(robot: RobotParams, state: PlantState, u: Array) -> tuple[Array, Array]:
+def velocity_loop(
+    robot: RobotParams, state: PlantState, u: Array
+) -> tuple[tuple[Array, Array], Array]:
     """Computed-torque PI velocity loop designed with the NOMINAL mass and inertia.
 
     ``F = m (a_ff + kp e_v + ki int e_v) + b_v v`` (and likewise the moment with ``I``),
     where ``a_ff = (u - u_prev)/Ts`` is the rate-limited command's own acceleration
-    (``u_prev = state.last_command``) and
-    ``kp = 2 wc``, ``ki = wc^2`` place both closed-loop poles at ``-wc``
-    (``wc = loop_bandwidth``). Returns the clipped wheel torques and the new integrals.
+    (``u_prev = state.last_command``) and ``kp = 2 wc``, ``ki = wc^2`` place both
+    closed-loop poles at ``-wc`` (``wc = loop_bandwidth``). Returns the clipped wheel
+    torques and the new integrals.
     """
-    wc = robot.loop_bandwidth
-    error = u - state.velocity
-    integral = state.loop_integral + error * robot.ts
-    accel = (u - state.last_command) / robot.ts + 2 * wc * error + wc**2 * integral
-    force = robot.mass * accel[0] + robot.b_v * state.velocity[0]
-    moment = (robot.inertia + robot.mass * robot.com_offset**2) * accel[
-        1
-    ] + robot.b_w * state.velocity[1]
-    return wheel_torques(robot, force, moment), integral
+    wc, ts = robot.loop_bandwidth, robot.ts
+    inertia = (robot.mass, robot.inertia + robot.mass * robot.com_offset**2)
+    friction = (robot.b_v, robot.b_w)
+    effort, integral = [], []
+    for i in (0, 1):
+        error = u[i] - state.velocity[i]
+        integral.append(state.loop_integral[i] + error * ts)
+        accel = (u[i] - state.last_command[i]) / ts + 2 * wc * error + wc**2 * integral[i]
+        effort.append(inertia[i] * accel + friction[i] * state.velocity[i])
+    return wheel_torques(robot, *effort), jnp.stack(integral)
 
 
 def dynamic_step(robot: RobotParams, state: PlantState, u: Array, load: BodyLoad) -> PlantState:

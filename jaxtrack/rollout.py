@@ -9,8 +9,8 @@ One control sample at time ``t_k = k Ts``:
 4. saturation, rate limit and latency (``robot.actuate``), shared by every controller;
 5. the plant advances one sample (kinematic, or dynamic under the scenario's load).
 
-A robot whose state becomes NaN or infinite is frozen at its last finite state and
-flagged in ``Rollout.diverged``, so it cannot poison the averages (SPEC §12).
+A robot whose state becomes NaN or infinite is flagged in ``Rollout.diverged``; the
+metrics and mean curves leave it out, so it cannot poison the averages (SPEC §12).
 """
 
 from __future__ import annotations
@@ -112,15 +112,6 @@ def random_offsets(
     return jnp.stack([r * jnp.cos(angle), r * jnp.sin(angle), dtheta], axis=-1)
 
 
-def _finite(tree: Any) -> Array:
-    leaves = [
-        jnp.all(jnp.isfinite(x))
-        for x in jax.tree_util.tree_leaves(tree)
-        if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
-    ]
-    return jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
-
-
 def control_step(
     controller: Controller,
     scenario: dist.Scenario,
@@ -132,9 +123,9 @@ def control_step(
     """Advance one robot by one control sample; returns the new state and the applied
     command. ``ref`` is the reference sampled at this step's time.
 
-    A non-finite plant state or command freezes the plant at its last finite state and
-    sets ``diverged`` for good (the other robots are untouched: they are separate lanes
-    of the ``vmap``)."""
+    A non-finite pose, velocity or command sets ``diverged`` for good. The robot's own
+    values may then turn NaN, but the other robots are untouched (separate lanes of the
+    ``vmap``) and metrics and mean curves leave flagged robots out."""
     t = state.step.astype(jnp.float32) * robot.ts
     measured = dist.measure(scenario, state.disturbance, state.plant.pose, state.step)
     u_raw, ctrl_state = controller.apply(
@@ -150,14 +141,13 @@ def control_step(
             else nominal_load(robot)
         )
         plant_state = dynamic_step(robot, state.plant, u, load)
-    ok = _finite((plant_state, u)) & ~state.diverged
-    plant_state = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), plant_state, state.plant)
+    finite = jnp.all(jnp.isfinite(plant_state.pose)) & jnp.all(jnp.isfinite(u))
     new = state.replace(
         plant=plant_state,
         actuator=actuator,
         controller=ctrl_state,
         step=state.step + 1,
-        diverged=~ok,
+        diverged=state.diverged | ~finite,
     )
     return new, u
 

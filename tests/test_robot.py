@@ -56,7 +56,10 @@ def test_zero_torque_dynamic_plant_decays_as_the_analytic_exponential():
     steps = 300
     final = jax.jit(
         lambda s: _drive(
-            s, jnp.zeros(2), steps, lambda q, tau: rb.plant_step_torque(robot, q, tau, load)
+            s,
+            jnp.zeros(2),
+            steps,
+            lambda q, tau: rb.plant_step_torque(robot, q, (tau[0], tau[1]), load),
         )
     )(state)
     t = steps * robot.ts
@@ -126,3 +129,10 @@ def test_wrap_angle_is_exact_for_small_angles_and_maps_minus_pi_to_pi():
     small = jnp.array([1e-7, -3e-6, 0.5, -2.0], jnp.float32)
     np.testing.assert_array_equal(rb.wrap_angle(small), small)
     assert float(rb.wrap_angle(jnp.float32(-jnp.pi))) == pytest.approx(math.pi)
+
+
+def test_small_angle_cos_sin_matches_numpy():
+    angles = np.linspace(-0.3, 0.3, 1001, dtype=np.float32)
+    c, s = rb.cos_sin_small(jnp.asarray(angles))
+    np.testing.assert_allclose(c, np.cos(angles.astype(np.float64)), atol=1e-7)
+    np.testing.assert_allclose(s, np.sin(angles.astype(np.float64)), atol=1e-7)

@@ -102,7 +102,7 @@ def test_disturbances_change_the_run_and_impulses_follow_the_schedule(feasible_r
     assert float(jnp.linalg.norm(force)) == 0.0
 
 
-def test_nan_state_is_flagged_and_frozen(feasible_references):
+def test_nan_state_is_flagged_and_left_out_of_the_averages(feasible_references):
     ref = feasible_references["circle"]
     good = jt.controllers.kanayama()
     params = jax.tree_util.tree_map(lambda x: jnp.full((ROBOTS,), x), good.params)
@@ -111,7 +111,9 @@ def test_nan_state_is_flagged_and_frozen(feasible_references):
         bad, ref, duration=DURATION, robots=ROBOTS, key=jax.random.key(2), batched_controller=True
     )
     np.testing.assert_array_equal(run.diverged, [False, True, False, False])
-    assert bool(jnp.all(jnp.isfinite(run.pose)))
+    healthy = jt.simulate(good, ref, duration=DURATION, robots=ROBOTS, key=jax.random.key(2))
+    keep = np.array([0, 2, 3])
+    np.testing.assert_allclose(run.pose[keep], healthy.pose[keep], rtol=1e-5, atol=1e-6)
     summary = jt.metrics.aggregate(jt.metrics.summarize(run))
     assert summary["diverged"]["count"] == 1 and summary["rmse"]["n"] == 3
 

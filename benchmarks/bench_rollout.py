@@ -7,7 +7,12 @@ over robots, one Python loop over time); the script first checks that both give 
 same trajectory.
 
     python benchmarks/bench_rollout.py                 # the table in docs/PERFORMANCE.md
+    python benchmarks/bench_rollout.py --devices 2     # robots sharded over both cores
     python benchmarks/bench_rollout.py --robots 1 64 --steps 500
+
+The NumPy version runs on one core (NumPy's elementwise kernels are single-threaded);
+``--devices N`` gives JAX N CPU devices (``--xla_force_host_platform_device_count``)
+and shards the robot axis over them (SPEC §11).
 """
 
 from __future__ import annotations
@@ -17,6 +22,15 @@ import math
 import os
 import platform
 import time
+
+PARSER = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+PARSER.add_argument("--robots", type=int, nargs="+", default=[1, 64, 1024, 4096, 16384])
+PARSER.add_argument("--steps", type=int, default=2000)
+PARSER.add_argument("--repeats", type=int, default=3)
+PARSER.add_argument("--devices", type=int, default=1)
+ARGS = PARSER.parse_args()
+if ARGS.devices > 1:  # must be set before jax is imported
+    os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={ARGS.devices}"
 
 import jax
 import numpy as np
@@ -165,12 +179,7 @@ def check_agreement(reference, controller, robots=16, steps=500):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--robots", type=int, nargs="+", default=[1, 64, 1024, 4096, 16384])
-    parser.add_argument("--steps", type=int, default=2000)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--numpy-max-robots", type=int, default=16384)
-    args = parser.parse_args()
+    args = ARGS
     reference = jt.references.feasible_variant(jt.references.circle())
     controller = jt.controllers.smc()
     gap = check_agreement(reference, controller)
@@ -184,14 +193,13 @@ def main() -> None:
     print("|---:|---:|---:|---:|---:|")
     for robots in args.robots:
         jax_rate, compile_s = time_jax(robots, args.steps, reference, controller, args.repeats)
-        if robots <= args.numpy_max_robots:
-            np_steps = max(50, min(args.steps, 200_000 // robots))
-            np_rate = time_numpy(robots, np_steps, reference, args.repeats)
-            ratio = f"{jax_rate / np_rate:.1f}x"
-            np_text = f"{np_rate:,.0f}"
-        else:
-            np_text, ratio = "—", "—"
-        print(f"| {robots} | {jax_rate:,.0f} | {compile_s:.1f} | {np_text} | {ratio} |", flush=True)
+        np_steps = max(50, min(args.steps, 400_000 // robots))
+        np_rate = time_numpy(robots, np_steps, reference, args.repeats)
+        print(
+            f"| {robots} | {jax_rate:,.0f} | {compile_s:.1f} | {np_rate:,.0f} | "
+            f"{jax_rate / np_rate:.1f}x |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -179,8 +179,17 @@ def run(config: EvaluateConfig) -> int:
     return 0
 
 
+def use_all_cores() -> None:
+    """One XLA CPU device per core, so the robot axis is sharded over all cores (SPEC §11).
+    Must run before jax is imported; an ``XLA_FLAGS`` set by the user wins."""
+    if "jax" not in sys.modules and "XLA_FLAGS" not in os.environ:
+        cores = os.cpu_count() or 1
+        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={cores}"
+
+
 def main(argv: list[str] | None = None) -> int:
     config = tyro.cli(EvaluateConfig, args=argv, description=__doc__.split("\n\n")[0])
+    use_all_cores()
     try:
         return run(config)
     except (ValueError, OSError) as error:

@@ -226,13 +226,22 @@ def regressor(x: Array) -> Array:
     return jnp.concatenate([jnp.ones((1,), x.dtype), x])
 
 
+def _combine(coefficients: Array, phi: Array) -> Array:
+    """``sum_i coefficients[i] phi[i]`` over the small leading axis, unrolled: XLA's CPU
+    backend runs such tiny contractions far faster as fused adds than as dots."""
+    total = coefficients[0] * phi[0]
+    for i in range(1, phi.shape[0]):
+        total = total + coefficients[i] * phi[i]
+    return total
+
+
 def channel_forward(
     centres: Array, log_widths: Array, consequents: Array, x_rule: Array, phi: Array
 ) -> tuple[Array, Array]:
     """One channel, eq. 18-21: ``x_rule`` are the inputs of its grid, ``phi`` the
-    regressor, ``consequents`` ``(R, 4)``. Returns ``(y, wbar)``."""
+    regressor, ``consequents`` ``(4, R)`` (coefficient-major). Returns ``(y, wbar)``."""
     wbar = normalized_firing(log_firing(log_memberships(centres, jnp.exp(log_widths), x_rule)))
-    return wbar @ (consequents @ phi), wbar
+    return jnp.sum(wbar * _combine(consequents, phi)), wbar
 
 
 def _rule_inputs(rules: RuleBase, x: Array) -> Array:
@@ -240,9 +249,17 @@ def _rule_inputs(rules: RuleBase, x: Array) -> Array:
 
 
 def anfis_forward(
-    premise: Premise, consequents: Array, x: Array, rules: RuleBase
+    premise: Premise,
+    consequents: Array | Sequence[Array],
+    x: Array,
+    rules: RuleBase,
+    coefficient_axis: int | None = 1,
 ) -> tuple[Array, Array]:
-    """All channels: scaled inputs ``x`` (3,) -> ``(y (2,), wbar (2, R))``."""
+    """All channels: scaled inputs ``x`` (3,) -> ``(y (2,), wbar (2, R))``. ``consequents``
+    is ``(2, 4, R)``, or with ``coefficient_axis=None`` a tuple of 4 arrays ``(2, R)``
+    (the adapting state's layout)."""
+    if coefficient_axis is not None:
+        consequents = tuple(jnp.moveaxis(consequents, coefficient_axis, 0))
     forward = jax.vmap(channel_forward, in_axes=(0, 0, 0, 0, None))
     return forward(
         premise.centres, premise.log_widths, consequents, _rule_inputs(rules, x), regressor(x)
@@ -259,9 +276,9 @@ def _design(premise: Premise, x: Array, rules: RuleBase) -> Array:
 
     def row(xk):
         _, wbar = anfis_forward(
-            premise, jnp.zeros((N_CHANNELS, rules.n_rules, 4), x.dtype), xk, rules
+            premise, jnp.zeros((N_CHANNELS, 4, rules.n_rules), x.dtype), xk, rules
         )
-        return (wbar[:, :, None] * regressor(xk)[None, None, :]).reshape(N_CHANNELS, -1)
+        return (regressor(xk)[None, :, None] * wbar[:, None, :]).reshape(N_CHANNELS, -1)
 
     return jnp.swapaxes(jax.vmap(row)(x), 0, 1)
 
@@ -269,7 +286,7 @@ def _design(premise: Premise, x: Array, rules: RuleBase) -> Array:
 def least_squares_consequents(
     premise: Premise, x: Array, y: Array, rules: RuleBase, ridge: float = 0.0
 ) -> Array:
-    """Consequents ``(2, R, 4)`` minimising ``sum |y - y_hat|^2 + rho |p|^2`` with the
+    """Consequents ``(2, 4, R)`` minimising ``sum |y - y_hat|^2 + rho |p|^2`` with the
     premises fixed (the output is linear in them, eq. 21), ``rho = ridge`` times the mean
     diagonal of the Gram matrix. ``x`` (N, 3), ``y`` (N, 2)."""
     design = _design(premise, x, rules)
@@ -282,7 +299,7 @@ def least_squares_consequents(
         gram = gram + ridge * jnp.trace(gram) / n * jnp.eye(n, dtype=a.dtype)
         return jax.scipy.linalg.solve(gram, a.T @ b, assume_a="pos")
 
-    return jax.vmap(solve)(design, y.T).reshape(N_CHANNELS, rules.n_rules, 4)
+    return jax.vmap(solve)(design, y.T).reshape(N_CHANNELS, 4, rules.n_rules)
 
 
 def batch_loss(premise: Premise, consequents: Array, x: Array, y: Array, rules: RuleBase) -> Array:
@@ -421,7 +438,7 @@ def learning_rate(k: Array, eta0: Array, beta: Array) -> Array:
 
 def _cap_trace(p: Array, p_max: Array) -> Array:
     n = p.shape[-1]
-    trace = jnp.trace(p, axis1=-2, axis2=-1)[..., None, None]
+    trace = jnp.sum(p * jnp.eye(n, dtype=p.dtype), axis=(-2, -1), keepdims=True)
     return p * jnp.minimum(1.0, n * p_max / trace)
 
 
@@ -431,32 +448,62 @@ def rls_global_update(
     """Exact RLS with forgetting factor ``lambda`` for ``target ~ theta . psi``:
     ``K = P psi / (lambda + psi' P psi)``, ``theta += K (target - theta . psi)``,
     ``P = (P - K psi' P) / lambda``, then ``trace(P) <= n p_max``."""
-    p_psi = p @ psi
-    gain = p_psi / (forgetting + psi @ p_psi)
-    theta = theta + gain * (target - theta @ psi)
-    p = (p - jnp.outer(gain, p_psi)) / forgetting
+    p_psi = jnp.sum(p * psi, axis=-1)
+    gain = p_psi / (forgetting + jnp.sum(psi * p_psi))
+    theta = theta + gain * (target - jnp.sum(theta * psi))
+    p = (p - gain[:, None] * p_psi[None, :]) / forgetting
     return theta, _cap_trace(0.5 * (p + p.T), p_max)
 
 
+#: Packed storage of a symmetric 4 x 4 covariance: its upper triangle, row by row.
+PACKED = tuple((i, j) for i in range(4) for j in range(i, 4))
+_PACKED_INDEX = {pair: k for k, pair in enumerate(PACKED)}
+
+
+def _packed(i: int, j: int) -> int:
+    return _PACKED_INDEX[(min(i, j), max(i, j))]
+
+
+def pack_symmetric(p: Array) -> tuple[Array, ...]:
+    """``(4, 4, ...)`` symmetric -> its 10 upper-triangle entries (:data:`PACKED` order)."""
+    return tuple(p[i, j] for i, j in PACKED)
+
+
+def unpack_symmetric(packed: Sequence[Array]) -> Array:
+    """10 packed entries -> the full symmetric ``(4, 4, ...)``."""
+    return jnp.stack([jnp.stack([packed[_packed(i, j)] for j in range(4)]) for i in range(4)])
+
+
 def rls_local_update(
-    consequents: Array,
-    p: Array,
+    consequents: Sequence[Array],
+    p: Sequence[Array],
     wbar: Array,
     phi: Array,
     target: Array,
     forgetting: Array,
     p_max: Array,
-) -> tuple[Array, Array]:
+) -> tuple[tuple[Array, ...], tuple[Array, ...]]:
     """Fuzzily weighted local RLS (evolving TS systems): rule ``j``'s linear model
     ``p_j . phi`` is fitted to ``target`` with weight ``wbar_j``:
     ``K_j = wbar_j P_j phi / (lambda + wbar_j phi' P_j phi)``,
-    ``p_j += K_j (target - p_j . phi)``, ``P_j = (P_j - K_j phi' P_j) / lambda``.
-    ``consequents`` (R, 4), ``p`` (R, 4, 4), ``wbar`` (R,)."""
-    p_phi = p @ phi  # (R, 4); P_j symmetric, so this is also phi' P_j
-    gain = wbar[:, None] * p_phi / (forgetting + wbar * (p_phi @ phi))[:, None]
-    consequents = consequents + gain * (target - consequents @ phi)[:, None]
-    p = (p - gain[:, :, None] * p_phi[:, None, :]) / forgetting
-    return consequents, _cap_trace(0.5 * (p + jnp.swapaxes(p, -1, -2)), p_max)
+    ``p_j += K_j (target - p_j . phi)``, ``P_j = (P_j - K_j phi' P_j) / lambda``, then
+    ``trace(P_j) <= 4 p_max``.
+
+    Layout: ``consequents`` is 4 arrays (coefficient ``i`` of every rule) and ``p`` the 10
+    upper-triangle entries of every rule's symmetric covariance (:data:`PACKED`), each
+    of shape ``wbar.shape = (..., R)``; ``target`` has shape ``(...)``. So the 4 x 4
+    algebra unrolls into fused elementwise code over rules (and channels), about 4x
+    faster on the CPU backend than batched 4 x 4 products or stacked arrays, and every
+    ``P_j`` stays exactly symmetric in 10 numbers instead of 16."""
+    n = phi.shape[0]
+    p_phi = [sum(p[_packed(i, j)] * phi[j] for j in range(n)) for i in range(n)]  # P_j phi
+    scale = wbar / (forgetting + wbar * sum(p_phi[i] * phi[i] for i in range(n)))
+    gain = [scale * p_phi[i] for i in range(n)]
+    error = jnp.asarray(target)[..., None] - _combine(consequents, phi)
+    consequents = tuple(consequents[i] + gain[i] * error for i in range(n))
+    p = [(p[_packed(i, j)] - gain[i] * p_phi[j]) / forgetting for i, j in PACKED]
+    bound = jnp.minimum(1.0, n * p_max / sum(p[_packed(i, i)] for i in range(n)))
+    return consequents, tuple(entry * bound for entry in p)
 
 
 @struct.dataclass
@@ -464,7 +511,7 @@ class NNFZParams:
     """Pre-trained ANFIS, the SMC teacher and the online-learning constants."""
 
     premise: Premise
-    consequents: Array  # (2, R, 4)
+    consequents: Array  # (2, 4, R): coefficient i of rule j at [c, i, j]
     teacher: SMCGains
     forgetting: Array
     p0: Array
@@ -480,12 +527,14 @@ class NNFZParams:
 
 @struct.dataclass
 class NNFZState:
-    """Per-robot adapting parameters: premises, consequents, RLS covariances (local:
-    ``(2, R, 4, 4)``, global: ``(2, 4R, 4R)``) and the step count ``k`` of eq. 24."""
+    """Per-robot adapting parameters: premises, consequents (4 arrays ``(2, R)``, one per
+    coefficient), RLS covariances (local:
+    10 arrays ``(2, R)``, each rule's 4 x 4 packed, see :func:`rls_local_update`; global:
+    ``(2, 4R, 4R)``) and the step count ``k`` of eq. 24."""
 
     premise: Premise
-    consequents: Array
-    covariance: Array
+    consequents: tuple[Array, ...]
+    covariance: Any
     k: Array
 
 
@@ -497,15 +546,15 @@ def nnfz_init(params: NNFZParams, key: Array) -> NNFZState | tuple:
     rules = params.rules
     dtype = params.consequents.dtype
     if params.rls == "local":
-        eye = jnp.broadcast_to(jnp.eye(4, dtype=dtype), (N_CHANNELS, rules.n_rules, 4, 4))
+        ones = jnp.full((N_CHANNELS, rules.n_rules), params.p0, dtype)
+        covariance = pack_symmetric(jnp.eye(4, dtype=dtype)[:, :, None, None] * ones)
     else:
-        eye = jnp.broadcast_to(
-            jnp.eye(4 * rules.n_rules, dtype=dtype), (N_CHANNELS,) + (4 * rules.n_rules,) * 2
-        )
+        n = 4 * rules.n_rules
+        covariance = params.p0 * jnp.broadcast_to(jnp.eye(n, dtype=dtype), (N_CHANNELS, n, n))
     return NNFZState(
         premise=params.premise,
-        consequents=params.consequents,
-        covariance=params.p0 * eye,
+        consequents=tuple(params.consequents[:, i] for i in range(4)),
+        covariance=covariance,
         k=jnp.int32(0),
     )
 
@@ -519,27 +568,24 @@ def adapt_step(
     rules = params.rules
 
     def loss(premise):
-        y, wbar = anfis_forward(premise, state.consequents, x, rules)
+        y, wbar = anfis_forward(premise, state.consequents, x, rules, coefficient_axis=None)
         return 0.5 * jnp.sum((target - y) ** 2), (y, wbar)
 
     (_, (y, wbar)), grad = jax.value_and_grad(loss, has_aux=True)(state.premise)
     phi = regressor(x)
     if params.rls == "local":
-        update = functools.partial(
-            rls_local_update, phi=phi, forgetting=params.forgetting, p_max=params.p_max
-        )
-        consequents, covariance = jax.vmap(update)(
-            state.consequents, state.covariance, wbar, target=target
+        consequents, covariance = rls_local_update(
+            state.consequents, state.covariance, wbar, phi, target, params.forgetting, params.p_max
         )
     else:
-        psi = (wbar[:, :, None] * phi[None, None, :]).reshape(N_CHANNELS, -1)
+        psi = (phi[None, :, None] * wbar[:, None, :]).reshape(N_CHANNELS, -1)
         update = functools.partial(
             rls_global_update, forgetting=params.forgetting, p_max=params.p_max
         )
-        theta, covariance = jax.vmap(update)(
-            state.consequents.reshape(N_CHANNELS, -1), state.covariance, psi, target
-        )
-        consequents = theta.reshape(state.consequents.shape)
+        theta = jnp.stack(state.consequents, axis=1).reshape(N_CHANNELS, -1)
+        theta, covariance = jax.vmap(update)(theta, state.covariance, psi, target)
+        theta = theta.reshape(N_CHANNELS, 4, rules.n_rules)
+        consequents = tuple(theta[:, i] for i in range(4))
     eta = learning_rate(state.k, params.eta0, params.beta)
     premise = _floor_widths(jax.tree_util.tree_map(lambda p, g: p - eta * g, state.premise, grad))
     return y, NNFZState(
@@ -683,7 +729,7 @@ def nnfz(
         consequents = jnp.asarray(consequents)
     else:
         premise = init_premise(structure, width=width)
-        consequents = jnp.zeros((N_CHANNELS, structure.n_rules, 4), jnp.float32)
+        consequents = jnp.zeros((N_CHANNELS, 4, structure.n_rules), jnp.float32)
     f32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
     params = NNFZParams(
         premise=premise,

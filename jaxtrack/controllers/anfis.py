@@ -328,47 +328,61 @@ def hybrid_learning(
     rules: RuleBase,
     epochs: int = 20,
     premise_steps: int = 10,
-    lr: float = 0.05,
+    lr: float = 0.01,
     ridge: float = 1e-6,
 ) -> HybridResult:
     """Jang's hybrid learning: each epoch solves the consequents by least squares with
     the premises fixed, then takes ``premise_steps`` gradient steps on centres and
-    log-widths with the consequents fixed. Steps have length ``lr`` along the normalised
-    gradient (the loss scale does not matter); a step that would raise the loss is
-    rejected and the length halved (accepted steps grow it by 1.2), so the loss never
-    rises: the least-squares pass is optimal for its premises (up to ``ridge``) and every
-    accepted step lowers the loss.
+    log-widths with the consequents fixed.
+
+    The gradient steps are resilient backpropagation (iRprop-: per-parameter step sizes,
+    starting at ``lr``, grown by 1.2 while a partial derivative keeps its sign and halved
+    when it flips) with a monotone guard: a step that would raise the loss is rejected and
+    every step size halved. So the loss never rises: the least-squares pass is optimal
+    for its premises (up to ``ridge``) and every accepted step lowers the loss. (Plain
+    gradient descent is much slower here: centres and widths are badly scaled.)
     """
+    tree_map = jax.tree_util.tree_map
 
     def epoch(carry, _):
-        premise, step = carry
+        premise, delta = carry
         consequents = least_squares_consequents(premise, x, y, rules, ridge)
         loss_ls = batch_loss(premise, consequents, x, y, rules)
         loss_fn = lambda p: batch_loss(p, consequents, x, y, rules)  # noqa: E731
 
-        def gd(carry, _):
-            premise, loss, step = carry
+        def rprop(carry, _):
+            premise, loss, delta, previous = carry
             grad = jax.grad(loss_fn)(premise)
-            norm = jnp.sqrt(sum(jnp.sum(g**2) for g in jax.tree_util.tree_leaves(grad)))
-            scale = step / (norm + jnp.finfo(norm.dtype).tiny)
-            trial = _floor_widths(jax.tree_util.tree_map(lambda p, g: p - scale * g, premise, grad))
+            agree = tree_map(lambda g, q: g * q, grad, previous)
+            delta = tree_map(
+                lambda d, a: jnp.clip(
+                    jnp.where(a > 0, 1.2 * d, jnp.where(a < 0, 0.5 * d, d)), 1e-7, 0.2
+                ),
+                delta,
+                agree,
+            )
+            grad = tree_map(lambda g, a: jnp.where(a < 0, 0.0, g), grad, agree)
+            trial = _floor_widths(
+                tree_map(lambda p, g, d: p - jnp.sign(g) * d, premise, grad, delta)
+            )
             trial_loss = loss_fn(trial)
             better = trial_loss < loss
-            premise = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), trial, premise)
+            keep = lambda a, b: tree_map(lambda u, v: jnp.where(better, u, v), a, b)  # noqa: E731
             return (
-                premise,
+                keep(trial, premise),
                 jnp.where(better, trial_loss, loss),
-                jnp.where(better, step * 1.2, step * 0.5),
+                keep(delta, tree_map(lambda d: 0.5 * d, delta)),
+                keep(grad, tree_map(jnp.zeros_like, grad)),
             ), None
 
-        (premise, loss_gd, step), _ = jax.lax.scan(
-            gd, (premise, loss_ls, step), None, length=premise_steps
+        zeros = tree_map(jnp.zeros_like, premise)
+        (premise, loss_gd, delta, _), _ = jax.lax.scan(
+            rprop, (premise, loss_ls, delta, zeros), None, length=premise_steps
         )
-        return (premise, step), (loss_ls, consequents, loss_gd)
+        return (premise, delta), (loss_ls, loss_gd)
 
-    (premise, _), (losses, consequents, losses_gd) = jax.lax.scan(
-        epoch, (premise, jnp.asarray(lr, x.dtype)), None, length=epochs
-    )
+    delta = tree_map(lambda p: jnp.full_like(p, lr), premise)
+    (premise, _), (losses, losses_gd) = jax.lax.scan(epoch, (premise, delta), None, length=epochs)
     return HybridResult(
         premise=premise,
         consequents=least_squares_consequents(premise, x, y, rules, ridge),

@@ -4,14 +4,17 @@ Runs, in ONE process and on the same machine, the same jitted rollout (dynamic p
 feasible circle, nominal scenario, ``record=False``) with the frozen NNFZ
 (``adapt=False``), the adapting NNFZ with local RLS (the default) and with global RLS,
 and the SMC for reference; each timed as the best of ``--repeats`` runs after a warm-up
-(compile) run. Prints a Markdown table and the command.
+(compile) run; and the accuracy of the two RLS forms (teacher error and tracking RMSE
+on both feasible references, 8 robots from random offsets). Prints Markdown tables and
+the command.
 
-    PYTHONPATH=. python benchmarks/bench_anfis.py --robots 4096 --duration 5
+    PYTHONPATH=. python benchmarks/bench_anfis.py --robots 4096 --duration 1
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import sys
 import time
@@ -20,7 +23,7 @@ import jax
 import numpy as np
 
 import jaxtrack as jt
-from jaxtrack.controllers.anfis import nnfz
+from jaxtrack.controllers.anfis import nnfz, replay_teacher_error
 
 
 def state_bytes(controller) -> int:
@@ -42,11 +45,38 @@ def time_rollout(controller, reference, robots: int, duration: float, repeats: i
     return best
 
 
+def accuracy_table(robots: int = 8, duration: float = 30.0) -> None:
+    """Teacher error |u_SMC - u_NNFZ| in the last third and RMSE, local vs global RLS."""
+    print(
+        f"\nAccuracy ({robots} robots, {duration:g} s, random offsets, dynamic plant): "
+        "mean |u_SMC - u_NNFZ| over the last third (v in m/s, w in rad/s), RMSE (m)\n"
+    )
+    print("| reference | controller | teacher error v | teacher error w | RMSE | steady RMSE |")
+    print("|---|---|---:|---:|---:|---:|")
+    for make in (jt.references.circle, jt.references.figure_eight):
+        reference = jt.references.feasible_variant(make())
+        for name, controller in (
+            ("NNFZ frozen", nnfz(adapt=False)),
+            ("NNFZ local RLS", nnfz(rls="local")),
+            ("NNFZ global RLS", nnfz(rls="global")),
+            ("SMC", jt.controllers.smc()),
+        ):
+            rollout = jt.simulate(controller, reference, duration=duration, robots=robots)
+            teacher = np.abs(np.asarray(replay_teacher_error(controller, reference, rollout)))
+            last = teacher[:, -teacher.shape[1] // 3 :].mean(axis=(0, 1))
+            summary = jt.metrics.aggregate(jt.metrics.summarize(rollout))
+            print(
+                f"| {reference.name} | {name} | {last[0]:.2e} | {last[1]:.2e} | "
+                f"{summary['rmse']['mean']:.4f} | {summary['steady_rmse']['mean']:.4f} |"
+            )
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--robots", type=int, default=4096)
-    parser.add_argument("--duration", type=float, default=5.0, help="simulated seconds")
+    parser.add_argument("--robots", type=int, nargs="+", default=[4096])
+    parser.add_argument("--duration", type=float, default=1.0, help="simulated seconds")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--no-accuracy", action="store_true", help="skip the accuracy table")
     args = parser.parse_args(argv)
     reference = jt.references.feasible_variant(jt.references.circle())
     steps = int(round(args.duration / jt.RobotParams().ts))
@@ -56,27 +86,32 @@ def main(argv: list[str] | None = None) -> None:
         ("NNFZ adapting, local RLS (default)", nnfz(rls="local")),
         ("NNFZ adapting, global RLS", nnfz(rls="global")),
     ]
-    results = []
-    for name, controller in rows:
-        seconds = time_rollout(controller, reference, args.robots, args.duration, args.repeats)
-        results.append((name, seconds, state_bytes(controller)))
-    frozen = results[1][1]
     command = "PYTHONPATH=. python benchmarks/bench_anfis.py " + " ".join(
         sys.argv[1:] if argv is None else argv
     )
     print(
-        f"{args.robots} robots x {steps} steps (dynamic plant, feasible circle), "
-        f"best of {args.repeats}; jax {jax.__version__}, {jax.devices()[0].device_kind}, "
-        f"{platform.processor() or platform.machine()}\n"
+        f"Rollouts of {steps} steps (dynamic plant, feasible circle, record=False), best of "
+        f"{args.repeats} after a compile run; jax {jax.__version__}, "
+        f"{jax.devices()[0].device_kind}, {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} CPUs\n"
     )
-    print("| controller | rollout (s) | us per robot-step | x frozen | state per robot |")
-    print("|---|---:|---:|---:|---:|")
-    for name, seconds, nbytes in results:
-        per_step = seconds / (args.robots * steps) * 1e6
-        print(
-            f"| {name} | {seconds:.3f} | {per_step:.3f} | {seconds / frozen:.2f} | "
-            f"{nbytes / 1024:.1f} KiB |"
-        )
+    print("| robots | controller | rollout (s) | us per robot-step | x frozen | state per robot |")
+    print("|---:|---|---:|---:|---:|---:|")
+    for robots in args.robots:
+        results = []
+        for name, controller in rows:
+            seconds = time_rollout(controller, reference, robots, args.duration, args.repeats)
+            results.append((name, seconds, state_bytes(controller)))
+        frozen = results[1][1]
+        for name, seconds, nbytes in results:
+            per_step = seconds / (robots * steps) * 1e6
+            print(
+                f"| {robots} | {name} | {seconds:.3f} | {per_step:.3f} | "
+                f"{seconds / frozen:.2f} | {nbytes / 1024:.1f} KiB |",
+                flush=True,
+            )
+    if not args.no_accuracy:
+        accuracy_table()
     print(f"\nCommand: `{command.strip()}`")
 
 

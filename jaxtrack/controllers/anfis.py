@@ -33,11 +33,13 @@ Learning
 
 * Offline (Jang's hybrid rule), :func:`hybrid_learning`: with the premises fixed the
   output is linear in the consequents, which least squares solves exactly; then
-  gradient descent (``jax.grad``, backtracking so that no step raises the loss) on the
-  centres and log-widths with the consequents fixed; alternating for ``epochs``. The
-  controller is initialised from teacher data: the corrected SMC's correction
-  ``u_SMC - [v_d cos e3, w_d]`` over sampled errors and reference states of the feasible
-  circle and figure-eight (:func:`teacher_data`).
+  gradient steps (``jax.grad``; resilient-backpropagation step sizes with a guard so
+  that no step raises the loss) on the centres and log-widths with the consequents
+  fixed; alternating for ``epochs``. The controller is initialised from teacher data:
+  the corrected SMC's correction ``u_SMC - [v_d cos e3, w_d]`` over sampled errors and
+  reference states ``(v_d, w_d)`` covering the feasible circle and figure-eight
+  (:func:`teacher_data`). :func:`nnfz` pre-trains at construction with a fixed seed
+  (about 3-5 s on 2 CPU cores, jitted) and memoises the result per process.
 * Online, per robot, inside ``apply`` (feedback-error learning): the SMC command is
   computed alongside as the teacher, the error is ``u_SMC - u_NNFZ``; recursive least
   squares with forgetting factor on the consequents and gradient descent on the premises
@@ -46,11 +48,13 @@ Learning
   output; the update takes effect from step ``k + 1``): the command is a genuine
   prediction of the ANFIS and never a copy of the teacher's current output.
 * RLS forms: ``"local"`` (default; one 4 x 4 covariance per rule, the rule's local linear
-  model fitted with weight ``wbar_j``, as in evolving Takagi-Sugeno systems) and
-  ``"global"`` (one covariance over all ``4 R`` consequents of a channel: exact RLS of
-  the global output). Both bound the covariance trace at ``p_max`` per parameter
-  against wind-up in directions the data do not excite. docs/NNFZ.md gives the measured
-  accuracy and cost behind the default.
+  model fitted with weight ``wbar_j``, as in evolving Takagi-Sugeno systems; 2.9 KiB of
+  state per robot) and ``"global"`` (one covariance over all ``4 R`` consequents of a
+  channel: exact RLS of the global output; 79 KiB per robot, O((4R)^2) per step). Both
+  bound the covariance trace at ``p_max`` per parameter against wind-up in directions
+  the data do not excite. Global RLS follows its teacher more closely, but costs about
+  10x the local form per robot-step and makes no difference to tracking; so local is
+  the default (docs/NNFZ.md has the measured numbers).
 """
 
 from __future__ import annotations

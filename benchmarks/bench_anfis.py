@@ -20,10 +20,28 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 import jaxtrack as jt
 from jaxtrack.controllers.anfis import nnfz, replay_teacher_error
+from jaxtrack.controllers.base import Controller
+
+
+def state_floor(controller: Controller) -> Controller:
+    """The frozen NNFZ's command, but carrying the adapting ``controller``'s state and
+    rewriting every leaf each step (``x -> 0.999 x``) with no RLS or gradient math: the
+    cost floor of moving that state through the rollout (scan carry, NaN freeze)."""
+    frozen = nnfz(adapt=False)
+
+    def apply(params, state, measurement, ref):
+        u, _ = frozen.apply((), measurement, ref)
+        touched = jax.tree_util.tree_map(
+            lambda x: x * 0.999 if jnp.issubdtype(x.dtype, jnp.floating) else x + 1, state
+        )
+        return u, touched
+
+    return Controller(controller.params, controller.init_fn, apply, "state_floor")
 
 
 def state_bytes(controller) -> int:
@@ -83,6 +101,7 @@ def main(argv: list[str] | None = None) -> None:
     rows = [
         ("SMC (no ANFIS)", jt.controllers.smc()),
         ("NNFZ frozen (adapt=False)", nnfz(adapt=False)),
+        ("state floor: local-RLS state rewritten, no math", state_floor(nnfz(rls="local"))),
         ("NNFZ adapting, local RLS (default)", nnfz(rls="local")),
         ("NNFZ adapting, global RLS", nnfz(rls="global")),
     ]

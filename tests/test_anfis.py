@@ -409,6 +409,15 @@ def test_global_rls_form_runs_in_closed_loop():
     assert np.all(np.isfinite(np.asarray(rollout.command)))
 
 
+def test_full_125_rule_grid_option_runs():
+    controller = anfis.nnfz(rules="full", epochs=2, samples=2000)
+    assert controller.params.consequents.shape == (2, 4, 125)
+    reference = jt.references.feasible_variant(jt.references.circle())
+    final = jt.simulate(controller, reference, duration=2.0, robots=2, record=False)
+    assert not np.any(np.asarray(final.diverged))
+    assert np.asarray(final.controller.covariance[0]).shape == (2, 2, 125)
+
+
 # ------------------------------------------------------------------------- bad input
 
 
@@ -437,6 +446,13 @@ def test_global_rls_form_runs_in_closed_loop():
 def test_bad_input_one_clear_sentence(kwargs, message):
     with pytest.raises(ValueError, match=message):
         anfis.nnfz(pretrain=False, **kwargs)
+
+
+def test_too_few_pretraining_samples():
+    with pytest.raises(
+        ValueError, match=r"samples must be at least 4 x the 500 consequents .* got 512"
+    ):
+        anfis.nnfz(rules="full", samples=512)
 
 
 def test_bad_premise_arrays():

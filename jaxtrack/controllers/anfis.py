@@ -698,8 +698,8 @@ def nnfz(
     trace bound. ``width``: initial MF width in scaled units (default half the centre
     spacing). ``teacher``: the corrected SMC (default ``smc()`` with its default gains).
     ``pretrain=False`` keeps the initial grid with zero consequents. Pre-training
-    (``samples`` teacher points, ``epochs`` hybrid epochs, ``seed``) is deterministic and
-    memoised per process.
+    (``samples`` teacher points, at least 16 per rule; ``epochs`` hybrid epochs;
+    ``seed``) is deterministic and memoised per process.
     """
     structure = rule_base(rules, n_mfs)
     if rls not in RLS_FORMS:
@@ -721,6 +721,12 @@ def nnfz(
     for name, value in (("epochs", epochs), ("samples", samples)):
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
             raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+    n_consequents = 4 * structure.n_rules
+    if pretrain and samples < 4 * n_consequents:
+        raise ValueError(
+            f"samples must be at least 4 x the {n_consequents} consequents per channel "
+            f"({4 * n_consequents}) for a well-posed pre-training fit, got {samples}."
+        )
     if teacher is None:
         teacher = smc()
     if teacher.name != "smc" or not isinstance(teacher.params, SMCGains):

@@ -29,7 +29,7 @@ import tyro
 class EvaluateConfig:
     """Command-line options of ``evaluate.py``. Lists take space- or comma-separated names."""
 
-    controllers: tuple[str, ...] = ("kanayama", "smc", "lqr")
+    controllers: tuple[str, ...] = ("kanayama", "smc", "lqr", "nnfz")
     """Controllers to evaluate (registry names; see jaxtrack.controllers.REGISTRY)."""
     references: tuple[str, ...] = ("circle", "figure_eight")
     """Evaluation references: circle (eq. 41), figure_eight (eq. 42)."""

@@ -237,7 +237,7 @@ def run_batch(
             velocity=velocity,
         )
 
-    final, steps_out = jax.lax.scan(body, states, jnp.arange(steps))
+    final, steps_out = jax.lax.scan(body, states, jnp.arange(steps), unroll=2)
     return final, (_time_major_to_robot_major(steps_out) if record else None)
 
 

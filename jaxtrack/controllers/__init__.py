@@ -1,6 +1,7 @@
 """Controllers behind one interface (SPEC §6): ``init(params, key) -> state`` and
 ``apply(params, state, measurement, reference_sample) -> (u, state)``."""
 
+from jaxtrack.controllers.anfis import nnfz
 from jaxtrack.controllers.base import Controller
 from jaxtrack.controllers.fusion import fuse, fusion_weights
 from jaxtrack.controllers.kanayama import kanayama
@@ -9,6 +10,16 @@ from jaxtrack.controllers.pd import pd
 from jaxtrack.controllers.smc import smc
 
 #: Controllers that ``evaluate.py`` can build by name, with their documented defaults.
-REGISTRY = {"kanayama": kanayama, "smc": smc, "lqr": lqr}
+REGISTRY = {"kanayama": kanayama, "smc": smc, "lqr": lqr, "nnfz": nnfz}
 
-__all__ = ["Controller", "REGISTRY", "fuse", "fusion_weights", "kanayama", "lqr", "pd", "smc"]
+__all__ = [
+    "Controller",
+    "REGISTRY",
+    "fuse",
+    "fusion_weights",
+    "kanayama",
+    "lqr",
+    "nnfz",
+    "pd",
+    "smc",
+]

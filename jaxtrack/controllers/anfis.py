@@ -577,6 +577,54 @@ def nnfz_init(params: NNFZParams, key: Array) -> NNFZState | tuple:
     )
 
 
+def _channel_premise_gradient(
+    centres: Array,
+    log_widths: Array,
+    consequents: Sequence[Array],
+    x_rule: Array,
+    phi: Array,
+    target: Array,
+) -> tuple[Array, Array, Array, Array]:
+    """One channel's output ``y``, ``wbar`` and the closed-form gradient of
+    ``E = 1/2 (target - y)^2`` (eq. 23) with respect to its centres and log-widths.
+
+    With ``y = sum_j wbar_j f_j`` and ``wbar = softmax(log w)``,
+    ``dE/dlog w_j = -(target - y) wbar_j (f_j - y)``; ``dE/dlog mu_ik`` sums that over the
+    rules whose input ``i`` uses MF ``k`` (a marginal of the grid), and
+    ``dlog mu/dc = (x - c)/sigma^2``, ``dlog mu/dlog sigma = (x - c)^2/sigma^2``. Equal to
+    ``jax.grad`` of the forward pass (tests/test_anfis.py) at a fraction of its cost."""
+    inv_var = jnp.exp(-2 * log_widths)
+    offset = x_rule[:, None] - centres
+    log_mu = -0.5 * offset**2 * inv_var
+    wbar = normalized_firing(log_firing(log_mu))
+    f = _combine(consequents, phi)
+    y = jnp.sum(wbar * f)
+    g = (-(target - y) * wbar * (f - y)).reshape((centres.shape[1],) * centres.shape[0])
+    n_in = centres.shape[0]
+    d_log_mu = jnp.stack(
+        [jnp.sum(g, axis=tuple(a for a in range(n_in) if a != i)) for i in range(n_in)]
+    )
+    return y, wbar, d_log_mu * offset * inv_var, d_log_mu * offset**2 * inv_var
+
+
+def premise_gradient(
+    premise: Premise, consequents: Sequence[Array], x: Array, target: Array, rules: RuleBase
+) -> tuple[Array, Array, Premise]:
+    """All channels: ``(y (2,), wbar (2, R), dE/dpremise)`` for the online premise step
+    (eq. 22-23), in closed form (see :func:`_channel_premise_gradient`)."""
+    y, wbar, d_centres, d_log_widths = jax.vmap(
+        _channel_premise_gradient, in_axes=(0, 0, 0, 0, None, 0)
+    )(
+        premise.centres,
+        premise.log_widths,
+        consequents,
+        _rule_inputs(rules, x),
+        regressor(x),
+        target,
+    )
+    return y, wbar, Premise(centres=d_centres, log_widths=d_log_widths)
+
+
 def adapt_step(
     params: NNFZParams, state: NNFZState, x: Array, target: Array
 ) -> tuple[Array, NNFZState]:
@@ -584,12 +632,7 @@ def adapt_step(
     RLS on the consequents and ``premise -= eta(k) dE/dpremise`` (eq. 22-24) with
     ``E = 1/2 |target - y|^2``."""
     rules = params.rules
-
-    def loss(premise):
-        y, wbar = anfis_forward(premise, state.consequents, x, rules, coefficient_axis=None)
-        return 0.5 * jnp.sum((target - y) ** 2), (y, wbar)
-
-    (_, (y, wbar)), grad = jax.value_and_grad(loss, has_aux=True)(state.premise)
+    y, wbar, grad = premise_gradient(state.premise, state.consequents, x, target, rules)
     phi = regressor(x)
     if params.rls == "local":
         consequents, covariance = rls_local_update(

@@ -116,29 +116,49 @@ def wrap_angle(angle: Array) -> Array:
 
 def saturate(robot: RobotParams, u: Array) -> Array:
     """Eq. 11: ``|v| <= v_max``, ``|w| <= w_max``."""
-    limits = jnp.stack([jnp.asarray(robot.v_max), jnp.asarray(robot.w_max)]).astype(u.dtype)
-    return jnp.clip(u, -limits, limits)
+    return jnp.stack(_saturate(robot, u[..., 0], u[..., 1]), axis=-1)
 
 
 def rate_limit(robot: RobotParams, u: Array, u_prev: Array) -> Array:
     """Eq. 12 in discrete time: each sample moves at most ``(a_max, alpha_max) * Ts``."""
-    step = jnp.stack([jnp.asarray(robot.a_max), jnp.asarray(robot.alpha_max)]) * robot.ts
-    step = step.astype(u.dtype)
-    return u_prev + jnp.clip(u - u_prev, -step, step)
+    return jnp.stack(
+        _rate_limit(robot, u[..., 0], u[..., 1], u_prev[..., 0], u_prev[..., 1]), axis=-1
+    )
+
+
+# Channel by channel on scalars: on XLA's CPU backend, clipping a stacked (robots, 2)
+# command against stacked limits cost a third of the whole rollout step.
+def _saturate(robot: RobotParams, v: Array, w: Array) -> tuple[Array, Array]:
+    return jnp.clip(v, -robot.v_max, robot.v_max), jnp.clip(w, -robot.w_max, robot.w_max)
+
+
+def _rate_limit(robot: RobotParams, v, w, v_prev, w_prev) -> tuple[Array, Array]:
+    dv, dw = robot.a_max * robot.ts, robot.alpha_max * robot.ts
+    return v_prev + jnp.clip(v - v_prev, -dv, dv), w_prev + jnp.clip(w - w_prev, -dw, dw)
 
 
 @struct.dataclass
 class ActuatorState:
-    """The last applied command (for eq. 12) and the latency line (oldest first)."""
+    """The last limited command (for eq. 12), stored per channel (see
+    :class:`PlantState` on why), and the latency line (oldest first)."""
 
-    u_prev: Array
+    v_prev: Array
+    w_prev: Array
     delay_line: Array
+
+    @property
+    def u_prev(self) -> Array:
+        return jnp.stack([self.v_prev, self.w_prev], axis=-1)
+
+    @classmethod
+    def create(cls, u_prev: Array, delay_line: Array) -> ActuatorState:
+        return cls(v_prev=u_prev[..., 0], w_prev=u_prev[..., 1], delay_line=delay_line)
 
 
 def actuator_init(robot: RobotParams, u0: Array | None = None) -> ActuatorState:
     """Actuators at rest (or at ``u0``)."""
     u0 = jnp.zeros(2, jnp.float32) if u0 is None else jnp.asarray(u0, jnp.float32)
-    return ActuatorState(u_prev=u0, delay_line=jnp.tile(u0, (robot.latency_steps, 1)))
+    return ActuatorState.create(u0, jnp.tile(u0, (robot.latency_steps, 1)))
 
 
 def actuate(robot: RobotParams, state: ActuatorState, u_raw: Array) -> tuple[Array, ActuatorState]:
@@ -148,11 +168,12 @@ def actuate(robot: RobotParams, state: ActuatorState, u_raw: Array) -> tuple[Arr
     ``u_prev`` is the limited command before the delay line, so the rate limit holds
     on what the robot receives whatever the latency.
     """
-    u_limited = rate_limit(robot, saturate(robot, u_raw), state.u_prev)
+    v, w = _rate_limit(robot, *_saturate(robot, u_raw[0], u_raw[1]), state.v_prev, state.w_prev)
+    u_limited = jnp.stack([v, w])
     if robot.latency_steps == 0:
-        return u_limited, ActuatorState(u_prev=u_limited, delay_line=state.delay_line)
+        return u_limited, ActuatorState.create(u_limited, state.delay_line)
     line = jnp.concatenate([state.delay_line, u_limited[None]], axis=0)
-    return line[0], ActuatorState(u_prev=u_limited, delay_line=line[1:])
+    return line[0], ActuatorState.create(u_limited, line[1:])
 
 
 # --------------------------------------------------------------------------------------
@@ -197,12 +218,51 @@ def rk4(f, y, dt: float):
 class PlantState:
     """True robot state: pose ``(x, y, theta)``, body velocity ``(v, w)``, the
     integrators of the low-level velocity loop (dynamic plant only) and the command
-    applied at the previous sample (the loop's acceleration feed-forward)."""
+    applied at the previous sample (the loop's acceleration feed-forward).
 
-    pose: Array
-    velocity: Array
-    loop_integral: Array
-    last_command: Array
+    Stored component by component as scalars and read as arrays through ``pose``,
+    ``velocity``, ``loop_integral`` and ``last_command``: XLA's CPU backend carries and
+    fuses separate scalars much better than small stacked vectors, which doubled the
+    rollout's throughput (docs/PERFORMANCE.md). :meth:`update` writes the arrays back."""
+
+    x: Array
+    y: Array
+    theta: Array
+    v: Array
+    w: Array
+    integral_v: Array
+    integral_w: Array
+    last_v: Array
+    last_w: Array
+
+    @property
+    def pose(self) -> Array:
+        return jnp.stack([self.x, self.y, self.theta], axis=-1)
+
+    @property
+    def velocity(self) -> Array:
+        return jnp.stack([self.v, self.w], axis=-1)
+
+    @property
+    def loop_integral(self) -> Array:
+        return jnp.stack([self.integral_v, self.integral_w], axis=-1)
+
+    @property
+    def last_command(self) -> Array:
+        return jnp.stack([self.last_v, self.last_w], axis=-1)
+
+    def update(self, pose=None, velocity=None, loop_integral=None, last_command=None) -> PlantState:
+        """A copy with the given arrays (last axis of size 3 or 2) written back."""
+        fields = {}
+        for names, value in (
+            (("x", "y", "theta"), pose),
+            (("v", "w"), velocity),
+            (("integral_v", "integral_w"), loop_integral),
+            (("last_v", "last_w"), last_command),
+        ):
+            if value is not None:
+                fields.update({name: value[..., i] for i, name in enumerate(names)})
+        return self.replace(**fields)
 
 
 def plant_init(pose: Array, velocity: Array | None = None) -> PlantState:
@@ -210,8 +270,17 @@ def plant_init(pose: Array, velocity: Array | None = None) -> PlantState:
     pose = jnp.asarray(pose, jnp.float32)
     velocity = jnp.zeros(2, jnp.float32) if velocity is None else jnp.asarray(velocity)
     velocity = velocity.astype(jnp.float32)
+    zero = jnp.zeros((), jnp.float32)
     return PlantState(
-        pose=pose, velocity=velocity, loop_integral=jnp.zeros(2, jnp.float32), last_command=velocity
+        x=pose[0],
+        y=pose[1],
+        theta=pose[2],
+        v=velocity[0],
+        w=velocity[1],
+        integral_v=zero,
+        integral_w=zero,
+        last_v=velocity[0],
+        last_w=velocity[1],
     )
 
 
@@ -236,7 +305,7 @@ def kinematic_step(
         pose = pose.at[2].set(wrap_angle(pose[2]))
     else:
         raise ValueError(f"unknown integrator {integrator!r}; use 'exact' or 'rk4'.")
-    return state.replace(pose=pose, velocity=velocity, last_command=u)
+    return state.update(pose=pose, velocity=velocity, last_command=u)
 
 
 # --------------------------------------------------------------------------------------
@@ -323,12 +392,11 @@ def plant_step_torque(
     robot: RobotParams, state: PlantState, tau: Array, load: BodyLoad
 ) -> PlantState:
     """RK4 step of the dynamic plant with wheel torques held over the sample."""
-    theta0 = state.pose[2]
+    theta0 = state.theta
     heading = (jnp.cos(theta0), jnp.sin(theta0))
-    y = (state.pose[0], state.pose[1], jnp.zeros_like(theta0), *state.velocity)
+    y = (state.x, state.y, jnp.zeros_like(theta0), state.v, state.w)
     x, y_, dtheta, v, w = rk4(lambda z: dynamic_rates(robot, z, heading, tau, load), y, robot.ts)
-    pose = jnp.stack([x, y_, wrap_angle(theta0 + dtheta)])
-    return state.replace(pose=pose, velocity=jnp.stack([v, w]))
+    return state.replace(x=x, y=y_, theta=wrap_angle(theta0 + dtheta), v=v, w=w)
 
 
 def velocity_loop(
@@ -357,6 +425,4 @@ def velocity_loop(
 def dynamic_step(robot: RobotParams, state: PlantState, u: Array, load: BodyLoad) -> PlantState:
     """One sample of the dynamic plant: velocity loop, torque limit, RK4 of eq. 4."""
     tau, integral = velocity_loop(robot, state, u)
-    return plant_step_torque(robot, state, tau, load).replace(
-        loop_integral=integral, last_command=u
-    )
+    return plant_step_torque(robot, state, tau, load).update(loop_integral=integral, last_command=u)

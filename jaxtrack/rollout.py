@@ -141,7 +141,9 @@ def control_step(
             else nominal_load(robot)
         )
         plant_state = dynamic_step(robot, state.plant, u, load)
-    finite = jnp.all(jnp.isfinite(plant_state.pose)) & jnp.all(jnp.isfinite(u))
+    # One sum is non-finite exactly when any term is (inf - inf is NaN): one check, no stack.
+    p = plant_state
+    finite = jnp.isfinite(p.x + p.y + p.theta + p.v + p.w + u[0] + u[1])
     new = state.replace(
         plant=plant_state,
         actuator=actuator,

@@ -86,7 +86,7 @@ def test_velocity_loop_tracks_a_step_command_with_nominal_parameters():
 
 
 _actuate = jax.jit(
-    lambda u_prev, u: rb.actuate(ROBOT, rb.ActuatorState(u_prev, jnp.zeros((0, 2))), u)
+    lambda u_prev, u: rb.actuate(ROBOT, rb.ActuatorState.create(u_prev, jnp.zeros((0, 2))), u)
 )
 
 finite = st.floats(-1e6, 1e6, allow_nan=False, width=32)

@@ -1,0 +1,39 @@
+"""jaxtrack.rl: an environment-agnostic TD3 engine in JAX (paper Algorithm 1, SPEC §7-§8).
+
+It sees only the environment protocol of :mod:`jaxtrack.rl.protocol`; nothing else of
+jaxtrack is imported here.
+"""
+
+from jaxtrack.rl.buffer import BufferState, Transition, buffer_add, buffer_init, buffer_sample
+from jaxtrack.rl.checkpoint import Checkpointer, CorruptCheckpointError
+from jaxtrack.rl.config import TD3Config
+from jaxtrack.rl.pendulum import Pendulum, PendulumState
+from jaxtrack.rl.protocol import Environment, check_environment
+from jaxtrack.rl.td3 import TD3, AgentState
+from jaxtrack.rl.train import ChunkMetrics, Trainer, TrainState, evaluate, make_train
+from jaxtrack.rl.wrappers import BatchedAutoReset, BatchState, StepResult
+
+__all__ = [
+    "AgentState",
+    "BatchState",
+    "BatchedAutoReset",
+    "BufferState",
+    "Checkpointer",
+    "ChunkMetrics",
+    "CorruptCheckpointError",
+    "Environment",
+    "Pendulum",
+    "PendulumState",
+    "StepResult",
+    "TD3",
+    "TD3Config",
+    "TrainState",
+    "Trainer",
+    "Transition",
+    "buffer_add",
+    "buffer_init",
+    "buffer_sample",
+    "check_environment",
+    "evaluate",
+    "make_train",
+]

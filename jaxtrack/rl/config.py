@@ -1,0 +1,138 @@
+"""TD3 configuration (SPEC §8, paper Table 2) with input validation (SPEC §12)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+
+@dataclasses.dataclass(frozen=True)
+class TD3Config:
+    """Hyper-parameters of the TD3 engine (Algorithm 1; defaults from SPEC §8 / Table 2).
+
+    Step counting: ``total_steps`` and ``learning_starts`` count *environment steps*
+    (transitions). One agent step acts in all ``num_envs`` environments at once, so it
+    collects ``num_envs`` transitions and is followed by ``updates_per_step`` gradient
+    updates (critic updates; the actor and targets move every ``policy_delay`` of them).
+    The run is a whole number of jitted chunks of ``steps_per_chunk`` agent steps, so the
+    number of environment steps actually taken is ``total_steps`` rounded up to a multiple
+    of ``num_envs * steps_per_chunk`` (see :attr:`num_chunks`).
+    """
+
+    num_envs: int = 1
+    """Environments stepped in parallel (vmap)."""
+    total_steps: int = 1_000_000
+    """Environment steps (transitions) of the whole run, rounded up to whole chunks."""
+    batch_size: int = 256
+    """Mini-batch size N of Algorithm 1, step 10."""
+    buffer_size: int = 1_000_000
+    """Replay buffer capacity (transitions)."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor (Table 2)."""
+    critic_lr: float = 3e-3
+    """Adam learning rate of the twin critics (Table 2)."""
+    gamma: float = 0.99
+    """Discount factor."""
+    tau: float = 0.005
+    """Soft target update rate, theta' <- tau theta + (1 - tau) theta' (step 15)."""
+    policy_delay: int = 2
+    """d of Algorithm 1: actor and target updates every d critic updates (step 13)."""
+    target_noise: float = 0.2
+    """Std of the target policy smoothing noise epsilon' (step 11)."""
+    target_noise_clip: float = 0.5
+    """epsilon' is clipped to [-target_noise_clip, target_noise_clip]."""
+    exploration_noise_start: float = 0.2
+    """Std of the Gaussian exploration noise at the start of learning (step 7)."""
+    exploration_noise_end: float = 0.05
+    """Std of the exploration noise after annealing."""
+    exploration_anneal_fraction: float = 0.5
+    """Fraction of ``total_steps`` over which the noise is linearly annealed."""
+    learning_starts: int = 10_000
+    """Environment steps of uniform random actions before learning (warm-up)."""
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    """Hidden layer widths of actor and critics (ReLU)."""
+    updates_per_step: int = 1
+    """Gradient (critic) updates after each agent step."""
+    steps_per_chunk: int = 1000
+    """Agent steps per jitted chunk (one ``lax.scan``), i.e. per metrics row."""
+    checkpoint_every: int = 10
+    """Save a checkpoint every this many chunks (when training with a ``run_dir``)."""
+    keep_checkpoints: int = 3
+    """How many of the most recent checkpoints to keep."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
+        _positive_int(self, "num_envs")
+        _positive_int(self, "total_steps")
+        _positive_int(self, "batch_size")
+        _positive_int(self, "buffer_size")
+        _positive_int(self, "policy_delay")
+        _positive_int(self, "updates_per_step")
+        _positive_int(self, "steps_per_chunk")
+        _positive_int(self, "checkpoint_every")
+        _positive_int(self, "keep_checkpoints")
+        if self.buffer_size < self.batch_size:
+            raise ValueError(
+                f"buffer_size ({self.buffer_size}) must be at least batch_size ({self.batch_size})."
+            )
+        if self.buffer_size < self.num_envs:
+            raise ValueError(
+                f"buffer_size ({self.buffer_size}) must be at least num_envs "
+                f"({self.num_envs}), since every agent step stores num_envs transitions."
+            )
+        for name in ("actor_lr", "critic_lr"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}.")
+        if not (math.isfinite(self.tau) and 0 < self.tau <= 1):
+            raise ValueError(f"tau must be in (0, 1], got {self.tau!r}.")
+        if not (math.isfinite(self.gamma) and 0 <= self.gamma <= 1):
+            raise ValueError(f"gamma must be in [0, 1], got {self.gamma!r}.")
+        for name in (
+            "target_noise",
+            "target_noise_clip",
+            "exploration_noise_start",
+            "exploration_noise_end",
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}.")
+        if not (0 <= self.exploration_anneal_fraction <= 1):
+            raise ValueError(
+                "exploration_anneal_fraction must be in [0, 1], got "
+                f"{self.exploration_anneal_fraction!r}."
+            )
+        if isinstance(self.learning_starts, bool) or self.learning_starts < 0:
+            raise ValueError(
+                f"learning_starts must be an integer >= 0, got {self.learning_starts!r}."
+            )
+        if not self.hidden_sizes or any(h <= 0 for h in self.hidden_sizes):
+            raise ValueError(
+                "hidden_sizes must be a non-empty tuple of positive widths, got "
+                f"{self.hidden_sizes!r}."
+            )
+
+    @property
+    def num_chunks(self) -> int:
+        """Chunks in the run: ``ceil(total_steps / (num_envs * steps_per_chunk))``."""
+        return -(-self.total_steps // (self.num_envs * self.steps_per_chunk))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable dict (stored beside checkpoints)."""
+        d = dataclasses.asdict(self)
+        d["hidden_sizes"] = list(self.hidden_sizes)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TD3Config:
+        """Inverse of :meth:`to_dict`."""
+        d = dict(d)
+        d["hidden_sizes"] = tuple(d["hidden_sizes"])
+        return cls(**d)
+
+
+def _positive_int(cfg: TD3Config, name: str) -> None:
+    value = getattr(cfg, name)
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}.")

@@ -1,0 +1,359 @@
+"""The TD3 training loop (SPEC §8): jitted chunks of agent steps, a thin Python driver.
+
+``make_train(config, env)`` returns a :class:`Trainer` (PureJaxRL style): ``init(key)``,
+the jitted ``run_chunk(state)`` (one ``lax.scan`` over ``steps_per_chunk`` agent steps,
+each acting in ``num_envs`` environments, storing the transitions and doing
+``updates_per_step`` TD3 updates of Algorithm 1) and ``train(key)``, which runs the whole
+schedule of ``config.num_chunks`` chunks with a progress bar, ``metrics.csv`` rows and
+orbax checkpoints, and resumes a run exactly.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from tqdm.auto import tqdm
+
+from jaxtrack.rl.buffer import BufferState, Transition, buffer_add, buffer_init, buffer_sample
+from jaxtrack.rl.checkpoint import Checkpointer
+from jaxtrack.rl.config import TD3Config
+from jaxtrack.rl.networks import actor_from_params
+from jaxtrack.rl.protocol import check_environment
+from jaxtrack.rl.td3 import TD3, AgentState, exploration_std
+from jaxtrack.rl.wrappers import BatchedAutoReset, BatchState, as_raw_key
+
+METRIC_FIELDS = (
+    "chunk",
+    "env_steps",
+    "updates",
+    "wall_s",
+    "env_steps_per_s",
+    "mean_episode_return",
+    "critic_loss",
+    "actor_loss",
+    "mean_q",
+)
+
+
+@struct.dataclass
+class TrainState:
+    """Everything a run needs to continue exactly: networks, optimisers, buffer, keys, counters."""
+
+    agent: AgentState
+    buffer: BufferState
+    env: BatchState
+    key: jax.Array  # raw uint32[2]
+    env_steps: jax.Array  # int32: transitions collected
+    chunk: jax.Array  # int32: chunks completed
+
+    @property
+    def actor_params(self) -> Any:
+        """Parameters of the (online) actor."""
+        return self.agent.actor_params
+
+
+@struct.dataclass
+class ChunkMetrics:
+    """Aggregates over one chunk (NaN where nothing happened, e.g. no episode ended)."""
+
+    env_steps: jax.Array
+    updates: jax.Array
+    mean_episode_return: jax.Array
+    episodes: jax.Array
+    critic_loss: jax.Array
+    actor_loss: jax.Array
+    mean_q: jax.Array
+
+
+def _safe_mean(total: jax.Array, count: jax.Array) -> jax.Array:
+    return jnp.where(count > 0, total / jnp.maximum(count, 1), jnp.nan)
+
+
+class Trainer:
+    """TD3 on a protocol environment; build it with :func:`make_train`."""
+
+    def __init__(self, config: TD3Config, env: Any) -> None:
+        if not isinstance(config, TD3Config):
+            raise TypeError(f"config must be a TD3Config, got {type(config).__name__}.")
+        check_environment(env)
+        self.config = config
+        self.env = env
+        self.batched = BatchedAutoReset(env, config.num_envs)
+        self.td3 = TD3(config, env.observation_size, env.action_size)
+        self.init = jax.jit(self._init)
+        self.run_chunk = jax.jit(self._run_chunk)
+        self._run_chunk_donating = jax.jit(self._run_chunk, donate_argnums=0)
+
+    # -- pure parts -------------------------------------------------------------------
+    def _init(self, key: jax.Array) -> TrainState:
+        key = as_raw_key(key)
+        k_agent, k_env, k_loop = jax.random.split(key, 3)
+        obs_size, act_size = self.env.observation_size, self.env.action_size
+        example = Transition(
+            obs=jnp.zeros((obs_size,), jnp.float32),
+            action=jnp.zeros((act_size,), jnp.float32),
+            reward=jnp.zeros((), jnp.float32),
+            next_obs=jnp.zeros((obs_size,), jnp.float32),
+            terminated=jnp.zeros((), jnp.float32),
+        )
+        return TrainState(
+            agent=self.td3.init(k_agent),
+            buffer=buffer_init(example, self.config.buffer_size),
+            env=self.batched.reset(k_env),
+            key=k_loop,
+            env_steps=jnp.zeros((), jnp.int32),
+            chunk=jnp.zeros((), jnp.int32),
+        )
+
+    def _agent_step(self, ts: TrainState, _: Any) -> tuple[TrainState, dict[str, jax.Array]]:
+        cfg = self.config
+        key, k_rand, k_noise, k_upd = jax.random.split(ts.key, 4)
+        obs = ts.env.obs
+        shape = (cfg.num_envs, self.env.action_size)
+        # Algorithm 1, step 7: a = pi(s) + eps, after a warm-up of uniform random actions.
+        std = exploration_std(ts.env_steps, cfg)
+        noisy = self.td3.act(ts.agent.actor_params, obs) + std * jax.random.normal(k_noise, shape)
+        random = jax.random.uniform(k_rand, shape, jnp.float32, -1.0, 1.0)
+        action = jnp.where(ts.env_steps < cfg.learning_starts, random, jnp.clip(noisy, -1, 1))
+        # Steps 8-9: execute, store (s, a, r, s', terminated); s' is the true final obs.
+        env_state, res = self.batched.step(ts.env, action)
+        buffer = buffer_add(
+            ts.buffer,
+            Transition(
+                obs=obs,
+                action=action,
+                reward=res.reward,
+                next_obs=res.next_obs,
+                terminated=res.terminated,
+            ),
+        )
+        env_steps = ts.env_steps + cfg.num_envs
+        can_learn = (env_steps >= cfg.learning_starts) & (buffer.size >= cfg.batch_size)
+
+        def learn(agent: AgentState) -> tuple[AgentState, jax.Array]:
+            def one(agent: AgentState, k: jax.Array) -> tuple[AgentState, jax.Array]:
+                k_batch, k_target = jax.random.split(k)
+                batch = buffer_sample(buffer, k_batch, cfg.batch_size)
+                agent, info = self.td3.update(agent, batch, k_target)
+                stats = jnp.stack(
+                    [
+                        info.critic_loss,
+                        jnp.where(info.actor_updated, info.actor_loss, 0.0),
+                        info.actor_updated.astype(jnp.float32),
+                        info.q_mean,
+                    ]
+                )
+                return agent, stats
+
+            agent, stats = jax.lax.scan(one, agent, jax.random.split(k_upd, cfg.updates_per_step))
+            # sums over the updates: critic loss, actor loss, actor updates, mean Q, updates
+            totals = jnp.sum(stats, axis=0)
+            return agent, jnp.concatenate([totals, jnp.array([cfg.updates_per_step], jnp.float32)])
+
+        def no_learning(agent: AgentState) -> tuple[AgentState, jax.Array]:
+            return agent, jnp.zeros((5,), jnp.float32)
+
+        agent, learn_stats = jax.lax.cond(can_learn, learn, no_learning, ts.agent)
+        done = res.done
+        step_stats = {
+            "return_sum": jnp.sum(done * res.episode_return),
+            "episodes": jnp.sum(done),
+            "critic_loss_sum": learn_stats[0],
+            "actor_loss_sum": learn_stats[1],
+            "actor_updates": learn_stats[2],
+            "q_sum": learn_stats[3],
+            "updates": learn_stats[4],
+        }
+        ts = ts.replace(agent=agent, buffer=buffer, env=env_state, key=key, env_steps=env_steps)
+        return ts, step_stats
+
+    def _run_chunk(self, ts: TrainState) -> tuple[TrainState, ChunkMetrics]:
+        ts, stats = jax.lax.scan(self._agent_step, ts, None, length=self.config.steps_per_chunk)
+        s = jax.tree_util.tree_map(jnp.sum, stats)
+        metrics = ChunkMetrics(
+            env_steps=ts.env_steps,
+            updates=ts.agent.critic_updates,
+            mean_episode_return=_safe_mean(s["return_sum"], s["episodes"]),
+            episodes=s["episodes"],
+            critic_loss=_safe_mean(s["critic_loss_sum"], s["updates"]),
+            actor_loss=_safe_mean(s["actor_loss_sum"], s["actor_updates"]),
+            mean_q=_safe_mean(s["q_sum"], s["updates"]),
+        )
+        return ts.replace(chunk=ts.chunk + 1), metrics
+
+    # -- the Python driver ------------------------------------------------------------
+    def train(
+        self,
+        key: jax.Array,
+        *,
+        run_dir: str | os.PathLike | None = None,
+        resume: bool = False,
+        progress: bool = True,
+        callback: Callable[[TrainState, dict[str, float]], bool | None] | None = None,
+    ) -> TrainState:
+        """Run all ``config.num_chunks`` chunks and return the final :class:`TrainState`.
+
+        With ``run_dir``: writes ``config.json``, a ``metrics.csv`` row per chunk and a
+        checkpoint every ``checkpoint_every`` chunks (and after the last). ``resume=True``
+        restores the newest valid checkpoint there (all of the state, so the run continues
+        bit for bit) or starts afresh if there is none; without it an existing run in
+        ``run_dir`` is an error. ``callback(state, row)`` runs after every chunk; if it
+        returns True, training stops early.
+        """
+        cfg = self.config
+        state = self.init(key)
+        start_chunk = 0
+        wall_offset = 0.0
+        ckpt: Checkpointer | None = None
+        metrics_path: Path | None = None
+        if run_dir is not None:
+            run = Path(run_dir)
+            metrics_path = run / "metrics.csv"
+            has_run = (run / "checkpoints").exists() or metrics_path.exists()
+            if has_run and not resume:
+                raise FileExistsError(
+                    f"{run} already holds a training run; pass resume=True to continue it "
+                    "or choose a new run directory."
+                )
+            run.mkdir(parents=True, exist_ok=True)
+            ckpt = Checkpointer(run, cfg)
+            restored = ckpt.restore_latest(state) if resume else None
+            if restored is not None:
+                start_chunk, leaves = restored
+                state = jax.tree_util.tree_map(jnp.asarray, leaves)
+                if int(state.chunk) != start_chunk:
+                    raise ValueError(
+                        f"checkpoint step {start_chunk} holds chunk {int(state.chunk)}."
+                    )
+            wall_offset = _rewrite_metrics(metrics_path, start_chunk)
+            (run / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+
+        bar = tqdm(
+            total=cfg.num_chunks * cfg.steps_per_chunk * cfg.num_envs,
+            initial=start_chunk * cfg.steps_per_chunk * cfg.num_envs,
+            unit="step",
+            disable=not progress,
+            dynamic_ncols=True,
+        )
+        t0 = time.perf_counter()
+        try:
+            for chunk in range(start_chunk, cfg.num_chunks):
+                t_chunk = time.perf_counter()
+                state, m = self._run_chunk_donating(state)
+                m = jax.device_get(m)
+                now = time.perf_counter()
+                row = {
+                    "chunk": chunk + 1,
+                    "env_steps": int(m.env_steps),
+                    "updates": int(m.updates),
+                    "wall_s": wall_offset + now - t0,
+                    "env_steps_per_s": cfg.steps_per_chunk * cfg.num_envs / (now - t_chunk),
+                    "mean_episode_return": float(m.mean_episode_return),
+                    "critic_loss": float(m.critic_loss),
+                    "actor_loss": float(m.actor_loss),
+                    "mean_q": float(m.mean_q),
+                }
+                if metrics_path is not None:
+                    _append_metrics(metrics_path, row)
+                last = chunk + 1 == cfg.num_chunks
+                if ckpt is not None and ((chunk + 1) % cfg.checkpoint_every == 0 or last):
+                    ckpt.save(chunk + 1, state)
+                bar.update(cfg.steps_per_chunk * cfg.num_envs)
+                ret = row["mean_episode_return"]
+                bar.set_postfix(
+                    steps_per_s=f"{row['env_steps_per_s']:.0f}",
+                    ret="n/a" if math.isnan(ret) else f"{ret:.1f}",
+                )
+                if callback is not None and callback(state, row):
+                    break
+        finally:
+            bar.close()
+            if ckpt is not None:
+                ckpt.close()
+        return state
+
+    def __call__(self, key: jax.Array) -> TrainState:
+        """``train(key)`` without a run directory (PureJaxRL's ``train``)."""
+        return self.train(key, progress=False)
+
+
+def _rewrite_metrics(path: Path, keep_chunks: int) -> float:
+    """Keep the rows of the first ``keep_chunks`` chunks; return the last kept wall time."""
+    rows: list[dict[str, str]] = []
+    if path.exists():
+        with open(path, newline="") as f:
+            rows = [r for r in csv.DictReader(f) if int(r["chunk"]) <= keep_chunks]
+    tmp = path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=METRIC_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)
+    return float(rows[-1]["wall_s"]) if rows else 0.0
+
+
+def _append_metrics(path: Path, row: dict[str, float]) -> None:
+    with open(path, "a", newline="") as f:
+        csv.DictWriter(f, fieldnames=METRIC_FIELDS).writerow(row)
+
+
+def make_train(config: TD3Config, env: Any) -> Trainer:
+    """PureJaxRL-style entry point: ``make_train(config, env)(key) -> TrainState``."""
+    return Trainer(config, env)
+
+
+def evaluate(
+    env: Any, params: Any, key: jax.Array, episodes: int = 16, max_steps: int = 1000
+) -> float:
+    """Mean undiscounted return of the deterministic policy pi(s) over ``episodes`` episodes.
+
+    Each episode runs until it terminates or is truncated (at most ``max_steps`` steps).
+    ``params`` are actor parameters (``state.actor_params``); the network shape is read
+    from them.
+    """
+    check_environment(env)
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes <= 0:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}.")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps <= 0:
+        raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}.")
+    actor = actor_from_params(params, env.action_size)
+    return float(_evaluate(env, actor, episodes, max_steps, params, as_raw_key(key)))
+
+
+def _evaluate_impl(
+    env: Any, actor: Any, episodes: int, max_steps: int, params: Any, key: jax.Array
+) -> jax.Array:
+    states = jax.vmap(env.reset)(jax.random.split(key, episodes))
+
+    def cond(c: tuple) -> jax.Array:
+        t, _, _, alive = c
+        return (t < max_steps) & jnp.any(alive)
+
+    def body(c: tuple) -> tuple:
+        t, s, ret, alive = c
+        s = jax.vmap(env.step)(s, actor.apply(params, s.obs))
+        ret = ret + jnp.where(alive, jnp.asarray(s.reward, jnp.float32), 0.0)
+        ended = (jnp.asarray(s.terminated) > 0) | (jnp.asarray(s.truncated) > 0)
+        return t + 1, s, ret, alive & ~ended
+
+    init = (
+        jnp.zeros((), jnp.int32),
+        states,
+        jnp.zeros((episodes,), jnp.float32),
+        jnp.ones((episodes,), bool),
+    )
+    _, _, ret, _ = jax.lax.while_loop(cond, body, init)
+    return jnp.mean(ret)
+
+
+_evaluate = jax.jit(_evaluate_impl, static_argnums=(0, 1, 2, 3))

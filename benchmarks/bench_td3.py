@@ -154,24 +154,28 @@ def sb3(args: argparse.Namespace, *cli: str, stdin: str | None = None) -> dict:
 
 
 def gym_crosscheck(args: argparse.Namespace) -> float:
-    """Max |difference| of obs and reward between our Pendulum and gymnasium's, 64 x 200."""
+    """Max |difference| of one step (obs, reward) of our Pendulum vs gymnasium's.
+
+    64 episodes x 200 steps of random actions (some beyond [-1, 1], to exercise the torque
+    clip) from random states; every gymnasium step is replayed from the same (th, thdot).
+    """
     rng = np.random.default_rng(0)
     init = np.stack([rng.uniform(-np.pi, np.pi, 64), rng.uniform(-1, 1, 64)], 1)
-    actions = rng.uniform(-1.2, 1.2, (64, 200))  # also beyond [-1, 1]: torque clipping
-    ref = sb3(
-        args, "trajectory", stdin=json.dumps({"init": init.tolist(), "actions": actions.tolist()})
-    )
+    actions = rng.uniform(-1.2, 1.2, (64, 200))
+    spec = json.dumps({"init": init.tolist(), "actions": actions.tolist()})
+    ref = np.asarray(sb3(args, "trajectory", stdin=spec)["trajectories"]).reshape(-1, 6)
     env = Pendulum()
 
-    def roll(th, thdot, acts):
-        def body(s, a):
-            s = env.step(s, a[None])
-            return s, jnp.concatenate([s.obs, s.reward[None]])
+    def one(th, thdot, a):
+        s = env.step(env.state_from(th, thdot), a[None])
+        return jnp.concatenate([s.obs, s.reward[None]])
 
-        return jax.lax.scan(body, env.state_from(th, thdot), acts)[1]
-
-    ours = jax.jit(jax.vmap(roll))(init[:, 0], init[:, 1], jnp.asarray(actions, jnp.float32))
-    return float(np.max(np.abs(np.asarray(ours) - np.asarray(ref["trajectories"]))))
+    ours = jax.jit(jax.vmap(one))(
+        jnp.asarray(ref[:, 0], jnp.float32),
+        jnp.asarray(ref[:, 1], jnp.float32),
+        jnp.asarray(actions.reshape(-1), jnp.float32),
+    )
+    return float(np.max(np.abs(np.asarray(ours, np.float64) - ref[:, 2:])))
 
 
 def fmt_reached(r: dict) -> str:
@@ -192,6 +196,7 @@ def main() -> None:
     p.add_argument("--num-envs", type=int, default=1)
     p.add_argument("--updates-per-step", type=int, default=1)
     p.add_argument("--learning-starts", type=int, default=1000)
+    p.add_argument("--ours-hidden", nargs="+", default=["256,256", "64,64"])
     p.add_argument("--no-sb3", action="store_true")
     p.add_argument("--out", default=None)
     args = p.parse_args()
@@ -201,6 +206,7 @@ def main() -> None:
     cmd = "PYTHONPATH=. python " + " ".join([os.path.relpath(sys.argv[0])] + sys.argv[1:])
     say("## TD3 engine (jaxtrack.rl)\n")
     say(f"Produced by `{cmd}`.\n")
+    load0 = os.getloadavg()
     say(
         f"Machine: {cpu_name()}, {os.cpu_count()} CPU cores, no GPU; jax {jax.__version__} "
         f"on {jax.devices()[0].platform}; Python {platform.python_version()}.\n"
@@ -228,73 +234,90 @@ def main() -> None:
         say(f"| {n} | {bench_env(n, steps):,.0f} |")
     say("")
 
-    cfg = TD3Config(
-        num_envs=args.num_envs,
-        total_steps=args.max_steps,
-        learning_starts=args.learning_starts,
-        buffer_size=max(args.max_steps, 256),
-        updates_per_step=args.updates_per_step,
-        steps_per_chunk=max(args.eval_every // args.num_envs, 1),
-    )
+    hiddens = [tuple(int(w) for w in h.split(",")) for h in args.ours_hidden]
+    cfgs = [
+        TD3Config(
+            num_envs=args.num_envs,
+            total_steps=args.max_steps,
+            learning_starts=args.learning_starts,
+            buffer_size=max(args.max_steps, 256),
+            updates_per_step=args.updates_per_step,
+            steps_per_chunk=max(args.eval_every // args.num_envs, 1),
+            hidden_sizes=h,
+        )
+        for h in hiddens
+    ]
+    names = [f"jaxtrack {'-'.join(map(str, h))}" for h in hiddens]
     say(f"### Time to a mean return of {args.threshold:g} on Pendulum-v1\n")
     say(
         f"Deterministic policy evaluated every {args.eval_every} env steps on "
         f"{args.eval_episodes} episodes (evaluation time excluded); wall clock from the "
         "start of construction, JAX compilation and torch set-up included.\n"
     )
+    c = cfgs[0]
     say(
-        f"* jaxtrack: TD3Config defaults (SPEC §8: 256-256, actor lr 3e-4, critic lr 3e-3, "
-        f"exploration noise 0.2 -> 0.05) with num_envs={cfg.num_envs}, "
-        f"updates_per_step={cfg.updates_per_step}, learning_starts={cfg.learning_starts}, "
-        f"total_steps={cfg.total_steps}."
+        "* jaxtrack: TD3Config defaults (SPEC §8: actor lr 3e-4, critic lr 3e-3, batch 256, "
+        f"exploration noise 0.2 -> 0.05) with num_envs={c.num_envs}, "
+        f"updates_per_step={c.updates_per_step}, learning_starts={c.learning_starts}, "
+        f"total_steps={c.total_steps}, hidden sizes as named."
     )
     say(
         "* Stable-Baselines3: rl-baselines3-zoo's tuned TD3 hyper-parameters for Pendulum-v1 "
         "(400-300, lr 1e-3, gamma 0.98, noise 0.1, learning_starts 10000, buffer 2e5).\n"
     )
-    say("| seed | jaxtrack | Stable-Baselines3 | speed-up |")
-    say("|---|---|---|---|")
-    ours_all, sb3_all = [], []
+    head = ["seed", *names] + ([] if args.no_sb3 else ["Stable-Baselines3"])
+    head += [] if args.no_sb3 else [f"speed-up, {n}" for n in names]
+    say("| " + " | ".join(head) + " |")
+    say("|" + "---|" * len(head))
+    ours_all: list[tuple[str, dict]] = []
+    sb3_all = []
     for seed in args.seeds:
-        ours = ours_time_to_return(cfg, seed, args)
-        ours_all.append(ours)
-        if args.no_sb3:
-            say(f"| {seed} | {fmt_reached(ours)} | - | - |")
-            continue
-        theirs = sb3(
-            args,
-            "time-to-return",
-            "--seed",
-            str(seed),
-            "--max-steps",
-            str(args.max_steps),
-            "--eval-every",
-            str(args.eval_every),
-            "--eval-episodes",
-            str(args.eval_episodes),
-            "--threshold",
-            str(args.threshold),
-            "--stop",
-        )
-        sb3_all.append(theirs)
-        speed = "-"
-        if ours["reached"] and theirs["reached"]:
-            speed = f"{theirs['reached']['wall_s'] / ours['reached']['wall_s']:.1f}x"
-        say(f"| {seed} | {fmt_reached(ours)} | {fmt_reached(theirs)} | {speed} |")
+        mine = [ours_time_to_return(cfg, seed, args) for cfg in cfgs]
+        ours_all += list(zip(names, mine, strict=True))
+        cells = [str(seed)] + [fmt_reached(m) for m in mine]
+        if not args.no_sb3:
+            theirs = sb3(
+                args,
+                "time-to-return",
+                "--seed",
+                str(seed),
+                "--max-steps",
+                str(args.max_steps),
+                "--eval-every",
+                str(args.eval_every),
+                "--eval-episodes",
+                str(args.eval_episodes),
+                "--threshold",
+                str(args.threshold),
+                "--stop",
+            )
+            sb3_all.append(theirs)
+            cells.append(fmt_reached(theirs))
+            for m in mine:
+                if m["reached"] and theirs["reached"]:
+                    cells.append(f"{theirs['reached']['wall_s'] / m['reached']['wall_s']:.1f}x")
+                else:
+                    cells.append("-")
+        say("| " + " | ".join(cells) + " |")
     say("")
     say("Evaluation logs `[env steps, training wall s, return]`:\n")
-    for o in ours_all:
-        say(f"* jaxtrack seed {o['seed']}: `{o['log']}`")
+    for name, o in ours_all:
+        say(f"* {name} seed {o['seed']}: `{o['log']}`")
     for s in sb3_all:
         say(f"* SB3 seed {s['seed']}: `{s['log']}`")
     say("")
     if not args.no_sb3:
         err = gym_crosscheck(args)
         say(
-            "Dynamics cross-check: 64 episodes x 200 steps of random actions from random "
-            "states, our JAX Pendulum (float32) vs gymnasium Pendulum-v1 (float64): max "
-            f"|difference| over observations and rewards = {err:.2e}.\n"
+            "Dynamics cross-check: 12,800 gymnasium Pendulum-v1 steps (64 episodes of random "
+            "actions, some beyond the torque limit) replayed one by one from the same state "
+            "in our JAX Pendulum (float32 vs gymnasium's float64): max |difference| over "
+            f"observations and rewards = {err:.2e}.\n"
         )
+    say(
+        f"Load average (1 min) at start {load0[0]:.1f}, at end {os.getloadavg()[0]:.1f} on "
+        f"{os.cpu_count()} cores: other processes shared the machine when it was above that."
+    )
     report = "\n".join(lines)
     print(report)
     if args.out:

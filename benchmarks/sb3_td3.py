@@ -9,8 +9,8 @@ Modes:
                   ``--eval-episodes`` episodes reaches ``--threshold`` (evaluations every
                   ``--eval-every`` steps; their own time is excluded).
   updates         gradient updates per second of SB3 TD3 (batch 256, given net_arch).
-  trajectory      gymnasium Pendulum-v1 states for given initial states and actions, for the
-                  dynamics cross-check of our JAX pendulum.
+  trajectory      gymnasium Pendulum-v1 steps (state before, obs after, reward) for given
+                  initial states and actions, for the cross-check of our JAX pendulum.
 """
 
 from __future__ import annotations
@@ -115,8 +115,9 @@ def trajectory(args: argparse.Namespace) -> dict:
         env.state = np.array([th, thdot], dtype=np.float64)
         rows = []
         for a in actions:
+            before = [float(x) for x in env.state]
             obs, r, _, _, _ = env.step(np.array([2.0 * a], dtype=np.float32))
-            rows.append([float(x) for x in obs] + [float(r)])
+            rows.append(before + [float(x) for x in obs] + [float(r)])
         out.append(rows)
     return {"trajectories": out}
 

@@ -158,3 +158,20 @@ def test_checkpoint_from_another_config_is_rejected(tmp_path: Path) -> None:
         make_train(other, Pendulum()).train(
             jax.random.key(0), run_dir=run, resume=True, progress=False
         )
+
+
+def test_half_written_step_is_ignored_and_cleaned(tmp_path: Path) -> None:
+    # a kill while orbax writes leaves only its temporary directory; steps are renamed into
+    # place when complete, so the finished ones are untouched
+    cfg = tiny_config(total_steps=400)
+    run = tmp_path / "run"
+    trainer = make_train(cfg, Pendulum())
+    trainer.train(jax.random.key(0), run_dir=run, progress=False)
+    partial = run / "checkpoints" / "6.orbax-checkpoint-tmp-1700000000"
+    (partial / "state").mkdir(parents=True)
+    (partial / "state" / "junk").write_bytes(b"\0" * 100)
+    ckpt = Checkpointer(run, cfg)
+    assert ckpt.steps() == [2, 4]
+    assert not partial.exists()
+    step, _ = ckpt.restore_latest(trainer.init(jax.random.key(0)))
+    assert step == 4

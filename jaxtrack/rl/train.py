@@ -208,7 +208,8 @@ class Trainer:
         restores the newest valid checkpoint there (all of the state, so the run continues
         bit for bit) or starts afresh if there is none; without it an existing run in
         ``run_dir`` is an error. ``callback(state, row)`` runs after every chunk; if it
-        returns True, training stops early.
+        returns True, training stops early (``state`` is valid only during the call: its
+        buffers are donated to the next chunk).
         """
         cfg = self.config
         state = self.init(key)

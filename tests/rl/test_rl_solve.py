@@ -8,13 +8,14 @@ import pytest
 from jaxtrack.rl import Pendulum, TD3Config, evaluate, make_train
 
 # SPEC §8 / Table 2 defaults except the run length, the warm-up and the buffer (which
-# needs no more than the run's 20,000 transitions). One environment, one update per step.
+# needs no more than the run's 20,000 transitions). Two environments, one update per agent
+# step: 10,000 gradient updates. Seeds 0-3 reach about -130 to -160 (docs/RL.md).
 SOLVE = TD3Config(
-    num_envs=1,
+    num_envs=2,
     total_steps=20_000,
     learning_starts=1_000,
     buffer_size=20_000,
-    steps_per_chunk=2_000,
+    steps_per_chunk=1_000,
 )
 
 

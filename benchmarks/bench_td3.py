@@ -196,6 +196,13 @@ def main() -> None:
     p.add_argument("--num-envs", type=int, default=1)
     p.add_argument("--updates-per-step", type=int, default=1)
     p.add_argument("--learning-starts", type=int, default=1000)
+    p.add_argument(
+        "--torch-threads",
+        type=int,
+        default=1,
+        help="torch threads for the SB3 time-to-return runs (1 is the fastest here; 0: default)",
+    )
+    p.add_argument("--sb3-updates", type=int, default=1000)
     p.add_argument("--ours-hidden", nargs="+", default=["256,256", "64,64"])
     p.add_argument("--no-sb3", action="store_true")
     p.add_argument("--out", default=None)
@@ -220,8 +227,17 @@ def main() -> None:
     loop = bench_train_loop(2000)
     say(f"| jaxtrack TD3, training chunk (1 env step + 1 update) | 256-256 | {loop:.0f} |")
     if not args.no_sb3:
-        for arch in ([256, 256], [400, 300]):
-            r = sb3(args, "updates", "--updates", "2000", "--net-arch", *map(str, arch))
+        for arch, threads in (([256, 256], 0), ([256, 256], 1), ([400, 300], 1)):
+            r = sb3(
+                args,
+                "updates",
+                "--updates",
+                str(args.sb3_updates),
+                "--net-arch",
+                *map(str, arch),
+                "--torch-threads",
+                str(threads),
+            )
             say(
                 f"| Stable-Baselines3 {r['sb3']} TD3 (torch {r['torch']}, "
                 f"{r['torch_threads']} threads) | {arch[0]}-{arch[1]} | {r['updates_per_s']:.0f} |"
@@ -263,7 +279,9 @@ def main() -> None:
     )
     say(
         "* Stable-Baselines3: rl-baselines3-zoo's tuned TD3 hyper-parameters for Pendulum-v1 "
-        "(400-300, lr 1e-3, gamma 0.98, noise 0.1, learning_starts 10000, buffer 2e5).\n"
+        "(400-300, lr 1e-3, gamma 0.98, noise 0.1, learning_starts 10000, buffer 2e5), "
+        f"torch threads: {args.torch_threads or 'default'} (on this loaded 2-core machine one "
+        "thread is several times faster than torch's default of two, see the first table).\n"
     )
     head = ["seed", *names] + ([] if args.no_sb3 else ["Stable-Baselines3"])
     head += [] if args.no_sb3 else [f"speed-up, {n}" for n in names]

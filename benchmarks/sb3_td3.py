@@ -133,7 +133,10 @@ def main() -> None:
     p.add_argument("--stop", action="store_true", help="stop when the threshold is reached")
     p.add_argument("--updates", type=int, default=2000)
     p.add_argument("--net-arch", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--torch-threads", type=int, default=0, help="0: torch's default")
     args = p.parse_args()
+    if args.torch_threads > 0:
+        torch.set_num_threads(args.torch_threads)
     fn = {"time-to-return": time_to_return, "updates": updates, "trajectory": trajectory}
     result = fn[args.mode](args)
     result["torch_threads"] = torch.get_num_threads()

@@ -280,8 +280,8 @@ def main() -> None:
     say(
         "* Stable-Baselines3: rl-baselines3-zoo's tuned TD3 hyper-parameters for Pendulum-v1 "
         "(400-300, lr 1e-3, gamma 0.98, noise 0.1, learning_starts 10000, buffer 2e5), "
-        f"torch threads: {args.torch_threads or 'default'} (on this loaded 2-core machine one "
-        "thread is several times faster than torch's default of two, see the first table).\n"
+        f"torch threads: {args.torch_threads or 'default'} (see the first table for one thread "
+        "against torch's default).\n"
     )
     head = ["seed", *names] + ([] if args.no_sb3 else ["Stable-Baselines3"])
     head += [] if args.no_sb3 else [f"speed-up, {n}" for n in names]

@@ -92,14 +92,10 @@ def chattering(command: Array) -> Array:
     return jnp.sum(jnp.abs(jnp.diff(command[:, 1])))
 
 
-def lyapunov_candidate(error: Array, surface: Array) -> Array:
-    """Eq. 33 with ``P = I``, ``Q = I``: ``(|s|^2 + |e|^2)/2`` per sample."""
-    return 0.5 * (jnp.sum(surface**2, axis=-1) + jnp.sum(error**2, axis=-1))
-
-
 def lyapunov_decrease_fraction(value: Array, error: Array, bound: float) -> Array:
     """Fraction of samples outside the ball ``|e| > bound`` (the ultimate bound of
-    eq. 36) where ``V`` decreases to the next sample; NaN if never outside."""
+    eq. 36) where the Lyapunov values ``value`` (e.g. eq. 33 along a run) decrease to
+    the next sample; NaN if never outside."""
     outside = jnp.linalg.norm(error[:-1], axis=-1) > bound
     decreasing = jnp.diff(value) < 0
     count = jnp.sum(outside)

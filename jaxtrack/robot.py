@@ -114,25 +114,17 @@ def wrap_angle(angle: Array) -> Array:
 # --------------------------------------------------------------------------------------
 
 
-def saturate(robot: RobotParams, u: Array) -> Array:
-    """Eq. 11: ``|v| <= v_max``, ``|w| <= w_max``."""
-    return jnp.stack(_saturate(robot, u[..., 0], u[..., 1]), axis=-1)
-
-
-def rate_limit(robot: RobotParams, u: Array, u_prev: Array) -> Array:
-    """Eq. 12 in discrete time: each sample moves at most ``(a_max, alpha_max) * Ts``."""
-    return jnp.stack(
-        _rate_limit(robot, u[..., 0], u[..., 1], u_prev[..., 0], u_prev[..., 1]), axis=-1
-    )
-
-
 # Channel by channel on scalars: on XLA's CPU backend, clipping a stacked (robots, 2)
 # command against stacked limits cost a third of the whole rollout step.
-def _saturate(robot: RobotParams, v: Array, w: Array) -> tuple[Array, Array]:
+def saturate(robot: RobotParams, v: Array, w: Array) -> tuple[Array, Array]:
+    """Eq. 11: ``|v| <= v_max``, ``|w| <= w_max``."""
     return jnp.clip(v, -robot.v_max, robot.v_max), jnp.clip(w, -robot.w_max, robot.w_max)
 
 
-def _rate_limit(robot: RobotParams, v, w, v_prev, w_prev) -> tuple[Array, Array]:
+def rate_limit(
+    robot: RobotParams, v: Array, w: Array, v_prev: Array, w_prev: Array
+) -> tuple[Array, Array]:
+    """Eq. 12 in discrete time: each sample moves at most ``(a_max, alpha_max) * Ts``."""
     dv, dw = robot.a_max * robot.ts, robot.alpha_max * robot.ts
     return v_prev + jnp.clip(v - v_prev, -dv, dv), w_prev + jnp.clip(w - w_prev, -dw, dw)
 
@@ -168,7 +160,7 @@ def actuate(robot: RobotParams, state: ActuatorState, u_raw: Array) -> tuple[Arr
     ``u_prev`` is the limited command before the delay line, so the rate limit holds
     on what the robot receives whatever the latency.
     """
-    v, w = _rate_limit(robot, *_saturate(robot, u_raw[0], u_raw[1]), state.v_prev, state.w_prev)
+    v, w = rate_limit(robot, *saturate(robot, u_raw[0], u_raw[1]), state.v_prev, state.w_prev)
     u_limited = jnp.stack([v, w])
     if robot.latency_steps == 0:
         return u_limited, ActuatorState.create(u_limited, state.delay_line)

@@ -157,3 +157,25 @@ def test_results_do_not_depend_on_the_number_of_devices(tmp_path):
         )
         poses.append(np.load(out))
     np.testing.assert_allclose(poses[0], poses[1], rtol=1e-5, atol=1e-5)
+
+
+def test_observation_is_eq13_scaled_with_clipped_integrals():
+    from jaxtrack.references import ReferenceSample
+    from jaxtrack.tracking import ObservationScales, observation
+
+    robot = jt.RobotParams()
+    ref = ReferenceSample(*(jnp.float32(x) for x in (0.0, 0.0, 0.0, 0.13, -0.91, 0.25, 1.0)))
+    obs = observation(
+        jnp.array([0.03, -0.06, 0.1]),
+        jnp.array([0.3, 0.0, -0.5]),
+        jnp.array([0.5, -3.0, 0.2]),
+        ref,
+        robot,
+        ObservationScales(),
+    )
+    np.testing.assert_allclose(
+        obs,
+        [0.1, -0.2, 0.2, 1.0, 0.0, -0.5, 0.5, -1.0, 0.2, 0.5, -0.5, 0.5, 0.5],
+        rtol=1e-6,
+        atol=1e-7,
+    )

@@ -47,26 +47,20 @@ def sat(x: Array) -> Array:
     return jnp.clip(x, -1.0, 1.0)
 
 
-def equivalent_control(gains: SMCGains, error: Array, ref: ReferenceSample) -> Array:
-    """Eq. 27: ``u_eq = [v_d cos e3 + lambda1 e1, w_d + lambda2 e2]``."""
-    return jnp.stack(_equivalent(gains, error, ref))
-
-
-def _equivalent(gains: SMCGains, error: Array, ref: ReferenceSample) -> tuple[Array, Array]:
+def equivalent_control(gains: SMCGains, error: Array, ref: ReferenceSample) -> tuple[Array, Array]:
+    """Eq. 27: ``u_eq = (v_d cos e3 + lambda1 e1, w_d + lambda2 e2)``, per channel."""
     return (
         ref.v * jnp.cos(error[2]) + gains.lam[0] * error[0],
         ref.w + gains.lam[1] * error[1],
     )
 
 
-def _surface(gains: SMCGains, error: Array, v: Array, w: Array, ref: ReferenceSample):
+def sliding_surface(
+    gains: SMCGains, error: Array, v: Array, w: Array, ref: ReferenceSample
+) -> tuple[Array, Array]:
+    """Eq. 25, ``s = de + lambda e``, with ``de`` from eq. 7-8 at body velocity ``(v, w)``."""
     rates = error_rates(error, jnp.stack([v, w]), ref)
     return rates[0] + gains.lam[0] * error[0], rates[1] + gains.lam[1] * error[1]
-
-
-def sliding_surface(gains: SMCGains, error: Array, velocity: Array, ref: ReferenceSample) -> Array:
-    """Eq. 25, ``s = de + lambda e``, with ``de`` from eq. 7-8 at body velocity ``velocity``."""
-    return jnp.stack(_surface(gains, error, velocity[0], velocity[1], ref))
 
 
 def _switched(gains: SMCGains, v: Array, w: Array, s1: Array, s2: Array, sign: float) -> Array:
@@ -81,16 +75,16 @@ def _switched(gains: SMCGains, v: Array, w: Array, s1: Array, s2: Array, sign: f
 
 def smc_command(gains: SMCGains, error: Array, ref: ReferenceSample) -> Array:
     """The corrected SMC law (see the module docstring)."""
-    v_eq, w_eq = _equivalent(gains, error, ref)
-    return _switched(gains, v_eq, w_eq, *_surface(gains, error, v_eq, w_eq, ref), 1.0)
+    v_eq, w_eq = equivalent_control(gains, error, ref)
+    return _switched(gains, v_eq, w_eq, *sliding_surface(gains, error, v_eq, w_eq, ref), 1.0)
 
 
 def smc_literal_command(
     gains: SMCGains, error: Array, velocity: Array, ref: ReferenceSample
 ) -> Array:
     """Eq. 25-30 as printed, with the error rates from the measured ``velocity``."""
-    s1, s2 = _surface(gains, error, velocity[0], velocity[1], ref)
-    return _switched(gains, *_equivalent(gains, error, ref), s1, s2, -1.0)
+    s1, s2 = sliding_surface(gains, error, velocity[0], velocity[1], ref)
+    return _switched(gains, *equivalent_control(gains, error, ref), s1, s2, -1.0)
 
 
 def _apply_corrected(gains, state, measurement: Measurement, ref: ReferenceSample):

@@ -13,8 +13,8 @@ the Riccati equation is solved once, at construction, on a grid of operating poi
 (``v_d`` in [v_floor, 0.6] m/s, ``w_d`` in [-2, 2] rad/s, covering the paper's references)
 and ``K`` is interpolated bilinearly at every sample (points outside are clamped to the
 grid); the interpolation error is below 1e-3 relative (tests/test_controllers.py).
-``schedule="exact"`` solves the Riccati equation at every sample instead, about 60x
-slower per robot-step (the doubling iterations dominate).
+``schedule="exact"`` solves the Riccati equation at every sample instead, about 2x slower
+per robot-step (``benchmarks/bench_lqr_schedule.py``).
 
 For ``v_d -> 0`` the pair (A, B) loses stabilisability (``e2`` is uncontrollable at
 rest); the schedule uses ``max(v_d, v_floor)``.

@@ -102,7 +102,7 @@ def wrap_angle(angle: Array) -> Array:
 
     Computed as ``angle - 2 pi round(angle / 2 pi)`` (with -pi sent to pi), which equals
     SPEC §1's ``atan2(sin, cos)`` to float rounding but is exact for small angles and
-    about 10x cheaper on XLA's CPU backend, where ``atan2`` dominated the rollout step
+    much cheaper on XLA's CPU backend, where ``atan2`` dominated the rollout step
     (docs/PERFORMANCE.md). ``tests/test_robot.py`` checks it against ``atan2``.
     """
     wrapped = angle - 2 * jnp.pi * jnp.round(angle / (2 * jnp.pi))
@@ -115,7 +115,7 @@ def wrap_angle(angle: Array) -> Array:
 
 
 # Channel by channel on scalars: on XLA's CPU backend, clipping a stacked (robots, 2)
-# command against stacked limits cost a third of the whole rollout step.
+# command against stacked limits was a large share of the rollout step.
 def saturate(robot: RobotParams, v: Array, w: Array) -> tuple[Array, Array]:
     """Eq. 11: ``|v| <= v_max``, ``|w| <= w_max``."""
     return jnp.clip(v, -robot.v_max, robot.v_max), jnp.clip(w, -robot.w_max, robot.w_max)
@@ -214,8 +214,7 @@ class PlantState:
 
     Stored component by component as scalars and read as arrays through ``pose``,
     ``velocity``, ``loop_integral`` and ``last_command``: XLA's CPU backend carries and
-    fuses separate scalars much better than small stacked vectors, which doubled the
-    rollout's throughput (docs/PERFORMANCE.md). :meth:`update` writes the arrays back."""
+    fuses separate scalars much better than small stacked vectors (docs/PERFORMANCE.md). :meth:`update` writes the arrays back."""
 
     x: Array
     y: Array
@@ -344,7 +343,7 @@ def body_accelerations(
 
     The plant's hot path works on scalars (tuples), not stacked vectors: on XLA's CPU
     backend the ``(robots, 2)`` intermediates of a stacked form cost layout copies that
-    halved the rollout's throughput (docs/PERFORMANCE.md)."""
+    slowed the rollout (docs/PERFORMANCE.md)."""
     r, half, d = robot.wheel_radius, robot.half_track, robot.com_offset
     force = (tau[0] + tau[1]) / r - robot.b_v * v + load.force
     moment = half / r * (tau[0] - tau[1]) - robot.b_w * w + load.moment

@@ -214,7 +214,8 @@ class PlantState:
 
     Stored component by component as scalars and read as arrays through ``pose``,
     ``velocity``, ``loop_integral`` and ``last_command``: XLA's CPU backend carries and
-    fuses separate scalars much better than small stacked vectors (docs/PERFORMANCE.md). :meth:`update` writes the arrays back."""
+    fuses separate scalars much better than small stacked vectors (docs/PERFORMANCE.md).
+    :meth:`update` writes the arrays back."""
 
     x: Array
     y: Array

@@ -3,9 +3,10 @@
 Runs, in ONE process and on the same machine, the same jitted rollout (dynamic plant,
 feasible circle, nominal scenario, ``record=False``) with the frozen NNFZ
 (``adapt=False``), the adapting NNFZ with local RLS (the default) and with global RLS,
-and the SMC for reference; each timed as the best of ``--repeats`` runs after a warm-up
-(compile) run; and the accuracy of the two RLS forms (teacher error and tracking RMSE
-on both feasible references, 8 robots from random offsets). Prints Markdown tables and
+and the SMC for reference; each compiled once, then timed as the best of ``--repeats``
+rounds in which every row runs once in turn; and the accuracy of the two RLS forms
+(teacher error and tracking RMSE on both feasible references, 8 robots from random
+offsets). Prints Markdown tables and
 the command.
 
     PYTHONPATH=. python benchmarks/bench_anfis.py --robots 4096 --duration 1
@@ -14,10 +15,13 @@ the command.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import platform
 import sys
 import time
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -50,17 +54,19 @@ def state_bytes(controller) -> int:
     return int(sum(np.asarray(x).nbytes for x in jax.tree_util.tree_leaves(state)))
 
 
-def time_rollout(controller, reference, robots: int, duration: float, repeats: int) -> float:
-    run = lambda: jt.simulate(  # noqa: E731
-        controller, reference, duration=duration, robots=robots, record=False
-    )
-    jax.block_until_ready(run())
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
+def interleaved_times(runs: dict[str, Callable[[], Any]], repeats: int) -> dict[str, list[float]]:
+    """Wall times of ``repeats`` rounds after one compile call of each run; each round
+    calls every run once in turn, so all rows see the same machine load (the machine may
+    be shared: timing one row's repeats after another's lets load bursts skew ratios)."""
+    for run in runs.values():
         jax.block_until_ready(run())
-        best = min(best, time.perf_counter() - start)
-    return best
+    times: dict[str, list[float]] = {name: [] for name in runs}
+    for _ in range(repeats):
+        for name, run in runs.items():
+            start = time.perf_counter()
+            jax.block_until_ready(run())
+            times[name].append(time.perf_counter() - start)
+    return times
 
 
 def accuracy_table(robots: int = 8, duration: float = 30.0) -> None:
@@ -110,23 +116,33 @@ def main(argv: list[str] | None = None) -> None:
     )
     print(
         f"Rollouts of {steps} steps (dynamic plant, feasible circle, record=False), best of "
-        f"{args.repeats} after a compile run; jax {jax.__version__}, "
+        f"{args.repeats} interleaved rounds after a compile run; {jax.device_count()} XLA "
+        f"device(s); jax {jax.__version__}, "
         f"{jax.devices()[0].device_kind}, {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} CPUs\n"
     )
     print("| robots | controller | rollout (s) | us per robot-step | x frozen | state per robot |")
     print("|---:|---|---:|---:|---:|---:|")
     for robots in args.robots:
-        results = []
+        runs = {
+            name: functools.partial(
+                jt.simulate,
+                controller,
+                reference,
+                duration=args.duration,
+                robots=robots,
+                record=False,
+            )
+            for name, controller in rows
+        }
+        best = {name: min(t) for name, t in interleaved_times(runs, args.repeats).items()}
+        frozen = best[rows[1][0]]
         for name, controller in rows:
-            seconds = time_rollout(controller, reference, robots, args.duration, args.repeats)
-            results.append((name, seconds, state_bytes(controller)))
-        frozen = results[1][1]
-        for name, seconds, nbytes in results:
+            seconds = best[name]
             per_step = seconds / (robots * steps) * 1e6
             print(
                 f"| {robots} | {name} | {seconds:.3f} | {per_step:.3f} | "
-                f"{seconds / frozen:.2f} | {nbytes / 1024:.1f} KiB |",
+                f"{seconds / frozen:.2f} | {state_bytes(controller) / 1024:.1f} KiB |",
                 flush=True,
             )
     if not args.no_accuracy:

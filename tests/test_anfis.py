@@ -269,6 +269,42 @@ def test_local_rls_single_rule_equals_global_rls():
         np.testing.assert_allclose(anfis.unpack_symmetric(packed)[:, :, 0], p, rtol=1e-9)
 
 
+def test_local_rls_matches_matrix_algebra_with_the_trace_bound_active():
+    """Many rules with random weights, the trace bound binding for some: the packed,
+    one-pass local update equals the textbook 4 x 4 matrix algebra written in NumPy
+    (gain, update, divide by lambda, then scale to the trace bound)."""
+    rng = np.random.default_rng(8)
+    rules, forgetting, p_max = 12, 0.9, 3.0
+    a = rng.normal(size=(rules, 4, 4))
+    p = np.einsum("rij,rkj->rik", a, a) + 0.5 * np.eye(4)  # SPD, traces around 4-30
+    theta = rng.normal(size=(rules, 4))
+    wbar = rng.dirichlet(np.ones(rules))
+    phi = np.r_[1.0, rng.normal(size=3)]
+    target = rng.normal()
+    expected_theta, expected_p = [], []
+    for j in range(rules):
+        p_phi = p[j] @ phi
+        gain = wbar[j] * p_phi / (forgetting + wbar[j] * phi @ p_phi)
+        expected_theta.append(theta[j] + gain * (target - theta[j] @ phi))
+        q = (p[j] - np.outer(gain, p_phi)) / forgetting
+        expected_p.append(q * min(1.0, 4 * p_max / np.trace(q)))
+    with jax.enable_x64(True):
+        consequents, packed = anfis.rls_local_update(
+            tuple(jnp.asarray(theta[:, i]) for i in range(4)),
+            anfis.pack_symmetric(jnp.asarray(np.moveaxis(p, 0, -1))),
+            jnp.asarray(wbar),
+            jnp.asarray(phi),
+            jnp.asarray(target),
+            forgetting,
+            p_max,
+        )
+        got_p = np.moveaxis(np.asarray(anfis.unpack_symmetric(packed)), -1, 0)
+    np.testing.assert_allclose(np.stack(consequents, -1), expected_theta, rtol=1e-10)
+    np.testing.assert_allclose(got_p, expected_p, rtol=1e-10, atol=1e-12)
+    traces = np.trace(got_p, axis1=1, axis2=2)
+    assert np.sum(np.isclose(traces, 4 * p_max)) >= 3, traces  # the bound binds for several
+
+
 def test_learning_rate_schedule_eq24_and_premise_step():
     k = jnp.array([0, 1, 4, 100, 10_000])
     np.testing.assert_allclose(

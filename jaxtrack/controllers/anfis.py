@@ -52,9 +52,10 @@ Learning
   state per robot) and ``"global"`` (one covariance over all ``4 R`` consequents of a
   channel: exact RLS of the global output; 79 KiB per robot, O((4R)^2) per step). Both
   bound the covariance trace at ``p_max`` per parameter against wind-up in directions
-  the data do not excite. Global RLS follows its teacher more closely, but costs about
-  10x the local form per robot-step and makes no difference to tracking; so local is
-  the default (docs/NNFZ.md has the measured numbers).
+  the data do not excite. Global RLS follows its teacher more closely, but costs 13x
+  (64 robots) to 96x (4096 robots) the local form per robot-step and makes no
+  difference to tracking; so local is the default (docs/NNFZ.md has the measured
+  numbers, from ``benchmarks/bench_anfis.py``).
 """
 
 from __future__ import annotations
@@ -510,18 +511,23 @@ def rls_local_update(
     Layout: ``consequents`` is 4 arrays (coefficient ``i`` of every rule) and ``p`` the 10
     upper-triangle entries of every rule's symmetric covariance (:data:`PACKED`), each
     of shape ``wbar.shape = (..., R)``; ``target`` has shape ``(...)``. So the 4 x 4
-    algebra unrolls into fused elementwise code over rules (and channels), about 4x
-    faster on the CPU backend than batched 4 x 4 products or stacked arrays, and every
-    ``P_j`` stays exactly symmetric in 10 numbers instead of 16."""
+    algebra unrolls into fused elementwise code over rules (and channels), faster on
+    the CPU backend than batched 4 x 4 products or stacked arrays, and every ``P_j``
+    stays exactly symmetric in 10 numbers instead of 16.
+
+    The trace bound and ``1 / lambda`` are folded into one factor computed from the
+    trace of the update (``trace(P_j - K_j phi' P_j) = sum_i P_ii - s_j (P_j phi)_i^2``
+    with ``K_j = s_j P_j phi``), so each covariance entry is written in a single pass."""
     n = phi.shape[0]
     p_phi = [sum(p[_packed(i, j)] * phi[j] for j in range(n)) for i in range(n)]  # P_j phi
     scale = wbar / (forgetting + wbar * sum(p_phi[i] * phi[i] for i in range(n)))
-    gain = [scale * p_phi[i] for i in range(n)]
     error = jnp.asarray(target)[..., None] - _combine(consequents, phi)
-    consequents = tuple(consequents[i] + gain[i] * error for i in range(n))
-    p = [(p[_packed(i, j)] - gain[i] * p_phi[j]) / forgetting for i, j in PACKED]
-    bound = jnp.minimum(1.0, n * p_max / sum(p[_packed(i, i)] for i in range(n)))
-    return consequents, tuple(entry * bound for entry in p)
+    consequents = tuple(consequents[i] + (scale * error) * p_phi[i] for i in range(n))
+    trace = sum(p[_packed(i, i)] for i in range(n)) - scale * sum(q * q for q in p_phi)
+    factor = jnp.minimum(1.0 / forgetting, n * p_max / trace)
+    scale = factor * scale
+    p = tuple(factor * p[_packed(i, j)] - scale * p_phi[i] * p_phi[j] for i, j in PACKED)
+    return consequents, p
 
 
 @struct.dataclass
@@ -577,6 +583,18 @@ def nnfz_init(params: NNFZParams, key: Array) -> NNFZState | tuple:
     )
 
 
+def _marginal(grid: Array, axis: int) -> Array:
+    """Sum of ``grid`` over every axis but ``axis``, as unrolled adds of slices (on the
+    CPU backend, faster than a library reduction over these short axes:
+    ``benchmarks/bench_anfis_variants.py``)."""
+    for a in reversed(range(grid.ndim)):
+        if a != axis:
+            grid = sum(
+                jax.lax.index_in_dim(grid, k, a, keepdims=False) for k in range(grid.shape[a])
+            )
+    return grid
+
+
 def _channel_premise_gradient(
     centres: Array,
     log_widths: Array,
@@ -600,10 +618,7 @@ def _channel_premise_gradient(
     f = _combine(consequents, phi)
     y = jnp.sum(wbar * f)
     g = (-(target - y) * wbar * (f - y)).reshape((centres.shape[1],) * centres.shape[0])
-    n_in = centres.shape[0]
-    d_log_mu = jnp.stack(
-        [jnp.sum(g, axis=tuple(a for a in range(n_in) if a != i)) for i in range(n_in)]
-    )
+    d_log_mu = jnp.stack([_marginal(g, i) for i in range(centres.shape[0])])
     return y, wbar, d_log_mu * offset * inv_var, d_log_mu * offset**2 * inv_var
 
 

@@ -1,0 +1,112 @@
+"""Implementation choices of the NNFZ online step, timed against each other in one run.
+
+The adapting NNFZ rollout (dynamic plant, feasible circle, ``record=False``) with the
+library's online step and with the alternatives it replaced, each compiled once and
+then timed in interleaved repeats (best and median), beside the frozen NNFZ:
+
+* ``library``: :func:`jaxtrack.controllers.anfis.rls_local_update` with the trace bound
+  and ``1 / lambda`` folded into one factor, and the premise gradient's grid marginals
+  as unrolled adds of slices;
+* ``two-pass RLS``: the covariance divided by ``lambda`` in one pass, then scaled by the
+  trace bound in a second;
+* ``reduction marginals``: the grid marginals as ``jnp.sum`` over axes.
+
+    PYTHONPATH=. python benchmarks/bench_anfis_variants.py --robots 4096
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import functools
+import sys
+from unittest import mock
+
+import jax
+import jax.numpy as jnp
+from bench_anfis import interleaved_times  # benchmarks/ is the script's directory
+
+import jaxtrack as jt
+from jaxtrack.controllers import anfis
+from jaxtrack.controllers.base import Controller
+
+
+def two_pass_rls(consequents, p, wbar, phi, target, forgetting, p_max):
+    """The local RLS update as first written: ``(P - K phi' P) / lambda``, then the
+    trace bound in a second pass over the covariance entries."""
+    n = phi.shape[0]
+    packed = anfis._packed
+    p_phi = [sum(p[packed(i, j)] * phi[j] for j in range(n)) for i in range(n)]
+    scale = wbar / (forgetting + wbar * sum(p_phi[i] * phi[i] for i in range(n)))
+    gain = [scale * p_phi[i] for i in range(n)]
+    error = jnp.asarray(target)[..., None] - anfis._combine(consequents, phi)
+    consequents = tuple(consequents[i] + gain[i] * error for i in range(n))
+    p = [(p[packed(i, j)] - gain[i] * p_phi[j]) / forgetting for i, j in anfis.PACKED]
+    bound = jnp.minimum(1.0, n * p_max / sum(p[packed(i, i)] for i in range(n)))
+    return consequents, tuple(entry * bound for entry in p)
+
+
+def reduction_marginal(grid, axis):
+    """The grid marginal as a library reduction over the other axes."""
+    return jnp.sum(grid, axis=tuple(a for a in range(grid.ndim) if a != axis))
+
+
+VARIANTS = {
+    "library": {},
+    "two-pass RLS": {"rls_local_update": two_pass_rls},
+    "reduction marginals": {"_marginal": reduction_marginal},
+}
+
+
+def compiled_rollout(controller, reference, robots, steps, patches):
+    """A rollout function compiled (first call) with ``patches`` applied to the anfis
+    module while it is traced; a fresh ``apply_fn`` object per variant gives it its own
+    compilation."""
+    apply_fn = functools.partial(anfis.nnfz_apply)
+    variant = Controller(controller.params, controller.init_fn, apply_fn, controller.name)
+
+    def run():
+        return jt.simulate(variant, reference, duration=steps * 0.01, robots=robots, record=False)
+
+    with contextlib.ExitStack() as stack:
+        for name, replacement in patches.items():
+            stack.enter_context(mock.patch.object(anfis, name, replacement))
+        jax.block_until_ready(run())
+    return run
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--robots", type=int, default=4096)
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--repeats", type=int, default=7)
+    args = parser.parse_args(argv)
+    reference = jt.references.feasible_variant(jt.references.circle())
+    frozen = anfis.nnfz(adapt=False)
+    adapting = anfis.nnfz()
+    runs = {"NNFZ frozen": compiled_rollout(frozen, reference, args.robots, args.steps, {})}
+    for name, patches in VARIANTS.items():
+        runs[f"adapting, {name}"] = compiled_rollout(
+            adapting, reference, args.robots, args.steps, patches
+        )
+    times = interleaved_times(runs, args.repeats)
+    frozen_best = min(times["NNFZ frozen"])
+    print(
+        f"{args.robots} robots x {args.steps} steps, {jax.device_count()} XLA device(s), "
+        f"{args.repeats} interleaved repeats after a compile run\n"
+    )
+    print("| rollout | best ms/step | median ms/step | best x frozen |")
+    print("|---|---:|---:|---:|")
+    for name, samples in times.items():
+        samples = sorted(samples)
+        print(
+            f"| {name} | {samples[0] / args.steps * 1e3:.3f} | "
+            f"{samples[len(samples) // 2] / args.steps * 1e3:.3f} | "
+            f"{samples[0] / frozen_best:.2f} |"
+        )
+    command = "PYTHONPATH=. python benchmarks/bench_anfis_variants.py"
+    print(f"\nCommand: `{' '.join([command, *(sys.argv[1:] if argv is None else argv)])}`")
+
+
+if __name__ == "__main__":
+    main()

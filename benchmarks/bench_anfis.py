@@ -6,8 +6,7 @@ feasible circle, nominal scenario, ``record=False``) with the frozen NNFZ
 and the SMC for reference; each compiled once, then timed as the best of ``--repeats``
 rounds in which every row runs once in turn; and the accuracy of the two RLS forms
 (teacher error and tracking RMSE on both feasible references, 8 robots from random
-offsets). Prints Markdown tables and
-the command.
+offsets). Prints Markdown tables and the command.
 
     PYTHONPATH=. python benchmarks/bench_anfis.py --robots 4096 --duration 1
 """

@@ -516,7 +516,7 @@ def rls_local_update(
     stays exactly symmetric in 10 numbers instead of 16.
 
     The trace bound and ``1 / lambda`` are folded into one factor computed from the
-    trace of the update (``trace(P_j - K_j phi' P_j) = sum_i P_ii - s_j (P_j phi)_i^2``
+    trace of the update (``trace(P_j - K_j phi' P_j) = sum_i (P_ii - s_j (P_j phi)_i^2)``
     with ``K_j = s_j P_j phi``), so each covariance entry is written in a single pass."""
     n = phi.shape[0]
     p_phi = [sum(p[_packed(i, j)] * phi[j] for j in range(n)) for i in range(n)]  # P_j phi
@@ -525,8 +525,8 @@ def rls_local_update(
     consequents = tuple(consequents[i] + (scale * error) * p_phi[i] for i in range(n))
     trace = sum(p[_packed(i, i)] for i in range(n)) - scale * sum(q * q for q in p_phi)
     factor = jnp.minimum(1.0 / forgetting, n * p_max / trace)
-    scale = factor * scale
-    p = tuple(factor * p[_packed(i, j)] - scale * p_phi[i] * p_phi[j] for i, j in PACKED)
+    outer = factor * scale  # P_new = factor P - outer (P phi)(P phi)'
+    p = tuple(factor * p[_packed(i, j)] - outer * p_phi[i] * p_phi[j] for i, j in PACKED)
     return consequents, p
 
 

@@ -200,7 +200,8 @@ def main() -> None:
         "--torch-threads",
         type=int,
         default=1,
-        help="torch threads for the SB3 time-to-return runs (1 is the fastest here; 0: default)",
+        help="torch threads for the SB3 time-to-return runs (0: torch's default; "
+        "docs/PERFORMANCE_RL.md compares 1 and the default)",
     )
     p.add_argument("--sb3-updates", type=int, default=1000)
     p.add_argument("--ours-hidden", nargs="+", default=["256,256", "64,64"])

@@ -34,7 +34,7 @@ from jaxtrack.controllers.base import Controller
 def state_floor(controller: Controller) -> Controller:
     """The frozen NNFZ's command, but carrying the adapting ``controller``'s state and
     rewriting every leaf each step (``x -> 0.999 x``) with no RLS or gradient math: the
-    cost floor of moving that state through the rollout (scan carry, NaN freeze)."""
+    cost floor of carrying that state through the rollout's time scan."""
     frozen = nnfz(adapt=False)
 
     def apply(params, state, measurement, ref):

@@ -9,7 +9,11 @@ then timed in interleaved repeats (best and median), beside the frozen NNFZ:
   as unrolled adds of slices;
 * ``two-pass RLS``: the covariance divided by ``lambda`` in one pass, then scaled by the
   trace bound in a second;
-* ``reduction marginals``: the grid marginals as ``jnp.sum`` over axes.
+* ``reduction marginals``: the grid marginals as ``jnp.sum`` over axes;
+* ``first implementation (both)``: both of the above, the online step as first written.
+
+Set ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` to shard the robots over two
+XLA devices.
 
     PYTHONPATH=. python benchmarks/bench_anfis_variants.py --robots 4096
 """
@@ -55,6 +59,10 @@ VARIANTS = {
     "library": {},
     "two-pass RLS": {"rls_local_update": two_pass_rls},
     "reduction marginals": {"_marginal": reduction_marginal},
+    "first implementation (both)": {
+        "rls_local_update": two_pass_rls,
+        "_marginal": reduction_marginal,
+    },
 }
 
 

@@ -277,6 +277,7 @@ def test_local_rls_matches_matrix_algebra_with_the_trace_bound_active():
     rules, forgetting, p_max = 12, 0.9, 3.0
     a = rng.normal(size=(rules, 4, 4))
     p = np.einsum("rij,rkj->rik", a, a) + 0.5 * np.eye(4)  # SPD, traces around 4-30
+    p[: rules // 2] *= 0.1  # half the rules well inside the bound: the 1/lambda branch
     theta = rng.normal(size=(rules, 4))
     wbar = rng.dirichlet(np.ones(rules))
     phi = np.r_[1.0, rng.normal(size=3)]
@@ -303,6 +304,7 @@ def test_local_rls_matches_matrix_algebra_with_the_trace_bound_active():
     np.testing.assert_allclose(got_p, expected_p, rtol=1e-10, atol=1e-12)
     traces = np.trace(got_p, axis1=1, axis2=2)
     assert np.sum(np.isclose(traces, 4 * p_max)) >= 3, traces  # the bound binds for several
+    assert np.sum(traces < 0.9 * 4 * p_max) >= 3, traces  # and is slack for several
 
 
 def test_learning_rate_schedule_eq24_and_premise_step():

@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import functools
 import math
+import operator
 from collections.abc import Sequence
 from typing import Any
 
@@ -589,9 +590,10 @@ def _marginal(grid: Array, axis: int) -> Array:
     ``benchmarks/bench_anfis_variants.py``)."""
     for a in reversed(range(grid.ndim)):
         if a != axis:
-            grid = sum(
+            slices = [
                 jax.lax.index_in_dim(grid, k, a, keepdims=False) for k in range(grid.shape[a])
-            )
+            ]
+            grid = functools.reduce(operator.add, slices)
     return grid
 
 

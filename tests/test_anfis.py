@@ -270,7 +270,8 @@ def test_local_rls_single_rule_equals_global_rls():
 
 
 def test_local_rls_matches_matrix_algebra_with_the_trace_bound_active():
-    """Many rules with random weights, the trace bound binding for some: the packed,
+    """Many rules with random weights, the trace bound binding for some and slack for
+    others: the packed,
     one-pass local update equals the textbook 4 x 4 matrix algebra written in NumPy
     (gain, update, divide by lambda, then scale to the trace bound)."""
     rng = np.random.default_rng(8)

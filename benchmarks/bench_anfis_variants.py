@@ -10,7 +10,13 @@ then timed in interleaved repeats (best and median), beside the frozen NNFZ:
 * ``two-pass RLS``: the covariance divided by ``lambda`` in one pass, then scaled by the
   trace bound in a second;
 * ``reduction marginals``: the grid marginals as ``jnp.sum`` over axes;
-* ``first implementation (both)``: both of the above, the online step as first written.
+* ``first implementation (both)``: both of the above, the online step as first written;
+
+and two parts of the library step alone, to show where its cost lies:
+
+* ``consequents only``: the forward pass and the RLS on the consequents, premises held;
+* ``premises only``: the premise gradient step, consequents and covariances held (carried
+  through the scan untouched).
 
 Set ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` to shard the robots over two
 XLA devices.
@@ -28,7 +34,10 @@ from unittest import mock
 
 import jax
 import jax.numpy as jnp
-from bench_anfis import interleaved_times  # benchmarks/ is the script's directory
+from bench_anfis import (  # benchmarks/ is the script's directory
+    interleaved_times,
+    reproducing_command,
+)
 
 import jaxtrack as jt
 from jaxtrack.controllers import anfis
@@ -55,6 +64,24 @@ def reduction_marginal(grid, axis):
     return jnp.sum(grid, axis=tuple(a for a in range(grid.ndim) if a != axis))
 
 
+def consequents_only(params, state, x, target):
+    """The online step without the premise update: forward pass, then RLS."""
+    y, wbar = anfis.anfis_forward(
+        state.premise, state.consequents, x, params.rules, coefficient_axis=None
+    )
+    consequents, covariance = anfis.consequent_step(
+        params, state.consequents, state.covariance, wbar, anfis.regressor(x), target
+    )
+    return y, state.replace(consequents=consequents, covariance=covariance, k=state.k + 1)
+
+
+def premises_only(params, state, x, target):
+    """The online step without the RLS: the premise gradient step alone."""
+    y, _, grad = anfis.premise_gradient(state.premise, state.consequents, x, target, params.rules)
+    premise = anfis.premise_step(params, state.premise, grad, state.k)
+    return y, state.replace(premise=premise, k=state.k + 1)
+
+
 VARIANTS = {
     "library": {},
     "two-pass RLS": {"rls_local_update": two_pass_rls},
@@ -63,6 +90,8 @@ VARIANTS = {
         "rls_local_update": two_pass_rls,
         "_marginal": reduction_marginal,
     },
+    "consequents only": {"adapt_step": consequents_only},
+    "premises only": {"adapt_step": premises_only},
 }
 
 
@@ -112,8 +141,10 @@ def main(argv: list[str] | None = None) -> None:
             f"{samples[len(samples) // 2] / args.steps * 1e3:.3f} | "
             f"{samples[0] / frozen_best:.2f} |"
         )
-    command = "PYTHONPATH=. python benchmarks/bench_anfis_variants.py"
-    print(f"\nCommand: `{' '.join([command, *(sys.argv[1:] if argv is None else argv)])}`")
+    command = reproducing_command(
+        "benchmarks/bench_anfis_variants.py", sys.argv[1:] if argv is None else argv
+    )
+    print(f"\nCommand: `{command}`")
 
 
 if __name__ == "__main__":

@@ -642,32 +642,49 @@ def premise_gradient(
     return y, wbar, Premise(centres=d_centres, log_widths=d_log_widths)
 
 
+def consequent_step(
+    params: NNFZParams,
+    consequents: tuple[Array, ...],
+    covariance: Any,
+    wbar: Array,
+    phi: Array,
+    target: Array,
+) -> tuple[tuple[Array, ...], Any]:
+    """RLS with forgetting on the consequents (the premises fixed), in the form
+    ``params.rls`` names: :func:`rls_local_update` or :func:`rls_global_update`."""
+    if params.rls == "local":
+        return rls_local_update(
+            consequents, covariance, wbar, phi, target, params.forgetting, params.p_max
+        )
+    psi = (phi[None, :, None] * wbar[:, None, :]).reshape(N_CHANNELS, -1)
+    update = functools.partial(rls_global_update, forgetting=params.forgetting, p_max=params.p_max)
+    theta = jnp.stack(consequents, axis=1).reshape(N_CHANNELS, -1)
+    theta, covariance = jax.vmap(update)(theta, covariance, psi, target)
+    theta = theta.reshape(N_CHANNELS, 4, params.rules.n_rules)
+    return tuple(theta[:, i] for i in range(4)), covariance
+
+
+def premise_step(params: NNFZParams, premise: Premise, grad: Premise, k: Array) -> Premise:
+    """Eq. 22 with the rate of eq. 24: ``premise -= eta(k) dE/dpremise``, widths floored."""
+    eta = learning_rate(k, params.eta0, params.beta)
+    return _floor_widths(jax.tree_util.tree_map(lambda p, g: p - eta * g, premise, grad))
+
+
 def adapt_step(
     params: NNFZParams, state: NNFZState, x: Array, target: Array
 ) -> tuple[Array, NNFZState]:
     """One online step: the a-priori output ``y`` (2,) with the current parameters, then
     RLS on the consequents and ``premise -= eta(k) dE/dpremise`` (eq. 22-24) with
     ``E = 1/2 |target - y|^2``."""
-    rules = params.rules
-    y, wbar, grad = premise_gradient(state.premise, state.consequents, x, target, rules)
-    phi = regressor(x)
-    if params.rls == "local":
-        consequents, covariance = rls_local_update(
-            state.consequents, state.covariance, wbar, phi, target, params.forgetting, params.p_max
-        )
-    else:
-        psi = (phi[None, :, None] * wbar[:, None, :]).reshape(N_CHANNELS, -1)
-        update = functools.partial(
-            rls_global_update, forgetting=params.forgetting, p_max=params.p_max
-        )
-        theta = jnp.stack(state.consequents, axis=1).reshape(N_CHANNELS, -1)
-        theta, covariance = jax.vmap(update)(theta, state.covariance, psi, target)
-        theta = theta.reshape(N_CHANNELS, 4, rules.n_rules)
-        consequents = tuple(theta[:, i] for i in range(4))
-    eta = learning_rate(state.k, params.eta0, params.beta)
-    premise = _floor_widths(jax.tree_util.tree_map(lambda p, g: p - eta * g, state.premise, grad))
+    y, wbar, grad = premise_gradient(state.premise, state.consequents, x, target, params.rules)
+    consequents, covariance = consequent_step(
+        params, state.consequents, state.covariance, wbar, regressor(x), target
+    )
     return y, NNFZState(
-        premise=premise, consequents=consequents, covariance=covariance, k=state.k + 1
+        premise=premise_step(params, state.premise, grad, state.k),
+        consequents=consequents,
+        covariance=covariance,
+        k=state.k + 1,
     )
 
 

@@ -68,6 +68,14 @@ def interleaved_times(runs: dict[str, Callable[[], Any]], repeats: int) -> dict[
     return times
 
 
+def reproducing_command(script: str, args: list[str]) -> str:
+    """The shell command that reruns ``script`` with ``args``, with ``XLA_FLAGS`` in front
+    when it is set (it changes the device count, and so the numbers)."""
+    flags = os.environ.get("XLA_FLAGS")
+    prefix = f"XLA_FLAGS={flags} " if flags else ""
+    return " ".join([f"{prefix}PYTHONPATH=. python {script}", *args])
+
+
 def accuracy_table(robots: int = 8, duration: float = 30.0) -> None:
     """Teacher error |u_SMC - u_NNFZ| in the last third and RMSE, local vs global RLS."""
     print(
@@ -100,6 +108,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--duration", type=float, default=1.0, help="simulated seconds")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-accuracy", action="store_true", help="skip the accuracy table")
+    parser.add_argument(
+        "--no-global", action="store_true", help="skip the global-RLS row (most of the run time)"
+    )
     args = parser.parse_args(argv)
     reference = jt.references.feasible_variant(jt.references.circle())
     steps = int(round(args.duration / jt.RobotParams().ts))
@@ -108,20 +119,26 @@ def main(argv: list[str] | None = None) -> None:
         ("NNFZ frozen (adapt=False)", nnfz(adapt=False)),
         ("state floor: local-RLS state rewritten, no math", state_floor(nnfz(rls="local"))),
         ("NNFZ adapting, local RLS (default)", nnfz(rls="local")),
-        ("NNFZ adapting, global RLS", nnfz(rls="global")),
     ]
-    command = "PYTHONPATH=. python benchmarks/bench_anfis.py " + " ".join(
-        sys.argv[1:] if argv is None else argv
+    if not args.no_global:
+        rows.append(("NNFZ adapting, global RLS", nnfz(rls="global")))
+    command = reproducing_command(
+        "benchmarks/bench_anfis.py", sys.argv[1:] if argv is None else argv
     )
     print(
         f"Rollouts of {steps} steps (dynamic plant, feasible circle, record=False), best of "
-        f"{args.repeats} interleaved rounds after a compile run; {jax.device_count()} XLA "
+        f'{args.repeats} interleaved rounds after a compile run ("x frozen": ratio of the '
+        'best times; "per round": median and range over the rounds of the ratio to the '
+        f"frozen rollout timed in the same round); {jax.device_count()} XLA "
         f"device(s); jax {jax.__version__}, "
         f"{jax.devices()[0].device_kind}, {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} CPUs\n"
     )
-    print("| robots | controller | rollout (s) | us per robot-step | x frozen | state per robot |")
-    print("|---:|---|---:|---:|---:|---:|")
+    print(
+        "| robots | controller | rollout (s) | us per robot-step | x frozen | "
+        "x frozen per round | state per robot |"
+    )
+    print("|---:|---|---:|---:|---:|---:|---:|")
     for robots in args.robots:
         runs = {
             name: functools.partial(
@@ -134,14 +151,17 @@ def main(argv: list[str] | None = None) -> None:
             )
             for name, controller in rows
         }
-        best = {name: min(t) for name, t in interleaved_times(runs, args.repeats).items()}
-        frozen = best[rows[1][0]]
+        times = interleaved_times(runs, args.repeats)
+        frozen = np.asarray(times[rows[1][0]])
         for name, controller in rows:
-            seconds = best[name]
+            seconds = min(times[name])
             per_step = seconds / (robots * steps) * 1e6
+            paired = np.asarray(times[name]) / frozen
             print(
                 f"| {robots} | {name} | {seconds:.3f} | {per_step:.3f} | "
-                f"{seconds / frozen:.2f} | {state_bytes(controller) / 1024:.1f} KiB |",
+                f"{seconds / frozen.min():.2f} | {np.median(paired):.2f} "
+                f"({paired.min():.2f}-{paired.max():.2f}) | "
+                f"{state_bytes(controller) / 1024:.1f} KiB |",
                 flush=True,
             )
     if not args.no_accuracy:

@@ -16,7 +16,15 @@ and two parts of the library step alone, to show where its cost lies:
 
 * ``consequents only``: the forward pass and the RLS on the consequents, premises held;
 * ``premises only``: the premise gradient step, consequents and covariances held (carried
-  through the scan untouched).
+  through the scan untouched);
+
+and two simplifications of the algorithm that the library does not offer, to show what
+changing it would buy:
+
+* ``what-if: diagonal covariance``: each rule's covariance kept diagonal (4 entries
+  updated instead of 10);
+* ``what-if: covariance never updated``: the consequents' RLS step with the covariance
+  held at its initial value, the floor of any simplification of the covariance update.
 
 Set ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` to shard the robots over two
 XLA devices.
@@ -44,19 +52,52 @@ from jaxtrack.controllers import anfis
 from jaxtrack.controllers.base import Controller
 
 
+def _p_phi(p, phi):
+    """``P_j phi`` from the packed covariance entries, per coefficient."""
+    n = phi.shape[0]
+    return [sum(p[anfis._packed(i, j)] * phi[j] for j in range(n)) for i in range(n)]
+
+
+def _consequent_update(consequents, p_phi, wbar, phi, target, forgetting):
+    """The local RLS update of the consequents given ``P_j phi``; returns them and
+    ``s_j = wbar_j / (lambda + wbar_j phi' P_j phi)`` (the gain is ``s_j P_j phi``)."""
+    n = phi.shape[0]
+    scale = wbar / (forgetting + wbar * sum(p_phi[i] * phi[i] for i in range(n)))
+    error = jnp.asarray(target)[..., None] - anfis._combine(consequents, phi)
+    return tuple(consequents[i] + (scale * error) * p_phi[i] for i in range(n)), scale
+
+
 def two_pass_rls(consequents, p, wbar, phi, target, forgetting, p_max):
     """The local RLS update as first written: ``(P - K phi' P) / lambda``, then the
     trace bound in a second pass over the covariance entries."""
     n = phi.shape[0]
     packed = anfis._packed
-    p_phi = [sum(p[packed(i, j)] * phi[j] for j in range(n)) for i in range(n)]
-    scale = wbar / (forgetting + wbar * sum(p_phi[i] * phi[i] for i in range(n)))
+    p_phi = _p_phi(p, phi)
+    consequents, scale = _consequent_update(consequents, p_phi, wbar, phi, target, forgetting)
     gain = [scale * p_phi[i] for i in range(n)]
-    error = jnp.asarray(target)[..., None] - anfis._combine(consequents, phi)
-    consequents = tuple(consequents[i] + gain[i] * error for i in range(n))
     p = [(p[packed(i, j)] - gain[i] * p_phi[j]) / forgetting for i, j in anfis.PACKED]
     bound = jnp.minimum(1.0, n * p_max / sum(p[packed(i, i)] for i in range(n)))
     return consequents, tuple(entry * bound for entry in p)
+
+
+def diagonal_rls(consequents, p, wbar, phi, target, forgetting, p_max):
+    """What-if, not offered by the library: each rule's covariance kept diagonal (4 of the
+    10 packed entries updated, each capped at ``p_max``; the others carried untouched)."""
+    n = phi.shape[0]
+    diagonal = [anfis._packed(i, i) for i in range(n)]
+    p_phi = [p[diagonal[i]] * phi[i] for i in range(n)]
+    consequents, scale = _consequent_update(consequents, p_phi, wbar, phi, target, forgetting)
+    p = list(p)
+    for i, k in enumerate(diagonal):
+        p[k] = jnp.minimum((p[k] - scale * p_phi[i] ** 2) / forgetting, p_max)
+    return consequents, tuple(p)
+
+
+def held_covariance_rls(consequents, p, wbar, phi, target, forgetting, p_max):
+    """What-if, a cost floor: the consequents updated with gains from the covariance,
+    which is never updated (carried through the scan untouched)."""
+    consequents, _ = _consequent_update(consequents, _p_phi(p, phi), wbar, phi, target, forgetting)
+    return consequents, p
 
 
 def reduction_marginal(grid, axis):
@@ -92,6 +133,8 @@ VARIANTS = {
     },
     "consequents only": {"adapt_step": consequents_only},
     "premises only": {"adapt_step": premises_only},
+    "what-if: diagonal covariance": {"rls_local_update": diagonal_rls},
+    "what-if: covariance never updated": {"rls_local_update": held_covariance_rls},
 }
 
 

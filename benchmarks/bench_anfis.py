@@ -3,10 +3,13 @@
 Runs, in ONE process and on the same machine, the same jitted rollout (dynamic plant,
 feasible circle, nominal scenario, ``record=False``) with the frozen NNFZ
 (``adapt=False``), the adapting NNFZ with local RLS (the default) and with global RLS,
-and the SMC for reference; each compiled once, then timed as the best of ``--repeats``
-rounds in which every row runs once in turn; and the accuracy of the two RLS forms
-(teacher error and tracking RMSE on both feasible references, 8 robots from random
-offsets). Prints Markdown tables and the command.
+and the SMC for reference (``--no-global`` leaves out the global-RLS row, most of the run
+time); each compiled once, then timed in ``--repeats`` rounds in which every row runs once
+in turn. Each row shows its best round, its ratio to the frozen rollout's best round, and
+the median and range over the rounds of its ratio to the frozen rollout of the same round.
+Then the accuracy of the two RLS forms (teacher error and tracking RMSE on both feasible
+references, 8 robots from random offsets; ``--no-accuracy`` skips it). Prints Markdown
+tables and the command.
 
     PYTHONPATH=. python benchmarks/bench_anfis.py --robots 4096 --duration 1
 """
@@ -17,6 +20,7 @@ import argparse
 import functools
 import os
 import platform
+import shlex
 import sys
 import time
 from collections.abc import Callable
@@ -72,8 +76,8 @@ def reproducing_command(script: str, args: list[str]) -> str:
     """The shell command that reruns ``script`` with ``args``, with ``XLA_FLAGS`` in front
     when it is set (it changes the device count, and so the numbers)."""
     flags = os.environ.get("XLA_FLAGS")
-    prefix = f"XLA_FLAGS={flags} " if flags else ""
-    return " ".join([f"{prefix}PYTHONPATH=. python {script}", *args])
+    prefix = f"XLA_FLAGS={shlex.quote(flags)} " if flags else ""
+    return " ".join([f"{prefix}PYTHONPATH=. python {script}", *map(shlex.quote, args)])
 
 
 def accuracy_table(robots: int = 8, duration: float = 30.0) -> None:
@@ -109,7 +113,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-accuracy", action="store_true", help="skip the accuracy table")
     parser.add_argument(
-        "--no-global", action="store_true", help="skip the global-RLS row (most of the run time)"
+        "--no-global",
+        action="store_true",
+        help="skip the global-RLS timing row (most of the run time; the accuracy table keeps it)",
     )
     args = parser.parse_args(argv)
     reference = jt.references.feasible_variant(jt.references.circle())

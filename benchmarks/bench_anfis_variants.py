@@ -22,9 +22,11 @@ and two simplifications of the algorithm that the library does not offer, to sho
 changing it would buy:
 
 * ``what-if: diagonal covariance``: each rule's covariance kept diagonal (4 entries
-  updated instead of 10);
+  updated instead of 10, each capped at ``p_max`` in place of the trace bound; the other 6
+  are still carried, untouched, so the state is not smaller);
 * ``what-if: covariance never updated``: the consequents' RLS step with the covariance
-  held at its initial value, the floor of any simplification of the covariance update.
+  held at its initial value (no covariance writes; ``P phi`` still computed from all 10
+  entries), a reference point for what simplifying the covariance update can save.
 
 Set ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` to shard the robots over two
 XLA devices.
@@ -68,8 +70,9 @@ def _consequent_update(consequents, p_phi, wbar, phi, target, forgetting):
 
 
 def two_pass_rls(consequents, p, wbar, phi, target, forgetting, p_max):
-    """The local RLS update as first written: ``(P - K phi' P) / lambda``, then the
-    trace bound in a second pass over the covariance entries."""
+    """The local RLS update with the covariance as first written: ``(P - K phi' P) /
+    lambda``, then the trace bound in a second pass over the covariance entries (the
+    consequent update is the library's)."""
     n = phi.shape[0]
     packed = anfis._packed
     p_phi = _p_phi(p, phi)

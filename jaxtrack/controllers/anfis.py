@@ -52,8 +52,8 @@ Learning
   state per robot) and ``"global"`` (one covariance over all ``4 R`` consequents of a
   channel: exact RLS of the global output; 79 KiB per robot, O((4R)^2) per step). Both
   bound the covariance trace at ``p_max`` per parameter against wind-up in directions
-  the data do not excite. Global RLS follows its teacher more closely, but costs 13x
-  (64 robots) to 96x (4096 robots) the local form per robot-step and makes no
+  the data do not excite. Global RLS follows its teacher more closely, but costs 15x
+  (64 robots) to 85x (4096 robots) the local form per robot-step and makes no
   difference to tracking; so local is the default (docs/NNFZ.md has the measured
   numbers, from ``benchmarks/bench_anfis.py``).
 """

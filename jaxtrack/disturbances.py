@@ -1,4 +1,4 @@
-"""Disturbance scenarios of the paper's section 5.4 (SPEC §5), sampled per robot.
+"""Disturbance scenarios of the paper's section 5.4, sampled per robot.
 
 A :class:`Scenario` holds the magnitudes (pytree leaves) and which components are on
 (static flags, so a component that is off costs nothing). Per robot, :func:`draw`
@@ -6,7 +6,7 @@ samples one realisation from a key: the true mass and inertia scales, the impuls
 schedule and the measurement-noise key. Inside the rollout, :func:`body_load` gives the
 force and moment on the true plant at time ``t`` and :func:`measure` the noisy pose.
 
-Defaults (section 5.4 and SPEC §5):
+Defaults (section 5.4; docs/DESIGN.md, "Scenarios"):
 
 * ``force``: 5 N in a uniformly random world direction, held 0.1 s, at intervals drawn
   from U[2, 3] s, acting at a lateral offset from U[-0.1, 0.1] m. The component along

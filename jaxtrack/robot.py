@@ -1,7 +1,7 @@
 """The robot plant: TurtleBot3 Waffle Pi parameters, actuator limits and two plant models.
 
 Paper references: kinematics eq. 1-3, dynamics eq. 4, limits eq. 11-12, Table 1.
-Design decisions (SPEC §2, documented in docs/DESIGN.md):
+Design decisions (docs/DESIGN.md, "Robot"):
 
 * ``kinematic``: the saturated, rate-limited command *is* the body velocity; the pose is
   integrated exactly for a velocity held over one sample (zero-order hold) or with RK4.
@@ -9,9 +9,10 @@ Design decisions (SPEC §2, documented in docs/DESIGN.md):
   ``m (dv/dt - d w^2) = (tau_R + tau_L)/r - b_v v + F_long`` and
   ``(I + m d^2) dw/dt + m d v w = (L/r)(tau_R - tau_L) - b_w w + M_ext`` (``L`` half the
   wheel separation, ``d`` the centre-of-mass offset ahead of the axle, 0 by default, which
-  gives SPEC §2's equations). A computed-torque PI velocity loop designed with the NOMINAL
-  mass and inertia turns the command into wheel torques, clipped at ``torque_max``; the
-  true plant may carry perturbed mass and inertia (the ``params`` scenario).
+  gives the equations of docs/DESIGN.md, "Robot"). A computed-torque PI velocity loop
+  designed with the NOMINAL mass and inertia turns the command into wheel torques, clipped
+  at ``torque_max``; the true plant may carry perturbed mass and inertia (the ``params``
+  scenario).
 
 Everything here is per robot (scalars); batching is by ``jax.vmap`` outside.
 """
@@ -32,14 +33,14 @@ class RobotParams:
     """Physical and actuator parameters (Table 1; SI units).
 
     ``inertia`` (yaw, about the centre of mass) is an estimate: the URDF gives about
-    0.02 kg m^2, the Gazebo model about 0.09; 0.03 sits between (SPEC §2). The viscous
-    friction coefficients ``b_v`` (N s/m) and ``b_w`` (N m s/rad) give free-rolling time
-    constants ``m/b_v = 3.6 s`` and ``I/b_w = 0.6 s``; ``torque_max`` (N m per wheel) is
-    below the Dynamixel XM430's 3 N m stall torque. ``loop_bandwidth`` (rad/s) sets the
-    low-level velocity PI loop. ``latency_steps`` (command delay in control steps) and
-    ``velocity_lag`` (first-order lag time constant of the velocity loop on the
-    kinematic plant, s) are off by default; both are static (they change array shapes or
-    code paths).
+    0.02 kg m^2, the Gazebo model about 0.09; 0.03 sits between (docs/DESIGN.md,
+    "Robot"). The viscous friction coefficients ``b_v`` (N s/m) and ``b_w`` (N m s/rad)
+    give free-rolling time constants ``m/b_v = 3.6 s`` and ``I/b_w = 0.6 s``;
+    ``torque_max`` (N m per wheel) is below the Dynamixel XM430's 3 N m stall torque.
+    ``loop_bandwidth`` (rad/s) sets the low-level velocity PI loop. ``latency_steps``
+    (command delay in control steps) and ``velocity_lag`` (first-order lag time constant
+    of the velocity loop on the kinematic plant, s) are off by default; both are static
+    (they change array shapes or code paths).
     """
 
     mass: float = 1.8
@@ -61,7 +62,7 @@ class RobotParams:
 
     @property
     def half_track(self) -> float:
-        """``L`` of SPEC §2: half the wheel separation (m)."""
+        """``L`` of the reduced eq. 4: half the wheel separation (m)."""
         return self.wheel_separation / 2
 
     def unlimited(self) -> RobotParams:
@@ -98,10 +99,10 @@ def validate_robot(robot: RobotParams) -> None:
 
 
 def wrap_angle(angle: Array) -> Array:
-    """Wrap to (-pi, pi] (SPEC §1).
+    """Wrap to (-pi, pi] (docs/DESIGN.md, "Conventions").
 
     Computed as ``angle - 2 pi round(angle / 2 pi)`` (with -pi sent to pi), which equals
-    SPEC §1's ``atan2(sin, cos)`` to float rounding but is exact for small angles and
+    the textbook ``atan2(sin, cos)`` to float rounding but is exact for small angles and
     much cheaper on XLA's CPU backend, where ``atan2`` dominated the rollout step
     (docs/PERFORMANCE.md). ``tests/test_robot.py`` checks it against ``atan2``.
     """
@@ -258,7 +259,7 @@ class PlantState:
 
 
 def plant_init(pose: Array, velocity: Array | None = None) -> PlantState:
-    """A robot at ``pose``, at rest unless ``velocity`` is given (SPEC §2)."""
+    """A robot at ``pose``, at rest unless ``velocity`` is given (docs/DESIGN.md, "Robot")."""
     pose = jnp.asarray(pose, jnp.float32)
     velocity = jnp.zeros(2, jnp.float32) if velocity is None else jnp.asarray(velocity)
     velocity = velocity.astype(jnp.float32)

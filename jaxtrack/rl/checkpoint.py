@@ -50,6 +50,14 @@ def _file_digests(step_dir: Path) -> dict[str, list]:
     return out
 
 
+def _remove_unfinished_steps(directory: Path) -> None:
+    """Delete the temporary directories of saves that never finished (a kill mid-write)."""
+    if directory.is_dir():
+        for path in directory.iterdir():
+            if ocp.path.step.TMP_DIR_SUFFIX in path.name and path.is_dir():
+                shutil.rmtree(path)
+
+
 def _config_diff(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
     keys = sorted(set(stored) | set(current))
     return [
@@ -66,11 +74,14 @@ class Checkpointer:
         self.run_dir = Path(run_dir)
         self.directory = self.run_dir / "checkpoints"
         self.config = config
+        _remove_unfinished_steps(self.directory)
         options = ocp.CheckpointManagerOptions(
             preservation_policy=ocp.checkpoint_managers.LatestN(n=config.keep_checkpoints),
             enable_async_checkpointing=False,
             create=True,
-            cleanup_tmp_directories=True,
+            # orbax would remove them in a background thread that races whatever comes
+            # next; _remove_unfinished_steps above has already done it, synchronously
+            cleanup_tmp_directories=False,
         )
         self.manager = ocp.CheckpointManager(
             self.directory.absolute(), options=options, item_names=("state", "config")
@@ -89,7 +100,7 @@ class Checkpointer:
         """Write ``state`` as checkpoint ``step`` (blocking), then its manifest."""
         leaves = jax.tree_util.tree_leaves(state)
         items = {f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves)}
-        self.manager.save(
+        saved = self.manager.save(
             step,
             args=ocp.args.Composite(
                 state=ocp.args.StandardSave(items),
@@ -97,6 +108,11 @@ class Checkpointer:
             ),
         )
         self.manager.wait_until_finished()
+        if not saved:
+            raise RuntimeError(
+                f"checkpoint step {step} was not written because {self.directory} already "
+                f"holds step {self.manager.latest_step()}; steps must increase."
+            )
         step_dir = self.step_dir(step)
         manifest = {"step": step, "num_leaves": len(leaves), "files": _file_digests(step_dir)}
         tmp = step_dir / (MANIFEST + ".tmp")
@@ -128,9 +144,17 @@ class Checkpointer:
                 raise CorruptCheckpointError(f"file {name} does not match its checksum")
 
     def _set_aside(self, step: int, reason: str, fallback: str) -> None:
-        aside = self.run_dir / "corrupt_checkpoints" / f"{step}-{int(time.time())}"
+        stamp = int(time.time())
+        aside = self.run_dir / "corrupt_checkpoints" / f"{step}-{stamp}"
+        n = 1
+        while aside.exists():  # the same step damaged twice within a second
+            aside = aside.with_name(f"{step}-{stamp}-{n}")
+            n += 1
         aside.parent.mkdir(parents=True, exist_ok=True)
         shutil.move(str(self.step_dir(step)), str(aside))
+        # the manager caches its list of steps: without this it would still count the
+        # moved step as saved and skip saving that step again
+        self.manager.reload()
         warnings.warn(
             f"checkpoint {self.step_dir(step)} is truncated or corrupt ({reason}); it was "
             f"moved to {aside} and {fallback}.",

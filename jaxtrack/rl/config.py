@@ -1,15 +1,20 @@
-"""TD3 configuration (SPEC §8, paper Table 2) with input validation (SPEC §12)."""
+"""TD3 configuration (paper Algorithm 1, Table 2; defaults in docs/RL.md), validated.
+
+Bad values are refused with one sentence naming the field and what is allowed
+(docs/DESIGN.md, "Bad input and NaN handling"; the list is in docs/RL.md, "Bad input").
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from typing import Any
 
 
 @dataclasses.dataclass(frozen=True)
 class TD3Config:
-    """Hyper-parameters of the TD3 engine (Algorithm 1; defaults from SPEC §8 / Table 2).
+    """Hyper-parameters of the TD3 engine (Algorithm 1; defaults from Table 2, docs/RL.md).
 
     Step counting: ``total_steps`` and ``learning_starts`` count *environment steps*
     (transitions). One agent step acts in all ``num_envs`` environments at once, so it
@@ -62,7 +67,16 @@ class TD3Config:
     """How many of the most recent checkpoints to keep."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
+        try:
+            widths = tuple(self.hidden_sizes)
+        except TypeError:
+            widths = ()
+        if not widths or not all(_is_int(h) and h > 0 for h in widths):
+            raise ValueError(
+                "hidden_sizes must be a non-empty tuple of positive integer widths, got "
+                f"{self.hidden_sizes!r}."
+            )
+        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in widths))
         _positive_int(self, "num_envs")
         _positive_int(self, "total_steps")
         _positive_int(self, "batch_size")
@@ -81,6 +95,18 @@ class TD3Config:
                 f"buffer_size ({self.buffer_size}) must be at least num_envs "
                 f"({self.num_envs}), since every agent step stores num_envs transitions."
             )
+        for name in (
+            "actor_lr",
+            "critic_lr",
+            "gamma",
+            "tau",
+            "target_noise",
+            "target_noise_clip",
+            "exploration_noise_start",
+            "exploration_noise_end",
+            "exploration_anneal_fraction",
+        ):
+            _real(self, name)
         for name in ("actor_lr", "critic_lr"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -103,14 +129,30 @@ class TD3Config:
                 "exploration_anneal_fraction must be in [0, 1], got "
                 f"{self.exploration_anneal_fraction!r}."
             )
-        if isinstance(self.learning_starts, bool) or self.learning_starts < 0:
+        if not _is_int(self.learning_starts) or self.learning_starts < 0:
             raise ValueError(
                 f"learning_starts must be an integer >= 0, got {self.learning_starts!r}."
             )
-        if not self.hidden_sizes or any(h <= 0 for h in self.hidden_sizes):
+        object.__setattr__(self, "learning_starts", int(self.learning_starts))
+        # cross-field constraints: settings each valid alone that together break the run
+        if self.learning_starts >= self.total_steps:
             raise ValueError(
-                "hidden_sizes must be a non-empty tuple of positive widths, got "
-                f"{self.hidden_sizes!r}."
+                f"learning_starts ({self.learning_starts}) must be less than total_steps "
+                f"({self.total_steps}): the first learning_starts environment steps only "
+                "collect random actions, so this run would never learn."
+            )
+        if self.batch_size > self.total_steps:
+            raise ValueError(
+                f"batch_size ({self.batch_size}) must be at most total_steps "
+                f"({self.total_steps}): no update happens before the buffer holds "
+                "batch_size transitions, so this run would never learn."
+            )
+        chunk = self.num_envs * self.steps_per_chunk
+        if chunk > self.total_steps:
+            raise ValueError(
+                f"num_envs * steps_per_chunk ({self.num_envs} x {self.steps_per_chunk} = "
+                f"{chunk}) must be at most total_steps ({self.total_steps}), since the run "
+                "is whole chunks; lower steps_per_chunk."
             )
 
     @property
@@ -132,7 +174,21 @@ class TD3Config:
         return cls(**d)
 
 
-def _positive_int(cfg: TD3Config, name: str) -> None:
+def _is_int(value: object) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _real(cfg: TD3Config, name: str) -> None:
+    """Check that a setting is a real number (not a bool or a string); store it as float."""
     value = getattr(cfg, name)
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+    if not isinstance(value, numbers.Real) or isinstance(value, bool):
+        raise ValueError(f"{name} must be a number, got {value!r}.")
+    object.__setattr__(cfg, name, float(value))
+
+
+def _positive_int(cfg: TD3Config, name: str) -> None:
+    """Check a count; NumPy integers are accepted and stored as ``int`` (JSON-friendly)."""
+    value = getattr(cfg, name)
+    if not _is_int(value) or value <= 0:
         raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+    object.__setattr__(cfg, name, int(value))

@@ -1,22 +1,32 @@
-"""Checkpoints: kill -9 and resume bit for bit, corrupt latest -> previous, config guard."""
+"""Checkpoints: kill -9 and resume bit for bit, damaged latest -> previous, config guard."""
 
 from __future__ import annotations
 
 import csv
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import textwrap
 import time
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 
+import chex
 import jax
-import numpy as np
 import pytest
 from conftest import tiny_config
 
-from jaxtrack.rl import Checkpointer, CorruptCheckpointError, Pendulum, TrainState, make_train
+from jaxtrack.rl import (
+    Checkpointer,
+    CorruptCheckpointError,
+    Pendulum,
+    Trainer,
+    TrainState,
+    make_train,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -41,12 +51,7 @@ CHILD = textwrap.dedent(
 
 
 def _assert_bitwise_equal(a: TrainState, b: TrainState) -> None:
-    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
-    assert len(la) == len(lb)
-    for i, (x, y) in enumerate(zip(la, lb, strict=True)):
-        x, y = np.asarray(x), np.asarray(y)
-        assert x.dtype == y.dtype and x.shape == y.shape, f"leaf {i}"
-        assert x.tobytes() == y.tobytes(), f"leaf {i} differs"
+    chex.assert_trees_all_equal(a, b, strict=True)  # same structure, shapes, dtypes, values
 
 
 def _chunks_in_csv(run: Path) -> list[int]:
@@ -93,36 +98,82 @@ def test_sigkill_then_resume_is_bitwise_equal_to_uninterrupted(tmp_path: Path) -
     assert Checkpointer(run, cfg).steps() == [4, 6, 8]
 
 
-def _truncate_largest_file(step_dir: Path) -> Path:
+def _largest_file(step_dir: Path) -> Path:
     files = [p for p in step_dir.rglob("*") if p.is_file() and p.name != "manifest.json"]
-    victim = max(files, key=lambda p: p.stat().st_size)
-    with open(victim, "r+b") as f:
-        f.truncate(victim.stat().st_size // 2)
+    return max(files, key=lambda p: p.stat().st_size)
+
+
+def _truncate(path: Path) -> None:
+    with open(path, "r+b") as f:
+        f.truncate(path.stat().st_size // 2)
+
+
+def _truncate_largest_file(step_dir: Path) -> Path:
+    victim = _largest_file(step_dir)
+    _truncate(victim)
     return victim
 
 
-def test_truncated_latest_checkpoint_falls_back_to_previous(tmp_path: Path) -> None:
-    cfg = tiny_config()
-    trainer = make_train(cfg, Pendulum())
+def _flip_a_byte(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+# the seven kinds of damage a user might do to the newest checkpoint (the last two are
+# the config item and the step metadata orbax itself reads when it lists the steps)
+DAMAGE: dict[str, Callable[[Path], object]] = {
+    "truncate_a_file": _truncate_largest_file,
+    "flip_a_byte": lambda d: _flip_a_byte(_largest_file(d)),
+    "delete_manifest": lambda d: (d / "manifest.json").unlink(),
+    "delete_state": lambda d: shutil.rmtree(d / "state"),
+    "truncate_state_metadata": lambda d: _truncate(d / "state" / "_METADATA"),
+    "delete_config": lambda d: shutil.rmtree(d / "config"),
+    "truncate_checkpoint_metadata": lambda d: _truncate(d / "_CHECKPOINT_METADATA"),
+}
+STOP_AT = 6  # the damaged run was stopped after chunk 6, so step 6 is the newest
+
+
+@pytest.fixture(scope="module")
+def every_chunk() -> tuple[Trainer, TrainState]:
+    """A trainer that checkpoints every chunk, and its uninterrupted 8-chunk result."""
+    trainer = make_train(tiny_config(checkpoint_every=1), Pendulum())
+    return trainer, trainer(jax.random.key(5))
+
+
+@pytest.mark.parametrize("damage", sorted(DAMAGE))
+def test_resume_after_damaged_latest_checkpoint_equals_uninterrupted(
+    every_chunk: tuple[Trainer, TrainState], damage: str, tmp_path: Path
+) -> None:
+    trainer, straight = every_chunk
     run = tmp_path / "run"
-    trainer.train(jax.random.key(5), run_dir=run, progress=False)
-    ckpt = Checkpointer(run, cfg)
-    assert ckpt.steps() == [4, 6, 8]
-    _truncate_largest_file(ckpt.step_dir(8))
-    template = trainer.init(jax.random.key(5))
-    with pytest.warns(RuntimeWarning, match=r"checkpoints/8 is truncated or corrupt .*step 6"):
-        step, leaves = ckpt.restore_latest(template)
-    assert step == 6
-    s = trainer.init(jax.random.key(5))
-    for _ in range(6):
-        s, _ = trainer.run_chunk(s)
-    _assert_bitwise_equal(jax.tree_util.tree_map(np.asarray, leaves), s)
-    assert ckpt.steps() == [4, 6]  # the damaged step was moved aside
-    assert len(list((run / "corrupt_checkpoints").iterdir())) == 1
-    ckpt.close()
-    # resuming from step 6 reproduces the uninterrupted result
-    resumed = trainer.train(jax.random.key(5), run_dir=run, resume=True, progress=False)
-    _assert_bitwise_equal(resumed, trainer(jax.random.key(5)))
+    stopped = trainer.train(
+        jax.random.key(5), run_dir=run, progress=False, callback=lambda s, r: r["chunk"] == STOP_AT
+    )
+    assert int(stopped.chunk) == STOP_AT
+    assert Checkpointer(run, trainer.config).steps() == [4, 5, 6]
+    DAMAGE[damage](run / "checkpoints" / str(STOP_AT))
+
+    # one call: the damaged step is set aside, step 5 restored, chunks 6-8 run and saved
+    with pytest.warns(RuntimeWarning) as record:
+        resumed = trainer.train(jax.random.key(5), run_dir=run, resume=True, progress=False)
+    messages = [str(w.message) for w in record if issubclass(w.category, RuntimeWarning)]
+    assert len(messages) == 1, messages
+    assert f"checkpoints/{STOP_AT} is truncated or corrupt (" in messages[0]
+    assert f"the previous checkpoint (step {STOP_AT - 1}) is used" in messages[0]
+    _assert_bitwise_equal(resumed, straight)
+    assert int(resumed.chunk) == 8
+    aside = list((run / "corrupt_checkpoints").iterdir())
+    assert [p.name.split("-")[0] for p in aside] == [str(STOP_AT)]
+    assert str(aside[0]) in messages[0]
+    assert Checkpointer(run, trainer.config).steps() == [6, 7, 8]  # step 6 written anew
+    assert _chunks_in_csv(run) == list(range(1, 9))
+    # and the new newest checkpoint holds the final state
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        step, leaves = Checkpointer(run, trainer.config).restore_latest(straight)
+    assert step == 8
+    _assert_bitwise_equal(leaves, jax.device_get(straight))
 
 
 def test_missing_manifest_and_all_corrupt(tmp_path: Path) -> None:
@@ -162,7 +213,8 @@ def test_checkpoint_from_another_config_is_rejected(tmp_path: Path) -> None:
 
 def test_half_written_step_is_ignored_and_cleaned(tmp_path: Path) -> None:
     # a kill while orbax writes leaves only its temporary directory; steps are renamed into
-    # place when complete, so the finished ones are untouched
+    # place when complete, so the finished ones are untouched. Checkpointer removes such
+    # leftovers before it returns (synchronously: orbax's own clean-up runs in a thread).
     cfg = tiny_config(total_steps=400)
     run = tmp_path / "run"
     trainer = make_train(cfg, Pendulum())
@@ -171,7 +223,9 @@ def test_half_written_step_is_ignored_and_cleaned(tmp_path: Path) -> None:
     (partial / "state").mkdir(parents=True)
     (partial / "state" / "junk").write_bytes(b"\0" * 100)
     ckpt = Checkpointer(run, cfg)
-    assert ckpt.steps() == [2, 4]
     assert not partial.exists()
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["2", "4"]
+    assert ckpt.steps() == [2, 4]
     step, _ = ckpt.restore_latest(trainer.init(jax.random.key(0)))
     assert step == 4
+    ckpt.close()

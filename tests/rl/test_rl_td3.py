@@ -160,6 +160,7 @@ def test_exploration_noise_annealing() -> None:
         exploration_noise_end=0.1,
         exploration_anneal_fraction=0.5,
         buffer_size=1000,
+        learning_starts=0,
     )
     got = [float(exploration_std(s, cfg)) for s in (0, 250, 500, 900)]
     np.testing.assert_allclose(got, [0.3, 0.2, 0.1, 0.1], rtol=1e-6)

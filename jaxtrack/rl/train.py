@@ -1,4 +1,4 @@
-"""The TD3 training loop (SPEC §8): jitted chunks of agent steps, a thin Python driver.
+"""The TD3 training loop (Algorithm 1; docs/RL.md): jitted chunks, a thin Python driver.
 
 ``make_train(config, env)`` returns a :class:`Trainer` (PureJaxRL style): ``init(key)``,
 the jitted ``run_chunk(state)`` (one ``lax.scan`` over ``steps_per_chunk`` agent steps,
@@ -318,9 +318,9 @@ def evaluate(
 ) -> float:
     """Mean undiscounted return of the deterministic policy pi(s) over ``episodes`` episodes.
 
-    Each episode runs until it terminates or is truncated (at most ``max_steps`` steps).
-    ``params`` are actor parameters (``state.actor_params``); the network shape is read
-    from them.
+    Episode ``i`` starts from ``env.reset(jax.random.split(key, episodes)[i])`` and runs
+    until it terminates or is truncated, for at most ``max_steps`` steps. ``params`` are
+    actor parameters (``state.actor_params``); the network shape is read from them.
     """
     check_environment(env)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes <= 0:

@@ -1,4 +1,8 @@
-"""Replay buffer: ring wrap-around, no unwritten slots, uniform sampling (chi-square)."""
+"""Replay buffer: ring wrap-around, no unwritten slots, uniform sampling (chi-square).
+
+The sampling tests fail on a sampler that skips a slot or favours some slots (tried: drawing
+from ``[0, size - 1)``, and ``randint(0, capacity) % size``).
+"""
 
 from __future__ import annotations
 
@@ -36,29 +40,32 @@ def test_never_returns_unwritten_slots() -> None:
     np.testing.assert_array_equal(np.asarray(sample["y"])[:, 1], -x)  # leaves stay aligned
 
 
-def test_uniform_over_stored_items_chi_square() -> None:
+@pytest.mark.parametrize(
+    ("capacity", "batches", "stored"),
+    [
+        (64, [range(50), range(50, 90)], range(26, 90)),  # wrapped: items 0-25 overwritten
+        (100, [range(20), range(20, 37)], range(37)),  # partly filled: 37 of 100 slots
+    ],
+)
+def test_uniform_over_stored_items_chi_square(
+    capacity: int, batches: list[range], stored: range
+) -> None:
     n_draws = 50_000
-    state = buffer_init({"x": jnp.int32(0), "y": jnp.zeros(2)}, capacity=64)
-    # 90 items into 64 slots: after wrapping, the stored items are 26..89
-    state = buffer_add(state, _items(list(range(50))))
-    state = buffer_add(state, _items(list(range(50, 90))))
-    assert int(state.size) == 64
+    state = buffer_init({"x": jnp.int32(0), "y": jnp.zeros(2)}, capacity=capacity)
+    for batch in batches:
+        state = buffer_add(state, _items(list(batch)))
+    assert int(state.size) == len(stored)
     keys = jax.random.split(jax.random.key(123), 10)
-    x = np.concatenate([np.asarray(buffer_sample(state, k, n_draws // 10)["x"]) for k in keys])
-    counts = np.bincount(x, minlength=90)
-    assert counts[:26].sum() == 0  # overwritten items are gone
-    observed = counts[26:]
-    assert observed.min() > 0
+    sample = jax.jit(buffer_sample, static_argnums=2)
+    x = np.concatenate([np.asarray(sample(state, k, n_draws // 10)["x"]) for k in keys])
+    counts = np.bincount(x, minlength=max(stored) + 1)
+    assert counts.sum() == n_draws
+    assert counts[: stored.start].sum() == 0  # overwritten items are gone
+    observed = counts[stored.start :]
+    assert observed.min() > 0, "a stored item is never drawn"
+    # every stored item is drawn with probability 1 / size (expected count n / size)
     p = stats.chisquare(observed).pvalue
     assert p > 0.01, f"sampling is not uniform (chi-square p = {p:.2g})"
-
-
-def test_chi_square_detects_a_biased_sampler() -> None:
-    # guard: the test above has the power to reject a sampler that skips one slot
-    rng = np.random.default_rng(0)
-    x = rng.integers(0, 63, size=50_000)  # never draws slot 63
-    observed = np.bincount(x, minlength=64)
-    assert stats.chisquare(observed).pvalue < 0.01
 
 
 def test_rejects_oversized_batch() -> None:

@@ -1,7 +1,8 @@
-"""TD3 update rules on hand-computed batches (Algorithm 1, steps 10-15; SPEC §8)."""
+"""TD3 update rules on hand-computed batches (Algorithm 1, steps 10-15; docs/RL.md)."""
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -100,16 +101,18 @@ def test_soft_update_formula() -> None:
     target = {"a": jnp.array([1.0, 2.0]), "b": jnp.array(4.0)}
     online = {"a": jnp.array([3.0, 6.0]), "b": jnp.array(0.0)}
     out = soft_update(target, online, 0.25)
-    np.testing.assert_allclose(out["a"], [1.5, 3.0])
-    np.testing.assert_allclose(out["b"], 3.0)
+    chex.assert_trees_all_close(out, {"a": jnp.array([1.5, 3.0]), "b": jnp.array(3.0)})
     assert soft_update(target, online, 1.0)["b"] == 0.0
 
 
 def _changed(a: object, b: object) -> bool:
-    return any(
-        not np.array_equal(x, y)
-        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True)
-    )
+    """True if any leaf of two same-structured trees differs."""
+    chex.assert_trees_all_equal_shapes_and_dtypes(a, b)
+    try:
+        chex.assert_trees_all_equal(a, b)
+    except AssertionError:
+        return True
+    return False
 
 
 def test_actor_and_targets_update_only_every_policy_delay() -> None:
@@ -130,12 +133,7 @@ def test_actor_and_targets_update_only_every_policy_delay() -> None:
         if actor_moved:
             # soft update with the *new* critic parameters
             expected = soft_update(state.target_critic_params, new.critic_params, 0.1)
-            for x, y in zip(
-                jax.tree_util.tree_leaves(expected),
-                jax.tree_util.tree_leaves(new.target_critic_params),
-                strict=True,
-            ):
-                np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
+            chex.assert_trees_all_close(expected, new.target_critic_params, rtol=1e-6, atol=1e-7)
         state = new
     assert flags == [False, False, True, False, False, True]
     assert int(state.critic_updates) == 6 and int(state.actor_updates) == 2

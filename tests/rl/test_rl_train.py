@@ -4,19 +4,16 @@ from __future__ import annotations
 
 import csv
 
+import chex
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import tiny_config
 
-from jaxtrack.rl import Pendulum, TrainState, evaluate, make_train
-
-
-def _leaves_equal(a: TrainState, b: TrainState) -> bool:
-    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
-    return len(la) == len(lb) and all(
-        np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb, strict=True)
-    )
+from jaxtrack.rl import Pendulum, PendulumState, TrainState, evaluate, make_train
+from jaxtrack.rl.networks import Actor
+from jaxtrack.rl.pendulum import angle_normalize
 
 
 def test_warm_up_counters_and_stored_transitions() -> None:
@@ -58,13 +55,14 @@ def test_same_seed_is_bitwise_identical_and_seeds_differ() -> None:
     b = trainer(jax.random.key(3))
     c = trainer(jax.random.key(4))
     assert int(a.env_steps) == 400 and int(a.chunk) == 4
-    assert _leaves_equal(a, b)
-    assert not _leaves_equal(a, c)
+    chex.assert_trees_all_equal(a, b, strict=True)
+    with pytest.raises(AssertionError, match="Values not exactly equal"):
+        chex.assert_trees_all_equal(a, c)
     # train() is the same computation as chaining run_chunk
     s = trainer.init(jax.random.key(3))
     for _ in range(cfg.num_chunks):
         s, _ = trainer.run_chunk(s)
-    assert _leaves_equal(a, s)
+    chex.assert_trees_all_equal(a, s, strict=True)
 
 
 def test_metrics_csv_and_run_dir_guard(tmp_path) -> None:
@@ -83,7 +81,7 @@ def test_metrics_csv_and_run_dir_guard(tmp_path) -> None:
         trainer.train(jax.random.key(0), run_dir=tmp_path / "run", progress=False)
 
 
-def test_callback_can_stop_early_and_evaluate_runs() -> None:
+def test_callback_can_stop_early() -> None:
     cfg = tiny_config()
     trainer = make_train(cfg, Pendulum())
     seen = []
@@ -93,12 +91,81 @@ def test_callback_can_stop_early_and_evaluate_runs() -> None:
         return row["chunk"] == 3
 
     state = trainer.train(jax.random.key(0), progress=False, callback=cb)
-    assert seen == [1, 2, 3] and int(state.chunk) == 3
-    r = evaluate(Pendulum(), state.actor_params, jax.random.key(0), episodes=4)
-    assert -16.3 * 200 <= r <= 0.0
-    # evaluation is deterministic and episodes end at the 200-step limit
-    assert r == evaluate(Pendulum(), state.actor_params, jax.random.key(0), episodes=4)
-    short = evaluate(Pendulum(max_episode_steps=5), state.actor_params, jax.random.key(0), 4)
-    assert -16.3 * 5 <= short <= 0.0
-    with pytest.raises(ValueError, match="episodes must be a positive integer"):
-        evaluate(Pendulum(), state.actor_params, jax.random.key(0), episodes=0)
+    assert seen == [1, 2, 3] and int(state.chunk) == 3 and int(state.env_steps) == 300
+
+
+def _numpy_policy(params: dict, obs: np.ndarray) -> float:
+    """The actor's forward pass in float64: ReLU hidden layers, tanh output."""
+    layers = params["params"]
+    x = obs
+    for i in range(len(layers)):
+        x = x @ np.asarray(layers[f"Dense_{i}"]["kernel"], np.float64)
+        x = x + np.asarray(layers[f"Dense_{i}"]["bias"], np.float64)
+        x = np.maximum(x, 0.0) if i < len(layers) - 1 else np.tanh(x)
+    return float(x[0])
+
+
+class _UprightEndsPendulum(Pendulum):
+    """Pendulum whose episode terminates once the pole is within 0.5 rad of upright."""
+
+    def step(self, state: PendulumState, action: jax.Array) -> PendulumState:
+        s = super().step(state, action)
+        upright = jnp.abs(angle_normalize(s.th)) < 0.5
+        return s.replace(terminated=upright.astype(jnp.float32))
+
+
+def _numpy_return(
+    params: dict, th: float, thdot: float, steps: int, upright_ends: bool
+) -> tuple[float, int]:
+    """Return and length of one episode, gymnasium Pendulum-v1's equations in NumPy."""
+    total = 0.0
+    for t in range(steps):
+        obs = np.array([np.cos(th), np.sin(th), thdot])
+        u = float(np.clip(2.0 * _numpy_policy(params, obs), -2.0, 2.0))
+        total -= ((th + np.pi) % (2 * np.pi) - np.pi) ** 2 + 0.1 * thdot**2 + 0.001 * u**2
+        thdot = float(np.clip(thdot + (3 * 10.0 / 2 * np.sin(th) + 3.0 * u) * 0.05, -8, 8))
+        th = th + thdot * 0.05
+        if upright_ends and abs((th + np.pi) % (2 * np.pi) - np.pi) < 0.5:
+            return total, t + 1
+    return total, steps
+
+
+@pytest.mark.parametrize(
+    ("episode_steps", "max_steps", "upright_ends"),
+    [
+        (200, 1000, False),  # every episode truncated by the 200-step limit
+        (5, 1000, False),  # a shorter limit
+        (200, 7, False),  # cut by max_steps
+        (200, 1000, True),  # episodes that terminate at different steps
+    ],
+)
+def test_evaluate_equals_a_numpy_rollout(
+    episode_steps: int, max_steps: int, upright_ends: bool
+) -> None:
+    env = (_UprightEndsPendulum if upright_ends else Pendulum)(max_episode_steps=episode_steps)
+    params = Actor(hidden_sizes=(16, 8), action_size=1).init(
+        jax.random.key(42), jnp.zeros((3,), jnp.float32)
+    )
+    key, episodes = jax.random.key(9), 6
+    # episode i starts from env.reset(jax.random.split(key, episodes)[i]) (evaluate's doc)
+    starts = jax.vmap(env.reset)(jax.random.split(key, episodes))
+    th0, thdot0 = np.asarray(starts.th, np.float64), np.asarray(starts.thdot, np.float64)
+    assert len(set(th0.tolist())) == episodes  # different start states
+    steps = min(episode_steps, max_steps)
+    runs = [
+        _numpy_return(params, a, b, steps, upright_ends) for a, b in zip(th0, thdot0, strict=True)
+    ]
+    if upright_ends:
+        assert len({n for _, n in runs}) > 2, runs  # the episodes really end apart
+    expected = np.mean([r for r, _ in runs])
+    got = evaluate(env, params, key, episodes=episodes, max_steps=max_steps)
+    assert got == pytest.approx(expected, rel=1e-5)  # float32 vs float64: about 3e-7
+    assert got == evaluate(env, params, key, episodes=episodes, max_steps=max_steps)
+
+
+def test_evaluate_rejects_bad_counts() -> None:
+    params = Actor(hidden_sizes=(4,), action_size=1).init(jax.random.key(0), jnp.zeros((3,)))
+    with pytest.raises(ValueError, match="^episodes must be a positive integer, got 0\\.$"):
+        evaluate(Pendulum(), params, jax.random.key(0), episodes=0)
+    with pytest.raises(ValueError, match="^max_steps must be a positive integer, got -1\\.$"):
+        evaluate(Pendulum(), params, jax.random.key(0), max_steps=-1)

@@ -273,7 +273,8 @@ def main() -> None:
     )
     c = cfgs[0]
     say(
-        "* jaxtrack: TD3Config defaults (SPEC §8: actor lr 3e-4, critic lr 3e-3, batch 256, "
+        "* jaxtrack: TD3Config defaults (Table 2, docs/RL.md: actor lr 3e-4, critic lr 3e-3, "
+        "batch 256, "
         f"exploration noise 0.2 -> 0.05) with num_envs={c.num_envs}, "
         f"updates_per_step={c.updates_per_step}, learning_starts={c.learning_starts}, "
         f"total_steps={c.total_steps}, hidden sizes as named."

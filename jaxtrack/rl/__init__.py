@@ -1,4 +1,4 @@
-"""jaxtrack.rl: an environment-agnostic TD3 engine in JAX (paper Algorithm 1, SPEC §7-§8).
+"""jaxtrack.rl: an environment-agnostic TD3 engine in JAX (paper Algorithm 1; docs/RL.md).
 
 It sees only the environment protocol of :mod:`jaxtrack.rl.protocol`; nothing else of
 jaxtrack is imported here.

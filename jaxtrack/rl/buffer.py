@@ -1,4 +1,4 @@
-"""A jittable replay buffer of pure functions (SPEC §8; Algorithm 1, steps 3, 9, 10).
+"""A jittable replay buffer of pure functions (Algorithm 1, steps 3, 9, 10; docs/RL.md).
 
 The buffer is a pytree of arrays with a leading ``capacity`` axis, a write position and a
 fill count. :func:`buffer_add` writes a batch of transitions in a ring (wrapping around),

@@ -1,17 +1,20 @@
 """Orbax checkpoints of the whole training state, atomic, verified, keeping the last few.
 
-SPEC §8 (resume restores everything) and §12 (atomic writes; a corrupt checkpoint is
-detected with a clear message). Layout under ``<run_dir>/checkpoints/``::
+Resume restores everything, and a damaged checkpoint is detected with a clear message
+(docs/RL.md, "Checkpoints and exact resume"; docs/DESIGN.md, "Bad input and NaN
+handling"). Layout under ``<run_dir>/checkpoints/``::
 
     <step>/state/...        orbax StandardSave of the flattened TrainState leaves
     <step>/config/...       orbax JsonSave of the TD3Config
     <step>/manifest.json    sha256 and size of every file above, written last, atomically
 
 Orbax writes a step into a temporary directory and renames it when complete, so a crash
-while writing never leaves a half-written step nor touches the previous ones. The
-manifest adds a check against later damage (a truncated or altered file): a step whose
-manifest is missing or does not match is moved to ``<run_dir>/corrupt_checkpoints/`` with
-a warning, and the previous step is used.
+while writing never leaves a half-written step nor touches the previous ones; such a
+leftover temporary directory is deleted when a :class:`Checkpointer` is created (before it
+returns, not in orbax's background thread). The manifest adds a check against later
+damage (a truncated, altered or deleted file): a step whose manifest is missing or does
+not match is moved to ``<run_dir>/corrupt_checkpoints/`` with a warning, the manager
+forgets it, and the previous step is used, so the resumed run saves that step again.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Actor and twin critics (SPEC §8: 256-256 ReLU MLPs, tanh actor, Xavier initialisation)."""
+"""Actor and twin critics (Table 2, docs/RL.md: 256-256 ReLU MLPs, tanh actor, Xavier init)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The environment protocol the TD3 engine sees (SPEC §7; the engine knows nothing else).
+"""The environment protocol the TD3 engine sees (docs/RL.md, "Environment protocol").
 
 An environment is any object with
 

@@ -1,4 +1,4 @@
-"""TD3 update rules (paper Algorithm 1, steps 10-15; SPEC §8), as pure functions over pytrees.
+"""TD3 update rules (paper Algorithm 1, steps 10-15; docs/RL.md), as pure functions over pytrees.
 
 :class:`TD3` is Optax-style: ``init(key) -> AgentState`` and
 ``update(state, batch, key) -> (state, UpdateInfo)``. The building blocks
@@ -72,7 +72,8 @@ def clipped_double_q_target(
 ) -> jax.Array:
     """y = r + gamma (1 - terminated) min(Q1', Q2') (Algorithm 1, step 11).
 
-    A truncated (time-limit) transition is *not* terminated, so it bootstraps (SPEC §7).
+    A truncated (time-limit) transition is *not* terminated, so it bootstraps (docs/RL.md,
+    "Environment protocol").
     """
     return reward + gamma * (1.0 - terminated) * jnp.minimum(next_q1, next_q2)
 

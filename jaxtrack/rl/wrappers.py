@@ -1,4 +1,9 @@
-"""Batching and auto-reset of a single protocol environment (SPEC §7, §1: vmap outermost)."""
+"""Batching and auto-reset of one protocol environment (vmap outermost; docs/RL.md).
+
+The environment is written for one instance; this wrapper is the only place it is batched
+(docs/DESIGN.md, "Conventions"), and it keeps the true final observation of an episode that
+ends (docs/RL.md, "Environment protocol").
+"""
 
 from __future__ import annotations
 
@@ -32,7 +37,7 @@ class StepResult:
 
     ``next_obs`` is the true successor observation (the final one of an episode that just
     ended), which is what the critic target needs; ``terminated`` masks the bootstrap,
-    ``truncated`` does not (SPEC §7).
+    ``truncated`` does not (docs/RL.md, "Environment protocol").
     """
 
     next_obs: jax.Array

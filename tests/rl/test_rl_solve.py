@@ -1,4 +1,4 @@
-"""End to end: TD3 (SPEC §8 defaults, 256-256) solves the pendulum in 20,000 env steps."""
+"""End to end: TD3 (Table 2 defaults, docs/RL.md; 256-256) solves the pendulum in 20k steps."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 
 from jaxtrack.rl import Pendulum, TD3Config, evaluate, make_train
 
-# SPEC §8 / Table 2 defaults except the run length, the warm-up and the buffer (which
+# Table 2 defaults (docs/RL.md) except the run length, the warm-up and the buffer (which
 # needs no more than the run's 20,000 transitions). Two environments, one update per agent
 # step: 10,000 gradient updates. Seeds 0-3 reach about -130 to -160 (docs/RL.md).
 SOLVE = TD3Config(

@@ -100,7 +100,10 @@ class Checkpointer:
         return self.directory / str(step)
 
     def save(self, step: int, state: Any) -> None:
-        """Write ``state`` as checkpoint ``step`` (blocking), then its manifest."""
+        """Write ``state`` as checkpoint ``step`` (blocking), then its manifest.
+
+        Raises ``ValueError`` if ``step`` is not newer than the newest step on disk.
+        """
         leaves = jax.tree_util.tree_leaves(state)
         items = {f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves)}
         saved = self.manager.save(
@@ -112,7 +115,7 @@ class Checkpointer:
         )
         self.manager.wait_until_finished()
         if not saved:
-            raise RuntimeError(
+            raise ValueError(
                 f"checkpoint step {step} was not written because {self.directory} already "
                 f"holds step {self.manager.latest_step()}; steps must increase."
             )

@@ -229,3 +229,19 @@ def test_half_written_step_is_ignored_and_cleaned(tmp_path: Path) -> None:
     step, _ = ckpt.restore_latest(trainer.init(jax.random.key(0)))
     assert step == 4
     ckpt.close()
+
+
+def test_saving_a_step_that_is_not_newer_is_refused(tmp_path: Path) -> None:
+    cfg = tiny_config()
+    state = make_train(cfg, Pendulum()).init(jax.random.key(0))
+    ckpt = Checkpointer(tmp_path / "run", cfg)
+    ckpt.save(3, state)
+    for step in (3, 2):
+        with pytest.raises(
+            ValueError,
+            match=rf"^checkpoint step {step} was not written because .*/checkpoints already "
+            r"holds step 3; steps must increase\.$",
+        ):
+            ckpt.save(step, state)
+    assert ckpt.steps() == [3]
+    ckpt.close()

@@ -23,6 +23,7 @@ from jaxtrack.rl import (
     Checkpointer,
     CorruptCheckpointError,
     Pendulum,
+    TD3Config,
     Trainer,
     TrainState,
     make_train,
@@ -52,6 +53,14 @@ CHILD = textwrap.dedent(
 
 def _assert_bitwise_equal(a: TrainState, b: TrainState) -> None:
     chex.assert_trees_all_equal(a, b, strict=True)  # same structure, shapes, dtypes, values
+
+
+def _steps(run: Path, cfg: TD3Config) -> list[int]:
+    ckpt = Checkpointer(run, cfg)
+    try:
+        return ckpt.steps()
+    finally:
+        ckpt.close()
 
 
 def _chunks_in_csv(run: Path) -> list[int]:
@@ -95,7 +104,7 @@ def test_sigkill_then_resume_is_bitwise_equal_to_uninterrupted(tmp_path: Path) -
     _assert_bitwise_equal(resumed, straight)
     assert _chunks_in_csv(run) == list(range(1, 9))  # the rerun chunk 5 is logged once
     # keeps only the last few checkpoints
-    assert Checkpointer(run, cfg).steps() == [4, 6, 8]
+    assert _steps(run, cfg) == [4, 6, 8]
 
 
 def _largest_file(step_dir: Path) -> Path:
@@ -151,7 +160,7 @@ def test_resume_after_damaged_latest_checkpoint_equals_uninterrupted(
         jax.random.key(5), run_dir=run, progress=False, callback=lambda s, r: r["chunk"] == STOP_AT
     )
     assert int(stopped.chunk) == STOP_AT
-    assert Checkpointer(run, trainer.config).steps() == [4, 5, 6]
+    assert _steps(run, trainer.config) == [4, 5, 6]
     DAMAGE[damage](run / "checkpoints" / str(STOP_AT))
 
     # one call: the damaged step is set aside, step 5 restored, chunks 6-8 run and saved
@@ -166,12 +175,14 @@ def test_resume_after_damaged_latest_checkpoint_equals_uninterrupted(
     aside = list((run / "corrupt_checkpoints").iterdir())
     assert [p.name.split("-")[0] for p in aside] == [str(STOP_AT)]
     assert str(aside[0]) in messages[0]
-    assert Checkpointer(run, trainer.config).steps() == [6, 7, 8]  # step 6 written anew
+    assert _steps(run, trainer.config) == [6, 7, 8]  # step 6 written anew
     assert _chunks_in_csv(run) == list(range(1, 9))
     # and the new newest checkpoint holds the final state
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
-        step, leaves = Checkpointer(run, trainer.config).restore_latest(straight)
+        ckpt = Checkpointer(run, trainer.config)
+        step, leaves = ckpt.restore_latest(straight)
+        ckpt.close()
     assert step == 8
     _assert_bitwise_equal(leaves, jax.device_get(straight))
 

@@ -28,15 +28,14 @@ def _python(code: str) -> str:
 
 
 def test_import_jaxtrack_rl_loads_nothing_of_the_tracking_stack() -> None:
-    # the command of docs/RL.md, "What it is"
-    code = "import jaxtrack.rl, sys; print('jaxtrack.controllers' in sys.modules)"
-    assert _python(code) == "False"
-    loaded = json.loads(
-        _python(
-            "import jaxtrack.rl, sys, json; "
-            "print(json.dumps(sorted(m for m in sys.modules if m.startswith('jaxtrack'))))"
-        )
+    # the command of docs/RL.md, "What it is", then every jaxtrack module it loaded
+    out = _python(
+        "import jaxtrack.rl, sys, json; print('jaxtrack.controllers' in sys.modules); "
+        "print(json.dumps(sorted(m for m in sys.modules if m.startswith('jaxtrack'))))"
     )
+    first, second = out.splitlines()
+    assert first == "False"
+    loaded = json.loads(second)
     assert loaded[0] == "jaxtrack"
     assert all(m.startswith("jaxtrack.rl") for m in loaded[1:]), loaded
 

@@ -187,20 +187,22 @@ def test_resume_after_damaged_latest_checkpoint_equals_uninterrupted(
     _assert_bitwise_equal(leaves, jax.device_get(straight))
 
 
-def test_missing_manifest_and_all_corrupt(tmp_path: Path) -> None:
+def test_missing_manifest_and_all_corrupt_through_train(tmp_path: Path) -> None:
     cfg = tiny_config(total_steps=400, checkpoint_every=2, keep_checkpoints=2)
     trainer = make_train(cfg, Pendulum())
     run = tmp_path / "run"
     trainer.train(jax.random.key(0), run_dir=run, progress=False)
-    ckpt = Checkpointer(run, cfg)
-    assert ckpt.steps() == [2, 4]
-    (ckpt.step_dir(4) / "manifest.json").unlink()
-    _truncate_largest_file(ckpt.step_dir(2))
-    template = trainer.init(jax.random.key(0))
+    assert _steps(run, cfg) == [2, 4]
+    (run / "checkpoints" / "4" / "manifest.json").unlink()
+    _truncate_largest_file(run / "checkpoints" / "2")
     with pytest.warns(RuntimeWarning) as record:
-        with pytest.raises(CorruptCheckpointError, match="no valid checkpoint is left"):
-            ckpt.restore_latest(template)
-    messages = [str(w.message) for w in record]
+        with pytest.raises(
+            CorruptCheckpointError,
+            match=r"^no valid checkpoint is left in .*/checkpoints: every step was truncated "
+            r"or corrupt \(see the warnings\); start a new run\.$",
+        ):
+            trainer.train(jax.random.key(0), run_dir=run, resume=True, progress=False)
+    messages = [str(w.message) for w in record if issubclass(w.category, RuntimeWarning)]
     assert len(messages) == 2
     assert "checkpoints/4 is truncated or corrupt (its manifest is missing" in messages[0]
     assert "the previous checkpoint (step 2) is used" in messages[0]

@@ -1,17 +1,20 @@
 """Orbax checkpoints of the whole training state, atomic, verified, keeping the last few.
 
-SPEC §8 (resume restores everything) and §12 (atomic writes; a corrupt checkpoint is
-detected with a clear message). Layout under ``<run_dir>/checkpoints/``::
+Resume restores everything, and a damaged checkpoint is detected with a clear message
+(docs/RL.md, "Checkpoints and exact resume"; docs/DESIGN.md, "Bad input and NaN
+handling"). Layout under ``<run_dir>/checkpoints/``::
 
     <step>/state/...        orbax StandardSave of the flattened TrainState leaves
     <step>/config/...       orbax JsonSave of the TD3Config
     <step>/manifest.json    sha256 and size of every file above, written last, atomically
 
 Orbax writes a step into a temporary directory and renames it when complete, so a crash
-while writing never leaves a half-written step nor touches the previous ones. The
-manifest adds a check against later damage (a truncated or altered file): a step whose
-manifest is missing or does not match is moved to ``<run_dir>/corrupt_checkpoints/`` with
-a warning, and the previous step is used.
+while writing never leaves a half-written step nor touches the previous ones; such a
+leftover temporary directory is deleted when a :class:`Checkpointer` is created (before it
+returns, not in orbax's background thread). The manifest adds a check against later
+damage (a truncated, altered or deleted file): a step whose manifest is missing or does
+not match is moved to ``<run_dir>/corrupt_checkpoints/`` with a warning, the manager
+forgets it, and the previous step is used, so the resumed run saves that step again.
 """
 
 from __future__ import annotations
@@ -50,6 +53,14 @@ def _file_digests(step_dir: Path) -> dict[str, list]:
     return out
 
 
+def _remove_unfinished_steps(directory: Path) -> None:
+    """Delete the temporary directories of saves that never finished (a kill mid-write)."""
+    if directory.is_dir():
+        for path in directory.iterdir():
+            if ocp.path.step.TMP_DIR_SUFFIX in path.name and path.is_dir():
+                shutil.rmtree(path)
+
+
 def _config_diff(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
     keys = sorted(set(stored) | set(current))
     return [
@@ -66,11 +77,14 @@ class Checkpointer:
         self.run_dir = Path(run_dir)
         self.directory = self.run_dir / "checkpoints"
         self.config = config
+        _remove_unfinished_steps(self.directory)
         options = ocp.CheckpointManagerOptions(
             preservation_policy=ocp.checkpoint_managers.LatestN(n=config.keep_checkpoints),
             enable_async_checkpointing=False,
             create=True,
-            cleanup_tmp_directories=True,
+            # orbax would remove them in a background thread that races whatever comes
+            # next; _remove_unfinished_steps above has already done it, synchronously
+            cleanup_tmp_directories=False,
         )
         self.manager = ocp.CheckpointManager(
             self.directory.absolute(), options=options, item_names=("state", "config")
@@ -86,10 +100,13 @@ class Checkpointer:
         return self.directory / str(step)
 
     def save(self, step: int, state: Any) -> None:
-        """Write ``state`` as checkpoint ``step`` (blocking), then its manifest."""
+        """Write ``state`` as checkpoint ``step`` (blocking), then its manifest.
+
+        Raises ``ValueError`` if ``step`` is not newer than the newest step on disk.
+        """
         leaves = jax.tree_util.tree_leaves(state)
         items = {f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves)}
-        self.manager.save(
+        saved = self.manager.save(
             step,
             args=ocp.args.Composite(
                 state=ocp.args.StandardSave(items),
@@ -97,6 +114,11 @@ class Checkpointer:
             ),
         )
         self.manager.wait_until_finished()
+        if not saved:
+            raise ValueError(
+                f"checkpoint step {step} was not written because {self.directory} already "
+                f"holds step {self.manager.latest_step()}; steps must increase."
+            )
         step_dir = self.step_dir(step)
         manifest = {"step": step, "num_leaves": len(leaves), "files": _file_digests(step_dir)}
         tmp = step_dir / (MANIFEST + ".tmp")
@@ -128,9 +150,17 @@ class Checkpointer:
                 raise CorruptCheckpointError(f"file {name} does not match its checksum")
 
     def _set_aside(self, step: int, reason: str, fallback: str) -> None:
-        aside = self.run_dir / "corrupt_checkpoints" / f"{step}-{int(time.time())}"
+        stamp = int(time.time())
+        aside = self.run_dir / "corrupt_checkpoints" / f"{step}-{stamp}"
+        n = 1
+        while aside.exists():  # the same step damaged twice within a second
+            aside = aside.with_name(f"{step}-{stamp}-{n}")
+            n += 1
         aside.parent.mkdir(parents=True, exist_ok=True)
         shutil.move(str(self.step_dir(step)), str(aside))
+        # the manager caches its list of steps: without this it would still count the
+        # moved step as saved and skip saving that step again
+        self.manager.reload()
         warnings.warn(
             f"checkpoint {self.step_dir(step)} is truncated or corrupt ({reason}); it was "
             f"moved to {aside} and {fallback}.",

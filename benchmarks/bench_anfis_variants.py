@@ -51,13 +51,14 @@ from bench_anfis import (  # benchmarks/ is the script's directory
 
 import jaxtrack as jt
 from jaxtrack.controllers import anfis
+from jaxtrack.controllers.anfis import controller, layers, online, rls
 from jaxtrack.controllers.base import Controller
 
 
 def _p_phi(p, phi):
     """``P_j phi`` from the packed covariance entries, per coefficient."""
     n = phi.shape[0]
-    return [sum(p[anfis._packed(i, j)] * phi[j] for j in range(n)) for i in range(n)]
+    return [sum(p[rls._packed(i, j)] * phi[j] for j in range(n)) for i in range(n)]
 
 
 def _consequent_update(consequents, p_phi, wbar, phi, target, forgetting):
@@ -65,7 +66,7 @@ def _consequent_update(consequents, p_phi, wbar, phi, target, forgetting):
     ``s_j = wbar_j / (lambda + wbar_j phi' P_j phi)`` (the gain is ``s_j P_j phi``)."""
     n = phi.shape[0]
     scale = wbar / (forgetting + wbar * sum(p_phi[i] * phi[i] for i in range(n)))
-    error = jnp.asarray(target)[..., None] - anfis._combine(consequents, phi)
+    error = jnp.asarray(target)[..., None] - layers._combine(consequents, phi)
     return tuple(consequents[i] + (scale * error) * p_phi[i] for i in range(n)), scale
 
 
@@ -74,7 +75,7 @@ def two_pass_rls(consequents, p, wbar, phi, target, forgetting, p_max):
     lambda``, then the trace bound in a second pass over the covariance entries (the
     consequent update is the library's)."""
     n = phi.shape[0]
-    packed = anfis._packed
+    packed = rls._packed
     p_phi = _p_phi(p, phi)
     consequents, scale = _consequent_update(consequents, p_phi, wbar, phi, target, forgetting)
     gain = [scale * p_phi[i] for i in range(n)]
@@ -87,7 +88,7 @@ def diagonal_rls(consequents, p, wbar, phi, target, forgetting, p_max):
     """What-if, not offered by the library: each rule's covariance kept diagonal (4 of the
     10 packed entries updated, each capped at ``p_max``; the others carried untouched)."""
     n = phi.shape[0]
-    diagonal = [anfis._packed(i, i) for i in range(n)]
+    diagonal = [rls._packed(i, i) for i in range(n)]
     p_phi = [p[diagonal[i]] * phi[i] for i in range(n)]
     consequents, scale = _consequent_update(consequents, p_phi, wbar, phi, target, forgetting)
     p = list(p)
@@ -139,12 +140,14 @@ VARIANTS = {
     "what-if: diagonal covariance": {"rls_local_update": diagonal_rls},
     "what-if: covariance never updated": {"rls_local_update": held_covariance_rls},
 }
+#: The anfis submodule in which each patched name is looked up while tracing.
+PATCHED_IN = {"rls_local_update": online, "_marginal": online, "adapt_step": controller}
 
 
 def compiled_rollout(controller, reference, robots, steps, patches):
     """A rollout function compiled (first call) with ``patches`` applied to the anfis
-    module while it is traced; a fresh ``apply_fn`` object per variant gives it its own
-    compilation."""
+    submodules (:data:`PATCHED_IN`) while it is traced; a fresh ``apply_fn`` object per
+    variant gives it its own compilation."""
     apply_fn = functools.partial(anfis.nnfz_apply)
     variant = Controller(controller.params, controller.init_fn, apply_fn, controller.name)
 
@@ -153,7 +156,7 @@ def compiled_rollout(controller, reference, robots, steps, patches):
 
     with contextlib.ExitStack() as stack:
         for name, replacement in patches.items():
-            stack.enter_context(mock.patch.object(anfis, name, replacement))
+            stack.enter_context(mock.patch.object(PATCHED_IN[name], name, replacement))
         jax.block_until_ready(run())
     return run
 

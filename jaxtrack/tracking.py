@@ -1,8 +1,10 @@
-"""Tracking errors (eq. 5-9) and the TD3 observation (eq. 13), per robot.
+"""Tracking errors (eq. 5-9), the feed-forward and the TD3 observation (eq. 13), per robot.
 
-SPEC §4: the world-frame error ``e = q_d - q`` (eq. 5) is rotated into the robot frame
-(eq. 6) with ``e3`` wrapped; its rates follow eq. 7-9 with the robot's measured body
-velocities. Controllers see the measured pose; metrics always use the true pose.
+The world-frame error ``e = q_d - q`` (eq. 5) is rotated into the robot frame (eq. 6)
+with ``e3`` wrapped; its rates follow eq. 7-9 with the robot's measured body velocities
+(docs/DESIGN.md, "Tracking error and observation"). Controllers see the measured pose;
+metrics always use the true pose. :func:`feed_forward` is the nominal command that every
+error-feedback law here adds its correction to.
 """
 
 from __future__ import annotations
@@ -38,6 +40,14 @@ def error_rates(error: Array, velocity: Array, ref: ReferenceSample) -> Array:
     e1, e2, e3 = error[0], error[1], error[2]
     v, w = velocity[0], velocity[1]
     return jnp.stack([e2 * w - v + ref.v * jnp.cos(e3), -e1 * w + ref.v * jnp.sin(e3), ref.w - w])
+
+
+def feed_forward(error: Array, ref: ReferenceSample) -> Array:
+    """The feed-forward ``(v_d cos e3, w_d)``, shape (2,); at ``e = 0`` it is the
+    reference's own ``(v_d, w_d)``, which keeps ``de = 0`` (eq. 7-9). Kanayama's law, the
+    PD law (gains of eq. 14), the SMC's equivalent control (eq. 27), the LQR and the NNFZ
+    (eq. 21, a correction) add their feedback to it."""
+    return jnp.stack([ref.v * jnp.cos(error[2]), ref.w])
 
 
 @struct.dataclass

@@ -1,5 +1,5 @@
-"""NNFZ / ANFIS (eq. 18-24): forward pass, gradients, offline hybrid learning, online RLS
-and the adapting controller in closed loop (issue 3)."""
+"""NNFZ / ANFIS (eq. 18-24): forward pass, gradients, offline (Jang's hybrid) learning, online
+RLS and the adapting controller in closed loop (issue 3)."""
 
 from __future__ import annotations
 
@@ -164,16 +164,16 @@ def _nonlinear_target(x):
     )
 
 
-def test_hybrid_learning_lowers_error_every_epoch():
+def test_jang_hybrid_learning_lowers_error_every_epoch():
     rules = anfis.rule_base(n_mfs=3)
     with jax.enable_x64(True):
         x = jax.random.uniform(jax.random.key(3), (2000, 3), jnp.float64, -1.0, 1.0)
         y = _nonlinear_target(x).T
         premise = anfis.init_premise(rules)
         premise = jax.tree_util.tree_map(lambda a: a.astype(jnp.float64), premise)
-        result = anfis.hybrid_learning(premise, x, y, rules, epochs=15, premise_steps=20)
+        result = anfis.jang_hybrid_learning(premise, x, y, rules, epochs=15, premise_steps=20)
         losses = np.asarray(result.losses)
-    print("\nhybrid-learning loss per epoch:", np.array2string(losses, precision=6))
+    print("\nJang hybrid-learning loss per epoch:", np.array2string(losses, precision=6))
     steps = np.diff(losses)
     # never rises (up to float64 round-off), and falls while not yet converged
     assert np.all(steps <= 1e-12 * losses[:-1])

@@ -1,4 +1,4 @@
-"""The one controller interface (SPEC §6).
+"""The one controller interface (docs/DESIGN.md, "Controllers").
 
 A :class:`Controller` bundles parameters (a pytree, so gains can be ``vmap``-ed in a
 gain search or set by an agent) with two pure functions::

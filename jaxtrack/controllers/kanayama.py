@@ -1,4 +1,5 @@
-"""Kanayama's tracking law (Kanayama et al. 1990), the classic baseline (SPEC §6).
+"""Kanayama's tracking law (Kanayama et al. 1990), the classic baseline (docs/DESIGN.md,
+"Controllers").
 
 ``v = v_d cos e3 + kx e1``, ``w = w_d + v_d (ky e2 + ktheta sin e3)`` on the robot-frame
 errors of eq. 6. With ``V = (e1^2 + e2^2)/2 + (1 - cos e3)/ky``,
@@ -13,7 +14,7 @@ from flax import struct
 
 from jaxtrack.controllers.base import Controller, gain_array, stateless_init
 from jaxtrack.references import ReferenceSample
-from jaxtrack.tracking import Measurement, tracking_error
+from jaxtrack.tracking import Measurement, feed_forward, tracking_error
 
 Array = jax.Array
 
@@ -26,10 +27,12 @@ class KanayamaGains:
 
 
 def kanayama_command(gains: KanayamaGains, error: Array, ref: ReferenceSample) -> Array:
-    """Kanayama's law for robot-frame error ``error``."""
+    """Kanayama's law for robot-frame error ``error``: :func:`~jaxtrack.tracking.feed_forward`
+    plus ``(kx e1, v_d (ky e2 + ktheta sin e3))``."""
     e1, e2, e3 = error[0], error[1], error[2]
-    v = ref.v * jnp.cos(e3) + gains.kx * e1
-    w = ref.w + ref.v * (gains.ky * e2 + gains.ktheta * jnp.sin(e3))
+    ff = feed_forward(error, ref)
+    v = ff[0] + gains.kx * e1
+    w = ff[1] + ref.v * (gains.ky * e2 + gains.ktheta * jnp.sin(e3))
     return jnp.stack([v, w])
 
 

@@ -1,4 +1,4 @@
-"""Scheduled discrete LQR on the linearised tracking-error dynamics (SPEC §6).
+"""Scheduled discrete LQR on the linearised tracking-error dynamics (docs/DESIGN.md, "LQR").
 
 Linearising eq. 7-9 about ``e = 0`` with ``u = (v_d + dv, w_d + dw)`` gives
 ``de/dt = A e + B du`` with ``A = [[0, w_d, 0], [-w_d, 0, v_d], [0, 0, 0]]`` and
@@ -6,7 +6,8 @@ Linearising eq. 7-9 about ``e = 0`` with ``u = (v_d + dv, w_d + dw)`` gives
 (a truncated series of the augmented matrix exponential, exact to float32 since
 ``|A Ts| < 0.02``), the discrete algebraic Riccati equation is solved by the
 structure-preserving doubling algorithm, and ``du = -K e``. The command is
-``[v_d cos e3, w_d] - K e`` (the nonlinear feed-forward, as Kanayama's law).
+``[v_d cos e3, w_d] - K e`` (the nonlinear feed-forward of
+:func:`jaxtrack.tracking.feed_forward`, as Kanayama's law).
 
 Gain scheduling: ``K`` follows the current ``(v_d, w_d)``. By default (``schedule="table"``)
 the Riccati equation is solved once, at construction, on a grid of operating points
@@ -31,7 +32,7 @@ from flax import struct
 from jaxtrack.controllers.base import Controller, gain_array, stateless_init
 from jaxtrack.references import ReferenceSample
 from jaxtrack.robot import RobotParams
-from jaxtrack.tracking import Measurement, tracking_error
+from jaxtrack.tracking import Measurement, feed_forward, tracking_error
 
 Array = jax.Array
 
@@ -145,8 +146,7 @@ def lqr_command(params: LQRParams, error: Array, ref: ReferenceSample) -> Array:
         gain = lqr_gain(v_sched, ref.w, jnp.diag(params.q), jnp.diag(params.r), params.ts)
     else:
         gain = interpolate_gain(params, v_sched, ref.w)
-    feedforward = jnp.stack([ref.v * jnp.cos(error[2]), ref.w])
-    return feedforward - gain @ error
+    return feed_forward(error, ref) - gain @ error
 
 
 def _apply(params: LQRParams, state, measurement: Measurement, ref: ReferenceSample):

@@ -1,4 +1,4 @@
-"""The TD3 layer's own PD law ``u_TD3`` (SPEC §6, gains of eq. 14).
+"""The TD3 layer's own PD law ``u_TD3`` (gains of eq. 14; docs/DESIGN.md, "Controllers").
 
 ``v = v_d cos e3 + Kp1 e1 + Kd1 de1``,
 ``w = w_d + Kp2 e2 + Kp3 e3 + Kd2 de2 + Kd3 de3``, with the error rates of eq. 7-9 at
@@ -13,7 +13,7 @@ from flax import struct
 
 from jaxtrack.controllers.base import Controller, gain_array, stateless_init
 from jaxtrack.references import ReferenceSample
-from jaxtrack.tracking import Measurement, error_rates, tracking_error
+from jaxtrack.tracking import Measurement, error_rates, feed_forward, tracking_error
 
 Array = jax.Array
 
@@ -25,9 +25,11 @@ class PDGains:
 
 
 def pd_command(gains: PDGains, error: Array, rates: Array, ref: ReferenceSample) -> Array:
-    """The PD law for robot-frame error ``error`` and its rates ``rates``."""
-    v = ref.v * jnp.cos(error[2]) + gains.kp[0] * error[0] + gains.kd[0] * rates[0]
-    w = ref.w + jnp.dot(gains.kp[1:], error[1:]) + jnp.dot(gains.kd[1:], rates[1:])
+    """The PD law for robot-frame error ``error`` and its rates ``rates``: the
+    :func:`~jaxtrack.tracking.feed_forward` plus the proportional and derivative terms."""
+    ff = feed_forward(error, ref)
+    v = ff[0] + gains.kp[0] * error[0] + gains.kd[0] * rates[0]
+    w = ff[1] + jnp.dot(gains.kp[1:], error[1:]) + jnp.dot(gains.kd[1:], rates[1:])
     return jnp.stack([v, w])
 
 

@@ -1,4 +1,4 @@
-"""Sliding-mode controller (eq. 25-30), corrected as SPEC §6 decides.
+"""Sliding-mode controller (eq. 25-30), corrected (docs/DESIGN.md, "SMC").
 
 The paper's law, ``s = de + lambda e`` (eq. 25), ``u = u_eq + u_sw`` (eq. 26) with
 ``u_eq = [v_d cos e3 + lambda1 e1, w_d + lambda2 e2]`` (eq. 27) and
@@ -30,7 +30,7 @@ from flax import struct
 
 from jaxtrack.controllers.base import Controller, gain_array, stateless_init
 from jaxtrack.references import ReferenceSample
-from jaxtrack.tracking import Measurement, error_rates, tracking_error
+from jaxtrack.tracking import Measurement, error_rates, feed_forward, tracking_error
 
 Array = jax.Array
 
@@ -48,11 +48,10 @@ def sat(x: Array) -> Array:
 
 
 def equivalent_control(gains: SMCGains, error: Array, ref: ReferenceSample) -> tuple[Array, Array]:
-    """Eq. 27: ``u_eq = (v_d cos e3 + lambda1 e1, w_d + lambda2 e2)``, per channel."""
-    return (
-        ref.v * jnp.cos(error[2]) + gains.lam[0] * error[0],
-        ref.w + gains.lam[1] * error[1],
-    )
+    """Eq. 27: ``u_eq = (v_d cos e3 + lambda1 e1, w_d + lambda2 e2)``, per channel (the
+    :func:`~jaxtrack.tracking.feed_forward` plus ``lambda e``)."""
+    ff = feed_forward(error, ref)
+    return ff[0] + gains.lam[0] * error[0], ff[1] + gains.lam[1] * error[1]
 
 
 def sliding_surface(

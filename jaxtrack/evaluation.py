@@ -21,7 +21,7 @@ import numpy as np
 
 from jaxtrack import disturbances as dist
 from jaxtrack import metrics
-from jaxtrack.controllers import REGISTRY
+from jaxtrack.controllers import REGISTRY, registry
 from jaxtrack.controllers.base import Controller
 from jaxtrack.references import (
     Feasibility,
@@ -72,8 +72,9 @@ TABLE4_COLUMNS = (
     "convergence_time",
 )
 TABLE5_COLUMNS = ("rmse", "iae", "effort", "max_position_error", "settling_time", "overshoot")
-#: Our controller names -> the paper's row names (only those the paper has).
-PAPER_NAMES = {"smc": "SMC", "nnfz": "NNFZ", "td3": "TD3", "lqr-rl": "LQR+RL", "hybrid": "Hybrid"}
+#: Our controller names -> the paper's row names (only those the paper has), from the one
+#: registry of controller names.
+PAPER_NAMES = registry.paper_names()
 
 
 @dataclass

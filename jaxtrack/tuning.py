@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtrack import metrics
-from jaxtrack.controllers import kanayama, lqr, smc
+from jaxtrack.controllers import registry
 from jaxtrack.controllers.base import Controller
 from jaxtrack.references import random_smooth
 from jaxtrack.rollout import random_offsets, simulate
@@ -47,7 +47,8 @@ GRIDS = {
         "r": [(1.0, a) for a in (0.0625, 0.25, 1.0)],
     },
 }
-BUILDERS = {"kanayama": kanayama, "smc": smc, "lqr": lqr}
+#: Builders of the searched controllers, from the one registry of controller names.
+BUILDERS = {name: registry.ENTRIES[name].builder for name in GRIDS}
 
 
 @dataclass

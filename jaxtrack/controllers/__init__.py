@@ -1,6 +1,8 @@
-"""Controllers behind one interface (SPEC §6): ``init(params, key) -> state`` and
+"""Controllers behind one interface (docs/DESIGN.md, "Controllers"):
+``init(params, key) -> state`` and
 ``apply(params, state, measurement, reference_sample) -> (u, state)``."""
 
+from jaxtrack.controllers import registry
 from jaxtrack.controllers.anfis import nnfz
 from jaxtrack.controllers.base import Controller
 from jaxtrack.controllers.fusion import fuse, fusion_weights
@@ -9,8 +11,9 @@ from jaxtrack.controllers.lqr import lqr
 from jaxtrack.controllers.pd import pd
 from jaxtrack.controllers.smc import smc
 
-#: Controllers that ``evaluate.py`` can build by name, with their documented defaults.
-REGISTRY = {"kanayama": kanayama, "smc": smc, "lqr": lqr, "nnfz": nnfz}
+#: Controllers that ``evaluate.py`` can build by name, with their documented defaults
+#: (derived from :data:`jaxtrack.controllers.registry.ENTRIES`).
+REGISTRY = registry.builders()
 
 __all__ = [
     "Controller",
@@ -21,5 +24,6 @@ __all__ = [
     "lqr",
     "nnfz",
     "pd",
+    "registry",
     "smc",
 ]

@@ -9,6 +9,7 @@ error-feedback law here adds its correction to.
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -46,7 +47,8 @@ def feed_forward(error: Array, ref: ReferenceSample) -> Array:
     """The feed-forward ``(v_d cos e3, w_d)``, shape (2,); at ``e = 0`` it is the
     reference's own ``(v_d, w_d)``, which keeps ``de = 0`` (eq. 7-9). Kanayama's law, the
     PD law (gains of eq. 14), the SMC's equivalent control (eq. 27), the LQR and the NNFZ
-    (eq. 21, a correction) add their feedback to it."""
+    (eq. 21, a correction) add their feedback to it. The shape check runs at trace time."""
+    chex.assert_shape(error, (3,))
     return jnp.stack([ref.v * jnp.cos(error[2]), ref.w])
 
 

@@ -178,3 +178,18 @@ def test_every_controller_takes_its_feed_forward_from_tracking(
         np.testing.assert_allclose(after - before, np.broadcast_to(shift, before.shape), atol=1e-5)
     else:
         assert np.all(np.any(after != before, axis=-1))
+
+
+def test_shapes_at_the_controller_seam_are_checked(inputs):
+    """One robot per call: a batched measurement, a wrong error or a controller that
+    returns a wrong command shape fail at the seam, naming the shapes."""
+    measurement, ref = inputs
+    controller = kanayama()
+    with pytest.raises(AssertionError, match=r"\(64, 3\)"):
+        controller.apply((), measurement, ref)
+    one = lambda tree: jax.tree_util.tree_map(lambda a: a[0], tree)  # noqa: E731
+    with pytest.raises(AssertionError, match=r"\(2,\)"):
+        feed_forward(jnp.zeros(2), one(ref))
+    wrong = controller.replace(apply_fn=lambda p, s, m, r: (jnp.zeros(3), s))
+    with pytest.raises(AssertionError, match=r"\(3,\)"):
+        jax.jit(lambda m, r: wrong.apply((), m, r))(one(measurement), one(ref))

@@ -16,6 +16,7 @@ import math
 from collections.abc import Callable
 from typing import Any
 
+import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -44,8 +45,12 @@ class Controller:
     def apply(
         self, state: Any, measurement: Measurement, reference: ReferenceSample
     ) -> tuple[Array, Any]:
-        """The raw command ``(v, w)`` and the next controller state."""
-        return self.apply_fn(self.params, state, measurement, reference)
+        """The raw command ``(v, w)`` and the next controller state, for ONE robot (the
+        shapes are checked at trace time: pose (3,), velocity (2,), command (2,))."""
+        chex.assert_shape([measurement.pose, measurement.velocity], [(3,), (2,)])
+        u, state = self.apply_fn(self.params, state, measurement, reference)
+        chex.assert_shape(u, (2,))
+        return u, state
 
 
 def stateless_init(params: Any, key: Array) -> tuple:

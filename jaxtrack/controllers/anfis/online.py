@@ -44,9 +44,9 @@ def learning_rate(k: Array, eta0: Array, beta: Array) -> Array:
 @struct.dataclass
 class NNFZState:
     """Per-robot adapting parameters: premises, consequents (4 arrays ``(2, R)``, one per
-    coefficient), RLS covariances (local:
-    10 arrays ``(2, R)``, each rule's 4 x 4 packed, see :func:`rls_local_update`; global:
-    ``(2, 4R, 4R)``) and the step count ``k`` of eq. 24."""
+    coefficient), RLS covariances (local: 10 arrays ``(2, R)``, each rule's 4 x 4 packed,
+    see :func:`.rls.rls_local_update`; global: ``(2, 4R, 4R)``) and the step count ``k``
+    of eq. 24."""
 
     premise: Premise
     consequents: tuple[Array, ...]

@@ -1,14 +1,25 @@
-"""Figures shared by ``evaluate.py`` and the notebooks (matplotlib, no display needed)."""
+"""Figures shared by ``evaluate.py`` and the notebooks (matplotlib).
+
+Importing this module leaves matplotlib's backend alone, so a notebook keeps its inline
+backend and shows :func:`trajectory_figure`. Programs that only write files (the CLIs) call
+:func:`use_file_backend` first, so they need no display.
+"""
 
 from __future__ import annotations
 
+import numbers
 from pathlib import Path
 
+import chex
 import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+
+def use_file_backend() -> None:
+    """Switch matplotlib to its file-only backend (Agg): for programs that write figures
+    without a display. Never call it in a notebook: it replaces the inline backend."""
+    matplotlib.use("Agg")
 
 
 def _cells(result, reference, variant, scenario):
@@ -75,7 +86,19 @@ def _save(fig, path: Path) -> Path:
 
 
 def trajectory_figure(rollout, robots: int = 8, ax=None):
-    """Quick look at a :class:`~jaxtrack.rollout.Rollout`: paths over the reference."""
+    """Quick look at a :class:`~jaxtrack.rollout.Rollout`: the paths of its first
+    ``robots`` robots over the reference."""
+    if isinstance(robots, bool) or not isinstance(robots, numbers.Integral) or robots < 1:
+        raise ValueError(f"robots must be a positive integer, got {robots!r}.")
+    try:
+        chex.assert_rank([rollout.pose, rollout.reference], 3)
+        chex.assert_equal_shape([rollout.pose, rollout.reference])
+        chex.assert_axis_dimension(rollout.pose, 2, 3)
+    except (AssertionError, AttributeError) as error:
+        raise ValueError(
+            "trajectory_figure needs a Rollout whose pose and reference are "
+            f"(robots, steps, 3) arrays ({error})."
+        ) from None
     if ax is None:
         _, ax = plt.subplots(figsize=(5, 5))
     ax.plot(*np.asarray(rollout.reference[0, :, :2]).T, "k--", label="reference")

@@ -255,7 +255,26 @@ def custom(
     if not callable(fn):
         raise ValueError(f"custom reference needs a callable t -> (x, y), got {type(fn).__name__}.")
     _check_positive(time_scale=time_scale)
+    _check_curve(fn)
     return Reference({"time_scale": _f32(time_scale)}, lambda p, s: fn(s), name, period)
+
+
+def _check_curve(fn: Callable[[Array], tuple[Array, Array]]) -> None:
+    """One sentence unless ``fn`` maps a traced float32 scalar to two scalars ``(x, y)``."""
+    try:
+        out = jax.eval_shape(fn, jax.ShapeDtypeStruct((), jnp.float32))
+    except Exception as error:  # any failure while tracing: report it in one line
+        first = str(error).strip().splitlines()[0] if str(error).strip() else ""
+        raise ValueError(
+            "custom reference curve must be a jittable t -> (x, y); on a traced scalar t it "
+            f"raised {type(error).__name__}: {first.rstrip('.')}."
+        ) from None
+    shapes = [tuple(leaf.shape) for leaf in jax.tree.leaves(out)]
+    if shapes not in ([(), ()], [(2,)]):
+        raise ValueError(
+            "custom reference curve must return (x, y), two scalars for a scalar t; it "
+            f"returned arrays of shapes {shapes}."
+        )
 
 
 #: Built-in references by name (constructors with the paper's defaults).

@@ -13,6 +13,7 @@ docs/EVALUATION.md) and figures.
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -23,6 +24,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import tyro
+
+#: Largest ``--seed``: with 32-bit JAX (this project's) a PRNG key keeps only 32 bits of
+#: the seed, so larger or negative seeds would silently repeat the keys of 0 .. 2**32 - 1.
+MAX_SEED = 2**32 - 1
+#: Most control samples per episode: time indices are 32-bit integers.
+MAX_SAMPLES = 2**31 - 1
 
 
 @dataclass
@@ -42,7 +49,7 @@ class EvaluateConfig:
     duration: float = 60.0
     """Episode length in seconds."""
     seed: int = 0
-    """Root seed; the same seed gives bitwise-identical results."""
+    """Root seed, 0 to 4294967295; the same seed gives bitwise-identical results."""
     gain: tuple[str, ...] = ()
     """Gain overrides CONTROLLER.PARAM=VALUE[,VALUE...], e.g. smc.eta=0.05,0.5."""
     json: Path | None = None
@@ -83,6 +90,18 @@ def parse_gains(items: list[str], controllers: list[str]) -> dict[str, dict]:
     return gains
 
 
+def _unwritable_reason(target: Path, error: OSError) -> str:
+    """Why ``target`` cannot be written, in words that match what the user sees: a
+    directory that exists but refuses new files (``/proc``) reports ENOENT, which alone
+    reads as if the directory were missing."""
+    existing = next((p for p in (target, *target.parents) if p.exists()), None)
+    if existing is not None and not existing.is_dir():
+        return f"{existing} is a file, not a directory"
+    if error.errno == errno.ENOENT and existing is not None:
+        return f"{existing} exists but does not accept new files (read-only or virtual)"
+    return error.strerror or str(error)
+
+
 def check_output(path: Path | None, overwrite: bool, directory: bool = False) -> None:
     """Fail before any work if ``path`` cannot be written or would overwrite a result."""
     if path is None:
@@ -93,7 +112,8 @@ def check_output(path: Path | None, overwrite: bool, directory: bool = False) ->
         with tempfile.NamedTemporaryFile(dir=target):
             pass
     except OSError as error:
-        raise ValueError(f"cannot write to {target}: {error.strerror or error}.") from None
+        reason = _unwritable_reason(target, error)
+        raise ValueError(f"cannot write to {target}: {reason}.") from None
     if not directory and path.is_dir():
         raise ValueError(f"output path {path} is a directory; give a file name.")
     exists = any(path.iterdir()) if directory else path.exists()
@@ -124,6 +144,7 @@ def run(config: EvaluateConfig) -> int:
     from jaxtrack import evaluation, plotting
     from jaxtrack.controllers import REGISTRY
     from jaxtrack.disturbances import SCENARIOS
+    from jaxtrack.robot import RobotParams
 
     controllers = split_names(config.controllers)
     references, variants = split_names(config.references), split_names(config.variants)
@@ -136,6 +157,14 @@ def run(config: EvaluateConfig) -> int:
         raise ValueError(f"--robots must be a positive integer, got {config.robots}.")
     if not (math.isfinite(config.duration) and config.duration > 0):
         raise ValueError(f"--duration must be a positive number of seconds, got {config.duration}.")
+    longest = MAX_SAMPLES * RobotParams().ts
+    if config.duration > longest:
+        raise ValueError(
+            f"--duration must be at most {longest:.0f} s ({MAX_SAMPLES} samples), "
+            f"got {config.duration:g}."
+        )
+    if not 0 <= config.seed <= MAX_SEED:
+        raise ValueError(f"--seed must be an integer from 0 to {MAX_SEED}, got {config.seed}.")
     check_output(config.json, config.overwrite)
     check_output(config.markdown, config.overwrite)
     check_output(config.figures, config.overwrite, directory=True)
@@ -175,12 +204,14 @@ def run(config: EvaluateConfig) -> int:
     if config.markdown:
         write_atomic(config.markdown, tables)
     if config.figures:
+        plotting.use_file_backend()
         plotting.sweep_figures(result, config.figures)
     return 0
 
 
 def use_all_cores() -> None:
-    """One XLA CPU device per core, so the robot axis is sharded over all cores (SPEC §11).
+    """One XLA CPU device per core, so the robot axis is sharded over all cores
+    (docs/DESIGN.md, "Scale").
     Must run before jax is imported; an ``XLA_FLAGS`` set by the user wins."""
     if "jax" not in sys.modules and "XLA_FLAGS" not in os.environ:
         cores = os.cpu_count() or 1
@@ -194,6 +225,15 @@ def main(argv: list[str] | None = None) -> int:
         return run(config)
     except (ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
+        return 2
+    except RuntimeError as error:  # jax.errors.JaxRuntimeError, without importing jax here
+        if "RESOURCE_EXHAUSTED" not in str(error):
+            raise
+        print(
+            f"error: {config.robots} robots x {config.duration:g} s per cell do not fit in "
+            "memory; use fewer --robots or a shorter --duration.",
+            file=sys.stderr,
+        )
         return 2
 
 

@@ -1,48 +1,126 @@
 """evaluate.py: bad input ends with one sentence and exit code 2; a tiny sweep works."""
 
+import errno
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import pytest
+
+from jaxtrack import evaluation
+from jaxtrack.controllers import REGISTRY
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 import evaluate  # noqa: E402
 
-TINY = [
-    "--robots",
-    "2",
-    "--duration",
-    "1",
-    "--controllers",
-    "smc",
-    "--references",
-    "circle",
-    "--scenarios",
-    "nominal",
-]
+#: One tiny cell (2 robots, 1 s); TINY adds one controller.
+CELL = ["--robots", "2", "--duration", "1", "--references", "circle", "--scenarios", "nominal"]
+TINY = [*CELL, "--controllers", "smc"]
+PROC = Path("/proc/self")
+
+
+def error_line(capsys) -> str:
+    """The last stderr line, checked to be an ``error:`` sentence with no traceback."""
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err and not any("Traceback" in line for line in err), err
+    assert err[-1].startswith("error: "), err
+    return err[-1]
 
 
 @pytest.mark.parametrize(
     "argv, message",
     [
         (["--controllers", "pid"], "unknown controller 'pid'; choose from"),
+        (["--controllers", ""], "no controllers selected; choose from"),
         (["--references", "spiral"], "unknown reference 'spiral'; choose from"),
+        (["--variants", "exact"], "unknown variant 'exact'; choose from paper, feasible."),
         (["--scenarios", "storm"], "unknown scenario 'storm'; choose from"),
         (["--robots", "0"], "--robots must be a positive integer, got 0"),
+        (["--robots", "-3"], "--robots must be a positive integer, got -3"),
         (["--duration", "-5"], "--duration must be a positive number of seconds, got -5.0"),
-        (["--gain", "kanayama.kx=nan"], "gain kanayama.kx must be finite"),
+        (["--duration", "0"], "--duration must be a positive number of seconds, got 0.0"),
+        (["--duration", "nan"], "--duration must be a positive number of seconds, got nan"),
+        (["--duration", "inf"], "--duration must be a positive number of seconds, got inf"),
+        (["--duration", "1e30"], "--duration must be at most 21474836 s (2147483647 samples)"),
+        (
+            ["--seed", "99999999999999999999"],
+            "--seed must be an integer from 0 to 4294967295, got 99999999999999999999.",
+        ),
+        (["--seed", "-1"], "--seed must be an integer from 0 to 4294967295, got -1."),
+        (["--seed", "4294967296"], "--seed must be an integer from 0 to 4294967295"),
+        (["--gain", "smc.eta"], "gain override 'smc.eta' must look like CONTROLLER.PARAM=VALUE."),
+        (["--gain", "smc.eta=abc"], "has a value that is not a number."),
+        (["--gain", "smc.bogus=1"], "controller 'smc' does not take those gains"),
+        (
+            ["--controllers", "smc", "--gain", "lqr.q=1"],
+            "names controller 'lqr', which is not being evaluated.",
+        ),
+        (["--controllers", "kanayama", "--gain", "kanayama.kx=nan"], "gain kanayama.kx must be"),
         (["--gain", "smc.eta=0.1,-1"], "gain eta must be finite and >= 0"),
-        (["--json", "/etc/hostname/out.json"], "cannot write to /etc/hostname"),
+        pytest.param(
+            ["--json", "/proc/self/out.json"],
+            "cannot write to /proc/self: /proc/self exists but does not accept new files",
+            marks=pytest.mark.skipif(not PROC.is_dir(), reason="needs Linux's /proc"),
+            id="json-into-proc",
+        ),
+        pytest.param(
+            ["--figures", "/proc/self/figures"],
+            "cannot write to /proc/self/figures: /proc/self exists but does not accept new",
+            marks=pytest.mark.skipif(not PROC.is_dir(), reason="needs Linux's /proc"),
+            id="figures-under-proc",
+        ),
     ],
 )
 def test_bad_input_is_one_sentence_and_exit_code_2(argv, message, capsys):
-    assert evaluate.main(argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].startswith("error: ") and message in err[-1], err
-    assert not any("Traceback" in line for line in err)
+    """After TINY (later flags win), so a check that broke runs one tiny cell, not a sweep."""
+    assert evaluate.main([*TINY, *argv]) == 2
+    assert message in error_line(capsys)
+
+
+def test_output_under_a_file_says_it_is_a_file(tmp_path, capsys):
+    (tmp_path / "notes").write_text("a file")
+    assert evaluate.main([*TINY, "--json", str(tmp_path / "notes" / "out.json")]) == 2
+    line = error_line(capsys)
+    assert f"cannot write to {tmp_path / 'notes'}: {tmp_path / 'notes'} is a file, not a" in line
+    assert evaluate.main([*TINY, "--markdown", str(tmp_path)]) == 2
+    assert f"output path {tmp_path} is a directory; give a file name." in error_line(capsys)
+
+
+def test_read_only_directory_gives_the_reason_the_system_gives(tmp_path, monkeypatch, capsys):
+    """Root can write into a chmod 0500 directory, so the refusal is simulated: the
+    message carries the errno's own reason (here EROFS), not a guess."""
+
+    def refuse(*args, **kwargs):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS))
+
+    monkeypatch.setattr(evaluate.tempfile, "NamedTemporaryFile", refuse)
+    assert evaluate.main([*TINY, "--json", str(tmp_path / "out.json")]) == 2
+    assert error_line(capsys) == f"error: cannot write to {tmp_path}: Read-only file system."
+
+
+def test_out_of_memory_is_one_sentence(monkeypatch, capsys):
+    def too_big(*args, **kwargs):
+        raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 6e11 bytes.")
+
+    monkeypatch.setattr(evaluation, "sweep", too_big)
+    assert evaluate.main(TINY) == 2
+    assert error_line(capsys) == (
+        "error: 2 robots x 1 s per cell do not fit in memory; use fewer --robots or a "
+        "shorter --duration."
+    )
+
+
+def test_other_runtime_errors_are_not_disguised(monkeypatch):
+    def broken(*args, **kwargs):
+        raise jax.errors.JaxRuntimeError("INTERNAL: something else")
+
+    monkeypatch.setattr(evaluation, "sweep", broken)
+    with pytest.raises(jax.errors.JaxRuntimeError, match="INTERNAL"):
+        evaluate.main(TINY)
 
 
 def test_existing_output_is_not_overwritten_without_the_flag(tmp_path, capsys):
@@ -53,14 +131,18 @@ def test_existing_output_is_not_overwritten_without_the_flag(tmp_path, capsys):
     assert out.read_text() == "keep me"
 
 
-def test_tiny_sweep_writes_json_and_figures(tmp_path):
-    """A real process: exit code 0, Markdown tables, the JSON schema, the figures."""
+def test_tiny_sweep_of_every_registered_controller_writes_json_and_figures(tmp_path):
+    """A real process: every name in the registry (README: any of them, pd included) runs;
+    exit code 0, Markdown tables, the JSON schema, the figures."""
     out, figures = tmp_path / "sweep.json", tmp_path / "figures"
+    names = sorted(REGISTRY)
     proc = subprocess.run(
         [
             sys.executable,
             str(ROOT / "evaluate.py"),
-            *TINY,
+            *CELL,
+            "--controllers",
+            *names,
             "--variants",
             "paper",
             "--json",
@@ -74,18 +156,19 @@ def test_tiny_sweep_writes_json_and_figures(tmp_path):
         timeout=600,
     )
     assert proc.returncode == 0, proc.stderr
-    assert "### Table 4: circle" in proc.stdout and "| smc |" in proc.stdout
+    assert "### Table 4: circle" in proc.stdout
+    assert all(f"| {name} |" in proc.stdout for name in names), proc.stdout
     assert "WARNING: the paper's circle is infeasible" in proc.stderr
     data = json.loads(out.read_text())
     assert data["schema"] == "jaxtrack.sweep/1"
-    (cell,) = data["cells"]
-    assert (cell["controller"], cell["reference"], cell["variant"], cell["scenario"]) == (
-        "smc",
-        "circle",
-        "paper",
-        "nominal",
-    )
-    assert cell["metrics"]["rmse"]["n"] == 2
+    assert sorted(c["controller"] for c in data["cells"]) == names
+    for cell in data["cells"]:
+        assert (cell["reference"], cell["variant"], cell["scenario"]) == (
+            "circle",
+            "paper",
+            "nominal",
+        )
+        assert cell["metrics"]["rmse"]["n"] == 2
     assert data["feasibility"]["circle"]["paper"]["feasible"] is False
     assert sorted(p.name for p in figures.iterdir()) == [
         f"circle_paper_nominal_{k}.png"

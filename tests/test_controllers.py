@@ -1,5 +1,6 @@
 """Controllers against their theory: Lyapunov decrease, convergence, Riccati oracle."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -60,8 +61,11 @@ def smc_runs(feasible_references):
 
 @pytest.mark.parametrize("name", ["circle", "figure_eight"])
 def test_corrected_smc_converges_from_random_offsets(smc_runs, name):
-    final = np.asarray(smc_runs[False, name].position_error[:, -1])
-    heading = np.abs(np.asarray(smc_runs[False, name].error[:, -1, 2]))
+    run = smc_runs[False, name]
+    chex.assert_shape([run.pose, run.error], (ROBOTS, round(DURATION / run.ts), 3))
+    chex.assert_tree_all_finite(run)
+    final = np.asarray(run.position_error[:, -1])
+    heading = np.abs(np.asarray(run.error[:, -1, 2]))
     print(f"corrected SMC on {name}: final position error max {final.max():.4f} m")
     assert final.max() < 0.01 and heading.max() < 0.05
 
@@ -107,7 +111,7 @@ def test_lqr_gain_matches_scipy_riccati(v_d, w_d):
             jnp.diag(jnp.asarray(r)),
             ts,
         )
-        np.testing.assert_allclose(np.asarray(got64), expected, rtol=1e-9, atol=1e-12)
+        chex.assert_trees_all_close(got64, expected, rtol=1e-9, atol=1e-12)
 
 
 def test_lqr_gain_table_interpolation_is_close_to_the_exact_schedule():
@@ -137,13 +141,15 @@ def test_pd_law_and_fusion_match_hand_computation():
     gains = PDGains(kp=jnp.array([1.0, 2.0, 3.0]), kd=jnp.array([0.5, 0.25, 0.125]))
     e, de = jnp.array([0.1, -0.2, 0.3]), jnp.array([0.01, 0.02, -0.04])
     u = pd_command(gains, e, de, ref)
-    np.testing.assert_allclose(
-        u, [0.4 * np.cos(0.3) + 0.1 + 0.005, 0.2 - 0.4 + 0.9 + 0.005 - 0.005], rtol=1e-6
-    )
+    by_hand = np.array([0.4 * np.cos(0.3) + 0.1 + 0.005, 0.2 - 0.4 + 0.9 + 0.005 - 0.005])
+    chex.assert_trees_all_close(u, by_hand, rtol=1e-6)
     logits = jnp.array([0.0, np.log(2.0), np.log(5.0)])
-    np.testing.assert_allclose(fusion_weights(logits), [0.125, 0.25, 0.625], rtol=1e-6)
     commands = jnp.array([[1.0, 0.0], [0.0, 1.0], [2.0, -1.0]])
-    np.testing.assert_allclose(fuse(logits, commands), [1.375, -0.375], rtol=1e-6)
+    chex.assert_trees_all_close(
+        (fusion_weights(logits), fuse(logits, commands)),
+        (np.array([0.125, 0.25, 0.625]), np.array([1.375, -0.375])),
+        rtol=1e-6,
+    )
 
 
 @pytest.mark.parametrize(

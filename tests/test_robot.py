@@ -2,6 +2,7 @@
 
 import math
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -33,7 +34,7 @@ def test_constant_command_traces_circle_of_radius_v_over_w():
         # Closed form: centre (0, v/w), angle w t.
         t = 10.0
         expected = np.array([v / w * math.sin(w * t), v / w * (1 - math.cos(w * t))])
-        assert np.linalg.norm(np.asarray(final.pose[:2]) - expected) < 1e-4, integrator
+        chex.assert_trees_all_close(final.pose[:2], expected, atol=1e-4)
         assert abs(float(rb.wrap_angle(final.pose[2] - w * t))) < 1e-4
 
 
@@ -43,9 +44,8 @@ def test_straight_line_with_zero_turn_rate_matches_closed_form():
             s, jnp.array([0.25, 0.0]), 400, lambda q, c: rb.kinematic_step(ROBOT, q, c)
         )
     )(rb.plant_init(jnp.array([1.0, 2.0, 0.3])))
-    np.testing.assert_allclose(
-        final.pose, [1 + math.cos(0.3), 2 + math.sin(0.3), 0.3], atol=5e-5
-    )  # float32 sums of 400 steps
+    expected = np.array([1 + math.cos(0.3), 2 + math.sin(0.3), 0.3])
+    chex.assert_trees_all_close(final.pose, expected, atol=5e-5)  # float32 sums of 400 steps
 
 
 def test_zero_torque_dynamic_plant_decays_as_the_analytic_exponential():
@@ -63,15 +63,13 @@ def test_zero_torque_dynamic_plant_decays_as_the_analytic_exponential():
         )
     )(state)
     t = steps * robot.ts
-    np.testing.assert_allclose(
-        final.velocity[0], v0 * math.exp(-robot.b_v / robot.mass * t), rtol=1e-5
+    decayed = np.array(
+        [v0 * math.exp(-robot.b_v / robot.mass * t), w0 * math.exp(-robot.b_w / robot.inertia * t)]
     )
-    np.testing.assert_allclose(
-        final.velocity[1], w0 * math.exp(-robot.b_w / robot.inertia * t), rtol=1e-5
-    )
+    chex.assert_trees_all_close(final.velocity, decayed, rtol=1e-5)
     # The heading integrates the decaying rate: theta = w0 I/b_w (1 - exp(-b_w t / I)).
     theta = w0 * robot.inertia / robot.b_w * (1 - math.exp(-robot.b_w / robot.inertia * t))
-    np.testing.assert_allclose(rb.wrap_angle(final.pose[2] - theta), 0.0, atol=1e-5)
+    chex.assert_trees_all_close(rb.wrap_angle(final.pose[2] - theta), 0.0, atol=1e-5)
 
 
 def test_velocity_loop_tracks_a_step_command_with_nominal_parameters():
@@ -82,7 +80,7 @@ def test_velocity_loop_tracks_a_step_command_with_nominal_parameters():
             s, jnp.array([0.2, 1.0]), 200, lambda q, u: rb.dynamic_step(robot, q, u, load)
         )
     )(rb.plant_init(jnp.zeros(3)))
-    np.testing.assert_allclose(final.velocity, [0.2, 1.0], atol=1e-4)
+    chex.assert_trees_all_close(final.velocity, np.array([0.2, 1.0]), atol=1e-4)
 
 
 _actuate = jax.jit(
@@ -103,7 +101,7 @@ def test_saturation_and_rate_limits_hold_for_any_command(u, u_prev):
     assert abs(applied[0]) <= ROBOT.v_max + tol and abs(applied[1]) <= ROBOT.w_max + tol
     assert abs(applied[0] - float(u_prev[0])) <= ROBOT.a_max * ROBOT.ts + tol
     assert abs(applied[1] - float(u_prev[1])) <= ROBOT.alpha_max * ROBOT.ts + tol
-    np.testing.assert_array_equal(state.u_prev, applied)
+    chex.assert_trees_all_equal(state.u_prev, applied)
 
 
 def test_latency_delays_the_command_by_n_samples():
@@ -113,7 +111,7 @@ def test_latency_delays_the_command_by_n_samples():
     for k in range(6):
         u, state = rb.actuate(robot, state, jnp.array([0.1 * (k + 1), 0.0]))
         seen.append(float(u[0]))
-    np.testing.assert_allclose(seen, [0, 0, 0, 0.1, 0.2, 0.3], atol=1e-7)
+    chex.assert_trees_all_close(np.array(seen), np.array([0, 0, 0, 0.1, 0.2, 0.3]), atol=1e-7)
 
 
 @settings(max_examples=300, deadline=None)
@@ -127,12 +125,12 @@ def test_wrap_angle_equals_atan2_form_in_minus_pi_pi(angle):
 
 def test_wrap_angle_is_exact_for_small_angles_and_maps_minus_pi_to_pi():
     small = jnp.array([1e-7, -3e-6, 0.5, -2.0], jnp.float32)
-    np.testing.assert_array_equal(rb.wrap_angle(small), small)
+    chex.assert_trees_all_equal(rb.wrap_angle(small), small)
     assert float(rb.wrap_angle(jnp.float32(-jnp.pi))) == pytest.approx(math.pi)
 
 
 def test_small_angle_cos_sin_matches_numpy():
     angles = np.linspace(-0.3, 0.3, 1001, dtype=np.float32)
     c, s = rb.cos_sin_small(jnp.asarray(angles))
-    np.testing.assert_allclose(c, np.cos(angles.astype(np.float64)), atol=1e-7)
-    np.testing.assert_allclose(s, np.sin(angles.astype(np.float64)), atol=1e-7)
+    exact = angles.astype(np.float64)
+    chex.assert_trees_all_close((c, s), (np.cos(exact), np.sin(exact)), atol=1e-7)

@@ -116,6 +116,9 @@ def check_output(path: Path | None, overwrite: bool, directory: bool = False) ->
         raise ValueError(f"cannot write to {target}: {reason}.") from None
     if not directory and path.is_dir():
         raise ValueError(f"output path {path} is a directory; give a file name.")
+    if not directory and path.exists() and not path.is_file():
+        # write_atomic renames over the target: never over a device such as /dev/null.
+        raise ValueError(f"output path {path} is not a regular file; give a file name.")
     exists = any(path.iterdir()) if directory else path.exists()
     if exists and not overwrite:
         raise ValueError(f"{path} already exists; pass --overwrite to replace it.")

@@ -90,6 +90,16 @@ def test_output_under_a_file_says_it_is_a_file(tmp_path, capsys):
     assert f"output path {tmp_path} is a directory; give a file name." in error_line(capsys)
 
 
+def test_output_that_is_not_a_regular_file_is_refused_even_with_overwrite(tmp_path, capsys):
+    """Writing renames a temporary file over the target: over a device (/dev/null) or a
+    FIFO that would replace it by a plain file."""
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    assert evaluate.main([*TINY, "--json", str(fifo), "--overwrite"]) == 2
+    assert f"output path {fifo} is not a regular file; give a file name." in error_line(capsys)
+    assert fifo.is_fifo()
+
+
 def test_read_only_directory_gives_the_reason_the_system_gives(tmp_path, monkeypatch, capsys):
     """Root can write into a chmod 0500 directory, so the refusal is simulated: the
     message carries the errno's own reason (here EROFS), not a guess."""

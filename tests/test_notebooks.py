@@ -40,7 +40,10 @@ def test_drawing_cells_are_detected():
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
-def test_notebook_executes_and_shows_its_figures(path):
+def test_notebook_executes_and_shows_its_figures(path, monkeypatch):
+    # The kernel inherits our environment; an MPLBACKEND set for headless runs (Agg)
+    # would replace the inline backend that Jupyter gives a user.
+    monkeypatch.delenv("MPLBACKEND", raising=False)
     nb = nbformat.read(path, as_version=4)
     NotebookClient(
         nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(path.parent)}}

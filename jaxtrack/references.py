@@ -244,21 +244,6 @@ def random_smooth(
     return Reference(params, _random_smooth_curve, "random_smooth", None)
 
 
-def custom(
-    fn: Callable[[Array], tuple[Array, Array]],
-    name: str = "custom",
-    period: float | None = None,
-    time_scale: float = 1.0,
-) -> Reference:
-    """Wrap any jittable ``t -> (x, y)``; heading, speeds, rates and the feasibility check
-    come for free. ``period`` (s, at ``time_scale = 1``) is optional."""
-    if not callable(fn):
-        raise ValueError(f"custom reference needs a callable t -> (x, y), got {type(fn).__name__}.")
-    _check_positive(time_scale=time_scale)
-    _check_curve(fn)
-    return Reference({"time_scale": _f32(time_scale)}, lambda p, s: fn(s), name, period)
-
-
 def _check_curve(fn: Callable[[Array], tuple[Array, Array]]) -> None:
     """One sentence unless ``fn`` maps a traced float32 scalar to two scalars ``(x, y)``."""
     try:
@@ -275,6 +260,21 @@ def _check_curve(fn: Callable[[Array], tuple[Array, Array]]) -> None:
             "custom reference curve must return (x, y), two scalars for a scalar t; it "
             f"returned arrays of shapes {shapes}."
         )
+
+
+def custom(
+    fn: Callable[[Array], tuple[Array, Array]],
+    name: str = "custom",
+    period: float | None = None,
+    time_scale: float = 1.0,
+) -> Reference:
+    """Wrap any jittable ``t -> (x, y)``; heading, speeds, rates and the feasibility check
+    come for free. ``period`` (s, at ``time_scale = 1``) is optional."""
+    if not callable(fn):
+        raise ValueError(f"custom reference needs a callable t -> (x, y), got {type(fn).__name__}.")
+    _check_curve(fn)
+    _check_positive(time_scale=time_scale)
+    return Reference({"time_scale": _f32(time_scale)}, lambda p, s: fn(s), name, period)
 
 
 #: Built-in references by name (constructors with the paper's defaults).

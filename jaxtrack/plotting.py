@@ -101,8 +101,10 @@ def trajectory_figure(rollout, robots: int = 8, ax=None):
         ) from None
     if ax is None:
         _, ax = plt.subplots(figsize=(5, 5))
-    ax.plot(*np.asarray(rollout.reference[0, :, :2]).T, "k--", label="reference")
+    # Drawn on top of the robots' paths, which converge onto it.
+    ax.plot(*np.asarray(rollout.reference[0, :, :2]).T, "k--", zorder=3, label="reference")
     for path in np.asarray(rollout.pose[:robots, :, :2]):
         ax.plot(*path.T, lw=0.8)
     ax.set(xlabel="x (m)", ylabel="y (m)", aspect="equal")
+    ax.legend(fontsize=8)
     return ax

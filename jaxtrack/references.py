@@ -244,6 +244,24 @@ def random_smooth(
     return Reference(params, _random_smooth_curve, "random_smooth", None)
 
 
+def _check_curve(fn: Callable[[Array], tuple[Array, Array]]) -> None:
+    """One sentence unless ``fn`` maps a traced float32 scalar to two scalars ``(x, y)``."""
+    try:
+        out = jax.eval_shape(fn, jax.ShapeDtypeStruct((), jnp.float32))
+    except Exception as error:  # any failure while tracing: report it in one line
+        first = str(error).strip().splitlines()[0] if str(error).strip() else ""
+        raise ValueError(
+            "custom reference curve must be a jittable t -> (x, y); on a traced scalar t it "
+            f"raised {type(error).__name__}: {first.rstrip('.')}."
+        ) from None
+    shapes = [tuple(leaf.shape) for leaf in jax.tree.leaves(out)]
+    if shapes not in ([(), ()], [(2,)]):
+        raise ValueError(
+            "custom reference curve must return (x, y), two scalars for a scalar t; it "
+            f"returned arrays of shapes {shapes}."
+        )
+
+
 def custom(
     fn: Callable[[Array], tuple[Array, Array]],
     name: str = "custom",
@@ -254,6 +272,7 @@ def custom(
     come for free. ``period`` (s, at ``time_scale = 1``) is optional."""
     if not callable(fn):
         raise ValueError(f"custom reference needs a callable t -> (x, y), got {type(fn).__name__}.")
+    _check_curve(fn)
     _check_positive(time_scale=time_scale)
     return Reference({"time_scale": _f32(time_scale)}, lambda p, s: fn(s), name, period)
 

@@ -263,15 +263,8 @@ def _barrier(x: Array, x0: Array, r: Array, budget: Array, t: Array) -> Array:
 
 def _inv3(m: Array) -> Array:
     """Inverse of a 3 x 3 matrix by cofactors (cheaper than a batched LU in a scan)."""
-    c = jnp.stack(
-        [
-            jnp.cross(m[1], m[2]),
-            jnp.cross(m[2], m[0]),
-            jnp.cross(m[0], m[1]),
-        ],
-        axis=1,
-    )
-    return c / jnp.dot(m[0], c[:, 0])
+    c = jnp.stack([jnp.cross(m[1], m[2]), jnp.cross(m[2], m[0]), jnp.cross(m[0], m[1])], 1)
+    return c / jnp.sum(m[0] * c[:, 0])
 
 
 def _newton_direction(x: Array, x0: Array, r: Array, budget: Array, t: Array):
@@ -294,11 +287,17 @@ def _newton_direction(x: Array, x0: Array, r: Array, budget: Array, t: Array):
     coupling_prev = jnp.concatenate([zero33, -hess_edge[1:]])  # block (k-1, k)
     coupling_next = jnp.concatenate([-hess_edge[1:], zero33])  # block (k, k+1)
 
+    def mat(a, b):  # 3 x 3 times 3 x 3 as fused multiply-adds, not a batched dot
+        return jnp.sum(a[:, :, None] * b[None], axis=1)
+
+    def vec(a, b):  # 3 x 3 times 3
+        return jnp.sum(a * b[None], axis=1)
+
     def forward(carry, inputs):
         w_prev, z_prev = carry
         h, b_prev, b_next, gk = inputs
-        s_inv = _inv3(h - b_prev @ w_prev)
-        w, z = s_inv @ b_next, s_inv @ (-gk - b_prev @ z_prev)
+        s_inv = _inv3(h - mat(b_prev, w_prev))
+        w, z = mat(s_inv, b_next), vec(s_inv, -gk - vec(b_prev, z_prev))
         return (w, z), (w, z)
 
     init = (jnp.zeros((3, 3), x.dtype), jnp.zeros(3, x.dtype))
@@ -306,33 +305,65 @@ def _newton_direction(x: Array, x0: Array, r: Array, budget: Array, t: Array):
 
     def backward(dx_next, inputs):
         wk, zk = inputs
-        dx = zk - wk @ dx_next
+        dx = zk - vec(wk, dx_next)
         return dx, dx
 
     _, dx = jax.lax.scan(backward, jnp.zeros(3, x.dtype), (w, z), reverse=True)
     return dx, g
 
 
-_STEPS = 0.5 ** np.arange(40)
+def _max_step(x: Array, dx: Array, x0: Array, budget: Array) -> Array:
+    """The largest step ``alpha <= 1`` along ``dx`` that stays strictly inside the
+    domain (99 % of the way to the nearest boundary)."""
+    cone = jnp.asarray(_CONE, x.dtype)
+    u = jnp.diff(jnp.concatenate([x0[None], x]), axis=0)
+    du = jnp.diff(jnp.concatenate([jnp.zeros_like(x0)[None], dx]), axis=0)
+    big = jnp.asarray(1e30, x.dtype)
+    slack, rise = budget[1:] - x[:, 2], dx[:, 2]
+    node = jnp.min(jnp.where(rise > 0, slack / jnp.where(rise > 0, rise, 1.0), big))
+    # q(alpha) = q0 + 2 b alpha + c alpha^2 must stay positive: its smallest positive root
+    q0 = jnp.sum(cone * u * u, -1)
+    b = jnp.sum(cone * u * du, -1)
+    c = jnp.sum(cone * du * du, -1)
+    disc = b * b - c * q0
+    root_disc = jnp.sqrt(jnp.maximum(disc, 0.0))
+    safe_c = jnp.where(c == 0, 1.0, c)
+    roots = jnp.stack([(-b - root_disc) / safe_c, (-b + root_disc) / safe_c])
+    roots = jnp.where((roots > 0) & (disc >= 0) & (c != 0), roots, big)
+    linear = jnp.where((c == 0) & (b < 0), -q0 / (2 * jnp.where(b < 0, b, -1.0)), big)
+    edge = jnp.minimum(jnp.min(roots), jnp.min(linear))
+    return jnp.minimum(1.0, 0.99 * jnp.minimum(node, edge))
 
 
 @partial(jax.jit, static_argnames=("iterations",))
 def _solve(p0: Array, r: Array, budget: Array, iterations: int) -> tuple[Array, Array]:
     """Barrier-method minimiser of ``f`` over the budget set, for one robot; returns
-    ``(f(d), gap)``. ``t`` grows 6x whenever the Newton decrement falls below 1."""
+    ``(f(d), gap)``. Each Newton step starts at the largest step inside the domain and
+    backtracks (Armijo); ``t`` grows 6x whenever the Newton decrement falls below 1."""
     limits = jnp.diff(budget)
     d0 = _pursuit(p0, r, 0.98 * limits)
     x = jnp.concatenate([positions(p0, d0)[1:], jnp.cumsum(0.99 * limits)[:, None]], 1)
     x0 = jnp.concatenate([p0, jnp.zeros(1, p0.dtype)])
-    steps = jnp.asarray(_STEPS, p0.dtype)
 
     def newton(carry, _):
         x, t = carry
         dx, g = _newton_direction(x, x0, r, budget, t)
         decrement = jnp.sum(g * dx)
-        values = jax.vmap(lambda a: _barrier(x + a * dx, x0, r, budget, t))(steps)
-        accept = values <= _barrier(x, x0, r, budget, t) + 0.25 * steps * decrement
-        alpha = jnp.where(jnp.any(accept), steps[jnp.argmax(accept)], 0.0)
+        current = _barrier(x, x0, r, budget, t)
+
+        def shorter(state):
+            alpha, _ = state
+            return alpha / 2, _barrier(x + alpha / 2 * dx, x0, r, budget, t)
+
+        def too_long(state):
+            alpha, value = state
+            return (value > current + 0.25 * alpha * decrement) & (alpha > 1e-12)
+
+        alpha = _max_step(x, dx, x0, budget)
+        alpha, value = jax.lax.while_loop(
+            too_long, shorter, (alpha, _barrier(x + alpha * dx, x0, r, budget, t))
+        )
+        alpha = jnp.where(value <= current, alpha, 0.0)
         t = jnp.where(-decrement < 1.0, jnp.minimum(6.0 * t, 1e12), t)
         return (x + alpha * dx, t), None
 

@@ -1,0 +1,252 @@
+"""The certified RMSE floor (jaxtrack/floor.py, docs/BOUNDS.md): the plant's distance
+budget against linear programs and random commands, the certificate against an
+independent scipy solve, and the floor against every controller."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import linprog, minimize
+
+import jaxtrack as jt
+from jaxtrack import disturbances as dist
+from jaxtrack import floor
+from jaxtrack.evaluation import cell_key
+from jaxtrack.robot import RobotParams, actuate, actuator_init, dynamic_step, plant_init
+from jaxtrack.rollout import initial_pose, random_offsets
+
+ROBOT = RobotParams()
+LP_HORIZON = 120
+
+
+def _applied_displacement(robot, commands, mass_scale=1.0):
+    """x-displacement per sample of the dynamic plant (heading 0) for APPLIED commands."""
+    load = jt.robot.nominal_load(robot).replace(mass=jnp.float32(robot.mass * mass_scale))
+
+    def body(state, u):
+        new = dynamic_step(robot, state, jnp.stack([u, 0.0]), load)
+        return new, new.x - state.x
+
+    return jax.lax.scan(body, plant_init(jnp.zeros(3)), commands)[1]
+
+
+def _admissible_polytope(robot, horizon):
+    """``|u_j| <= v_max`` and ``|u_j - u_{j-1}| <= a_max Ts`` with ``u_{-1} = 0``."""
+    diff = np.eye(horizon) - np.eye(horizon, k=-1)
+    a_ub = np.vstack([diff, -diff])
+    b_ub = np.full(2 * horizon, robot.a_max * robot.ts)
+    return a_ub, b_ub, [(-robot.v_max, robot.v_max)] * horizon
+
+
+@pytest.fixture(scope="module")
+def displacement_map():
+    """The plant below the torque limit is linear in the applied command."""
+    jac = jax.jacfwd(lambda u: _applied_displacement(ROBOT, u))(jnp.zeros(LP_HORIZON))
+    return np.asarray(jac, np.float64)
+
+
+def test_straight_run_arc_length_is_the_plants_displacement():
+    commands = floor.fastest_command(ROBOT, 200)
+    arc = floor.floor_profile(ROBOT, 200)
+    np.testing.assert_allclose(arc, _applied_displacement(ROBOT, commands), rtol=1e-5, atol=1e-9)
+    # the velocity loop overshoots the saturated command: more than the kinematic ramp
+    assert float(jnp.sum(arc)) > float(jnp.sum(commands)) * ROBOT.ts + 1e-3
+
+
+def test_lp_no_command_sequence_covers_more_than_the_budget(displacement_map):
+    """The ramp maximises the cumulative displacement along a line at every time."""
+    budget = floor.distance_budget(ROBOT, LP_HORIZON + 1)
+    cumulative = np.cumsum(displacement_map, axis=0)
+    a_ub, b_ub, bounds = _admissible_polytope(ROBOT, LP_HORIZON)
+    for k in range(0, LP_HORIZON, 7):
+        lp = linprog(-cumulative[k], A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
+        assert lp.status == 0
+        assert -lp.fun <= budget[k + 1] * (1 + 1e-6) + 1e-9
+        assert -lp.fun >= budget[k + 1] * (1 - 1e-5)  # and the ramp attains it
+
+
+def test_lp_the_ramp_profile_is_not_a_per_sample_bound(displacement_map):
+    """After the overshoot, a later ramp moves farther in one sample than the settled
+    profile: only the cumulative budget is valid (docs/BOUNDS.md)."""
+    profile = np.asarray(floor.floor_profile(ROBOT, LP_HORIZON), np.float64)
+    a_ub, b_ub, bounds = _admissible_polytope(ROBOT, LP_HORIZON)
+    k = LP_HORIZON - 1
+    lp = linprog(-displacement_map[k], A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
+    assert -lp.fun > profile[k] * 1.01
+
+
+def test_lp_the_velocity_loop_never_reaches_the_torque_limit():
+    """Linearity (and so the LP) needs unclipped torques for EVERY admissible command:
+    the largest force and moment the loop asks for, each maximised by an LP."""
+    horizon = 150
+
+    def efforts(v_cmd, w_cmd):
+        load = jt.robot.nominal_load(ROBOT)
+
+        def body(state, u):
+            tau, _ = jt.robot.velocity_loop(ROBOT, state, u)
+            return dynamic_step(ROBOT, state, u, load), jnp.stack(tau)
+
+        torques = jax.lax.scan(body, plant_init(jnp.zeros(3)), jnp.stack([v_cmd, w_cmd], -1))[1]
+        return torques[-1]  # (right, left) at the last sample
+
+    zero = jnp.zeros(horizon)
+    jv = np.asarray(jax.jacfwd(efforts, 0)(zero, zero), np.float64)
+    jw = np.asarray(jax.jacfwd(efforts, 1)(zero, zero), np.float64)
+    worst = 0.0
+    for jac, limit, rate in ((jv, ROBOT.v_max, ROBOT.a_max), (jw, ROBOT.w_max, ROBOT.alpha_max)):
+        a_ub, b_ub, _ = _admissible_polytope(ROBOT.replace(a_max=rate), horizon)
+        lp = linprog(-jac[0], A_ub=a_ub, b_ub=b_ub, bounds=[(-limit, limit)] * horizon)
+        worst += -lp.fun
+    assert worst < 0.5 * ROBOT.torque_max
+
+
+@pytest.mark.parametrize("scenario", ["nominal", "params", "force"])
+def test_random_admissible_commands_stay_within_the_budget(scenario):
+    """Property: random raw commands (turning, reversing, saturating) through actuate and
+    the dynamic plant never cover more distance than the budget by any sample."""
+    steps, robots = 500, 48
+    sc = dist.scenario(scenario)
+    budget = floor.distance_budget(ROBOT, steps + 1, sc)
+    keys = jax.random.split(jax.random.key(3), robots)
+
+    def run(key):
+        k_cmd, k_hold, k_dist = jax.random.split(key, 3)
+        levels = jax.random.uniform(k_cmd, (steps // 25 + 1, 2), minval=-1.5, maxval=1.5)
+        raw = jnp.repeat(levels, 25, axis=0)[:steps] * jnp.array([ROBOT.v_max, ROBOT.w_max])
+        flip = jax.random.bernoulli(k_hold, 0.5)
+        raw = jnp.where(flip, jnp.abs(raw), raw)  # half the robots never ask to reverse
+        draw = dist.draw(sc, k_dist, steps * ROBOT.ts)
+
+        def body(carry, x):
+            state, act = carry
+            k, u_raw = x
+            u, act = actuate(ROBOT, act, u_raw)
+            load = dist.body_load(sc, draw, ROBOT, k * ROBOT.ts, state.theta)
+            new = dynamic_step(ROBOT, state, u, load)
+            return (new, act), jnp.hypot(new.x - state.x, new.y - state.y)
+
+        init = (plant_init(jnp.zeros(3)), actuator_init(ROBOT))
+        return jax.lax.scan(body, init, (jnp.arange(steps, dtype=jnp.float32), raw))[1]
+
+    covered = np.cumsum(np.asarray(jax.jit(jax.vmap(run))(keys), np.float64), axis=1)
+    assert np.all(covered <= budget[1:] * (1 + 1e-6) + 1e-7)
+
+
+def test_budget_orders_the_scenarios():
+    steps = 800
+    nominal = floor.distance_budget(ROBOT, steps)
+    np.testing.assert_array_equal(floor.distance_budget(ROBOT, steps, "noise"), nominal)
+    assert np.all(floor.distance_budget(ROBOT, steps, "params") >= nominal)
+    force = floor.distance_budget(ROBOT, steps, "force")
+    assert force[-1] > nominal[-1] + 0.01 and np.all(force[:190] == nominal[:190])
+
+
+def _scipy_relaxation(x0, ref, budget, v_scale):
+    """The same convex problem in one dimension, solved independently: a start ``x0`` on
+    the reference's line, variables ``p_1..p_n`` and ``a_j >= |p_{j+1} - p_j|`` (in units
+    of ``v_scale``) with ``sum_{j<k} a_j <= C_k``, a quadratic program for SLSQP. Returns
+    the objective at scipy's point, which is checked to be feasible."""
+    n = ref.shape[0] - 1
+    diff = np.eye(n) - np.eye(n, k=-1)
+    a = np.vstack(
+        [
+            np.hstack([-diff, v_scale * np.eye(n)]),
+            np.hstack([diff, v_scale * np.eye(n)]),
+            np.hstack([np.zeros((n, n)), -v_scale * np.tril(np.ones((n, n)))]),
+        ]
+    )
+    e0 = np.zeros(n)
+    e0[0] = x0
+    b = np.concatenate([e0, -e0, budget[1:]])
+    res = minimize(
+        lambda z: (x0 - ref[0]) ** 2 + np.sum((z[:n] - ref[1:]) ** 2),
+        np.concatenate([np.full(n, x0), np.zeros(n)]),
+        jac=lambda z: np.concatenate([2 * (z[:n] - ref[1:]), np.zeros(n)]),
+        method="SLSQP",
+        constraints=[{"type": "ineq", "fun": lambda z: a @ z + b, "jac": lambda z: a}],
+        options={"maxiter": 500, "ftol": 1e-16},
+    )
+    assert np.all(a @ res.x + b >= -1e-12)
+    return res.fun
+
+
+def test_certificate_bounds_an_independent_scipy_optimum():
+    """Starts behind, on and ahead of a line reference: the certified lower bound is below
+    scipy's (feasible) optimum and the relaxed trajectory reaches it."""
+    reference = jt.references.line(speed=0.2)
+    x0 = np.array([-0.25, 0.0, 0.2])
+    steps = 40
+    result = floor.certified_floor(
+        reference, np.stack([x0, np.zeros(3)], -1), duration=steps * ROBOT.ts, iterations=80
+    )
+    budget = floor.distance_budget(ROBOT, steps)
+    ref = np.asarray(jax.vmap(reference.position)(jnp.arange(steps) * ROBOT.ts), np.float64)
+    for i in range(3):
+        optimum = _scipy_relaxation(x0[i], ref[:, 0], budget, ROBOT.v_max * ROBOT.ts)
+        lower = steps * float(result.rmse_floor[i]) ** 2
+        relaxed = steps * float(result.relaxed_rmse[i]) ** 2
+        assert lower <= optimum + 1e-12
+        assert relaxed == pytest.approx(optimum, rel=1e-6)
+
+
+@pytest.fixture(scope="module")
+def test_cell(feasible_references):
+    """An evaluation-like cell: the evaluation's offsets, 8 robots, 15 s."""
+    reference = feasible_references["circle"]
+    k_offset, _ = jax.random.split(cell_key(0, "circle", "feasible", "nominal"))
+    offsets = random_offsets(k_offset, 8)
+    starts = jax.vmap(lambda o: initial_pose(reference, o)[:2])(offsets)
+    return reference, offsets, np.asarray(starts)
+
+
+@pytest.mark.parametrize("scenario", ["nominal", "force"])
+def test_floor_is_below_every_controller_on_every_robot(test_cell, scenario):
+    reference, offsets, starts = test_cell
+    result = floor.certified_floor(reference, starts, duration=15.0, scenario=scenario)
+    assert result.certified
+    assert np.all(result.gap_rel <= 0.01)
+    controllers = {
+        "kanayama": jt.controllers.kanayama(),
+        "smc": jt.controllers.smc(),
+        "lqr": jt.controllers.lqr(),
+        "pd": jt.controllers.pd(),
+        "nnfz": jt.controllers.nnfz(),
+    }
+    if scenario != "nominal":
+        controllers = {"kanayama": controllers["kanayama"]}
+    for name, controller in controllers.items():
+        rollout = jt.simulate(
+            controller,
+            reference,
+            duration=15.0,
+            scenario=scenario,
+            initial_offset=offsets,
+            robots=8,
+        )
+        rmse = np.asarray(jax.vmap(jt.metrics.rmse)(rollout.position_error))
+        assert np.all(result.rmse_floor <= rmse), name
+
+
+def test_off_axle_centre_of_mass_is_not_certified():
+    robot = ROBOT.replace(com_offset=0.02)
+    result = floor.certified_floor(jt.references.line(), np.zeros((1, 2)), robot, duration=0.5)
+    assert not result.certified and "centre of mass" in result.reason
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"start_positions": np.zeros((3,))}, "shape \\(robots, 2\\)"),
+        ({"start_positions": np.full((2, 2), np.nan)}, "finite"),
+        ({"duration": -1.0}, "positive number of seconds"),
+        ({"duration": 0.005}, "at least 2 samples"),
+        ({"scenario": "windy"}, "unknown scenario"),
+        ({"iterations": 0}, "positive integer"),
+    ],
+)
+def test_bad_input_one_sentence(kwargs, message):
+    args = {"start_positions": np.zeros((2, 2)), "duration": 1.0}
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=message):
+        floor.certified_floor(jt.references.line(), **args)

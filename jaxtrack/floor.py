@@ -50,7 +50,7 @@ Array = jax.Array
 MASS_GRID_POINTS = 9
 #: Newton iterations of the barrier method (enough for a gap below 1 % on the
 #: evaluation cells; docs/BOUNDS.md, "Numbers").
-ITERATIONS = 150
+ITERATIONS = 120
 
 
 @struct.dataclass

@@ -31,10 +31,27 @@ def main() -> None:
     parser.add_argument("--robots", type=int, default=1024)
     parser.add_argument("--duration", type=float, default=60.0)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--references", nargs="+", default=["circle", "figure_eight"])
+    parser.add_argument("--references", nargs="*", default=["circle", "figure_eight"])
     parser.add_argument("--oracle", action="store_true", help="also run the oracle plan")
     args = parser.parse_args()
     robot = RobotParams()
+    steps = int(round(args.duration / robot.ts))
+    ramp = np.concatenate([[0.0], np.cumsum(np.asarray(floor.fastest_command(robot, steps - 1)))])
+    ramp *= robot.ts
+    profile = np.asarray(floor.floor_profile(robot, steps - 1), np.float64)
+    print(
+        f"fastest ramp: per-sample mean speed peaks at {profile.max() / robot.ts:.4f} m/s "
+        f"(v_max {robot.v_max}); kinematic ramp covers {ramp[100]:.4f} m by 1 s, "
+        f"{ramp[-1]:.4f} m by {args.duration:g} s"
+    )
+    for scenario in ("nominal", "noise", "params", "force", "combined"):
+        budget = floor.distance_budget(robot, steps, scenario)
+        print(
+            f"  budget {scenario}: {budget[100]:.4f} m by 1 s, {budget[-1]:.4f} m by "
+            f"{args.duration:g} s (+{1000 * (budget[-1] - ramp[-1]):.1f} mm over the "
+            f"kinematic ramp); torque demand "
+            f"{floor.torque_demand(robot, steps, scenario):.3f} N m of {robot.torque_max}"
+        )
     for name in args.references:
         reference = reference_variant(name, "feasible", robot)
         key = cell_key(args.seed, name, "feasible", "nominal")

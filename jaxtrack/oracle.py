@@ -48,8 +48,9 @@ LEARNING_RATE = 0.002
 
 @struct.dataclass
 class OraclePlan:
-    """Per robot: the applied commands ``(robots, steps, 2)``, their RMSE measured by
-    :func:`jaxtrack.rollout.simulate` (m) and the warm start's RMSE (m)."""
+    """Per robot: the planned commands ``(robots, steps, 2)`` (admissible, so ``actuate``
+    passes them unchanged), their RMSE measured by :func:`jaxtrack.rollout.simulate` (m)
+    and the warm start's RMSE (m)."""
 
     commands: Array
     rmse: Array
@@ -164,7 +165,7 @@ def oracle_plan(
             robot=robot,
             batched_controller=True,
         )
-        return np.asarray(jax.vmap(metrics.rmse)(rollout.position_error)), rollout.command
+        return np.asarray(jax.vmap(metrics.rmse)(rollout.position_error))
 
     best_rmse, best_commands = None, None
     for name in WARM_START:
@@ -186,5 +187,4 @@ def oracle_plan(
     z0 = jax.vmap(parameters_from_commands, in_axes=(None, 0))(robot, best_commands)
     z = _optimise(robot, reference, offsets, z0, steps)
     commands = jax.vmap(commands_from_parameters, in_axes=(None, 0))(robot, z)
-    rmse, applied = measure(commands)
-    return OraclePlan(commands=applied, rmse=rmse, warm_start_rmse=best_rmse)
+    return OraclePlan(commands=commands, rmse=measure(commands), warm_start_rmse=best_rmse)

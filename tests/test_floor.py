@@ -172,22 +172,31 @@ def _scipy_relaxation(x0, ref, budget, v_scale):
 
 
 def test_certificate_bounds_an_independent_scipy_optimum():
-    """Starts behind, on and ahead of a line reference: the certified lower bound is below
+    """Starts behind, on, just ahead of (passed after 0.25 s) and ahead of a line
+    reference: the certified lower bound is below
     scipy's (feasible) optimum and the relaxed trajectory reaches it."""
     reference = jt.references.line(speed=0.2)
-    x0 = np.array([-0.25, 0.0, 0.2])
+    x0 = np.array([-0.25, 0.0, 0.05, 0.2])
     steps = 40
     result = floor.certified_floor(
-        reference, np.stack([x0, np.zeros(3)], -1), duration=steps * ROBOT.ts, iterations=80
+        reference, np.stack([x0, np.zeros(4)], -1), duration=steps * ROBOT.ts, iterations=80
     )
     budget = floor.distance_budget(ROBOT, steps)
     ref = np.asarray(jax.vmap(reference.position)(jnp.arange(steps) * ROBOT.ts), np.float64)
-    for i in range(3):
+    for i in range(4):
         optimum = _scipy_relaxation(x0[i], ref[:, 0], budget, ROBOT.v_max * ROBOT.ts)
         lower = steps * float(result.rmse_floor[i]) ** 2
         relaxed = steps * float(result.relaxed_rmse[i]) ** 2
         assert lower <= optimum + 1e-12
         assert relaxed == pytest.approx(optimum, rel=1e-6)
+        # the certificate is a valid bound from ANY increments, not only near the optimum
+        with jax.enable_x64(True):
+            p0 = jnp.asarray([x0[i], 0.0], jnp.float64)
+            for d in (jnp.zeros((steps - 1, 2)), jnp.full((steps - 1, 2), 1e-3)):
+                d = jnp.asarray(d, jnp.float64)
+                r, c = jnp.asarray(ref), jnp.asarray(budget)
+                bound = floor.objective(p0, d, r) - floor.duality_gap(p0, d, r, c)
+                assert float(bound) <= optimum + 1e-12
 
 
 @pytest.fixture(scope="module")

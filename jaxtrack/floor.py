@@ -10,7 +10,9 @@ The budget comes from the PLANT, not from the nominal limits (docs/BOUNDS.md, "T
 distance budget"): ``C_k`` is the arc length the dynamic plant (eq. 4 with its velocity
 loop) covers in ``k`` samples from rest under the fastest admissible command, the ramp to
 ``v_max`` at ``a_max`` (eq. 11-12) with ``w = 0``. A linear program over command sequences
-(``tests/test_floor.py``) confirms that no admissible sequence covers more by any time.
+(``tests/test_floor.py``) confirms that no admissible sequence moves farther along a line
+by any time; turning only shortens the displacement, and reversing is checked by a
+property test on random commands, not proved (docs/BOUNDS.md).
 
 The problem ``min f(d) = sum_k |p_k - r_k|^2`` subject to ``sum_{j<k} |d_j| <= C_k`` is
 convex; it is solved per robot by a log-barrier Newton method whose Newton systems are

@@ -7,6 +7,8 @@ jaxtrack is imported here.
 from jaxtrack.rl.buffer import BufferState, Transition, buffer_add, buffer_init, buffer_sample
 from jaxtrack.rl.checkpoint import Checkpointer, CorruptCheckpointError
 from jaxtrack.rl.config import TD3Config
+from jaxtrack.rl.hyperparams import TD3Hyperparams, hyperparams_batch
+from jaxtrack.rl.many import ManyTrainer, make_train_many
 from jaxtrack.rl.pendulum import Pendulum, PendulumState
 from jaxtrack.rl.protocol import Environment, check_environment
 from jaxtrack.rl.td3 import TD3, AgentState
@@ -22,11 +24,13 @@ __all__ = [
     "ChunkMetrics",
     "CorruptCheckpointError",
     "Environment",
+    "ManyTrainer",
     "Pendulum",
     "PendulumState",
     "StepResult",
     "TD3",
     "TD3Config",
+    "TD3Hyperparams",
     "TrainState",
     "Trainer",
     "Transition",
@@ -35,5 +39,7 @@ __all__ = [
     "buffer_sample",
     "check_environment",
     "evaluate",
+    "hyperparams_batch",
     "make_train",
+    "make_train_many",
 ]

@@ -168,14 +168,22 @@ class Checkpointer:
             stacklevel=3,
         )
 
-    def restore_latest(self, template: Any) -> tuple[int, Any] | None:
+    def discard_after(self, step: int) -> None:
+        """Delete every checkpoint newer than ``step`` (e.g. to line up a batch of agents)."""
+        for s in self.steps():
+            if s > step:
+                self.manager.delete(s)
+        self.manager.reload()
+
+    def restore_latest(self, template: Any, at_most: int | None = None) -> tuple[int, Any] | None:
         """The newest valid checkpoint as ``(step, state)``, or ``None`` if there is none.
 
         ``template`` is a pytree (arrays or ``jax.ShapeDtypeStruct``) with the structure of
-        the saved state. Raises ``ValueError`` if the checkpoint was written by another
-        configuration, and ``CorruptCheckpointError`` if steps exist but none is valid.
+        the saved state; ``at_most`` ignores steps newer than it. Raises ``ValueError`` if
+        the checkpoint was written by another configuration, and ``CorruptCheckpointError``
+        if steps exist but none is valid.
         """
-        steps = self.steps()
+        steps = [s for s in self.steps() if at_most is None or s <= at_most]
         if not steps:
             return None
         leaves, treedef = jax.tree_util.tree_flatten(template)

@@ -5,6 +5,7 @@ g = 10, m = 1, l = 1, dt = 0.05, max speed 8, max torque 2, semi-implicit Euler
 
     u       = clip(2 a, -2, 2)                  (our actions are in [-1, 1])
     cost    = angle_normalize(th)^2 + 0.1 thdot^2 + 0.001 u^2   (the *old* th, thdot)
+              (the 2, 0.1 and 0.001 are the fields max_torque, speed_cost, torque_cost)
     thdot'  = clip(thdot + (3 g / (2 l) sin th + 3 / (m l^2) u) dt, -8, 8)
     th'     = th + thdot' dt
 
@@ -13,6 +14,8 @@ and the 200-step ``TimeLimit`` as a *truncation* (never a termination).
 """
 
 from __future__ import annotations
+
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -38,24 +41,35 @@ def angle_normalize(x: jax.Array) -> jax.Array:
     return ((x + jnp.pi) % (2 * jnp.pi)) - jnp.pi
 
 
-class Pendulum:
-    """gymnasium ``Pendulum-v1`` as a pure JAX environment; actions in [-1, 1]."""
+class Pendulum(struct.PyTreeNode):
+    """gymnasium ``Pendulum-v1`` as a pure JAX environment; actions in [-1, 1].
 
-    observation_size: int = 3
-    action_size: int = 1
+    A pytree (docs/RL.md, "Environment protocol"): ``max_torque`` and the two cost weights
+    are leaves, so a batch of agents can each train on their own values; the rest is static.
+    The defaults are gymnasium's.
+    """
 
-    def __init__(self, max_episode_steps: int = 200) -> None:
-        if isinstance(max_episode_steps, bool) or max_episode_steps <= 0:
-            raise ValueError(
-                f"max_episode_steps must be a positive integer, got {max_episode_steps!r}."
-            )
-        self.max_episode_steps = int(max_episode_steps)
-        self.g = 10.0
-        self.m = 1.0
-        self.l = 1.0
-        self.dt = 0.05
-        self.max_speed = 8.0
-        self.max_torque = 2.0
+    observation_size: ClassVar[int] = 3
+    action_size: ClassVar[int] = 1
+
+    max_episode_steps: int = struct.field(pytree_node=False, default=200)
+    """Time limit (a truncation) in steps."""
+    max_torque: float = 2.0
+    """Torque at action 1, N m; the torque is clipped to +-max_torque."""
+    speed_cost: float = 0.1
+    """Weight of thdot^2 in the cost."""
+    torque_cost: float = 0.001
+    """Weight of u^2 in the cost."""
+    g: float = struct.field(pytree_node=False, default=10.0)
+    m: float = struct.field(pytree_node=False, default=1.0)
+    l: float = struct.field(pytree_node=False, default=1.0)  # noqa: E741 (gymnasium's name)
+    dt: float = struct.field(pytree_node=False, default=0.05)
+    max_speed: float = struct.field(pytree_node=False, default=8.0)
+
+    def __post_init__(self) -> None:
+        steps = self.max_episode_steps
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps <= 0:
+            raise ValueError(f"max_episode_steps must be a positive integer, got {steps!r}.")
 
     @staticmethod
     def _obs(th: jax.Array, thdot: jax.Array) -> jax.Array:
@@ -84,14 +98,14 @@ class Pendulum:
         )
 
     def step(self, state: PendulumState, action: jax.Array) -> PendulumState:
-        """One gymnasium ``Pendulum-v1`` step; a = 1 means the maximum torque, 2 N m."""
+        """One gymnasium ``Pendulum-v1`` step; a = 1 means ``max_torque`` (2 N m)."""
         th, thdot = state.th, state.thdot
         u = jnp.clip(
             self.max_torque * jnp.asarray(action, jnp.float32).reshape(-1)[0],
             -self.max_torque,
             self.max_torque,
         )
-        cost = angle_normalize(th) ** 2 + 0.1 * thdot**2 + 0.001 * u**2
+        cost = angle_normalize(th) ** 2 + self.speed_cost * thdot**2 + self.torque_cost * u**2
         newthdot = (
             thdot
             + (3.0 * self.g / (2.0 * self.l) * jnp.sin(th) + 3.0 / (self.m * self.l**2) * u)

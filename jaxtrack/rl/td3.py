@@ -17,12 +17,17 @@ from flax import struct
 
 from jaxtrack.rl.buffer import Transition
 from jaxtrack.rl.config import TD3Config
+from jaxtrack.rl.hyperparams import TD3Hyperparams
 from jaxtrack.rl.networks import Actor, Critic, apply_twin_critics, init_twin_critics
 
 
 @struct.dataclass
 class AgentState:
-    """Online and target networks, optimiser states and the critic-update counter."""
+    """Networks, targets, optimiser states, update counters and the agent's hyper-parameters.
+
+    ``hyperparams`` holds the searchable settings as leaves (docs/RL.md, "Many agents"):
+    the updates read the learning rates, ``gamma``, ``tau`` and the target noise from it.
+    """
 
     actor_params: Any
     critic_params: Any  # twin critics, stacked on a leading axis of size 2
@@ -32,6 +37,7 @@ class AgentState:
     critic_opt_state: Any
     critic_updates: jax.Array  # int32: number of critic updates done so far
     actor_updates: jax.Array  # int32: number of (delayed) actor updates done so far
+    hyperparams: TD3Hyperparams
 
 
 @struct.dataclass
@@ -44,22 +50,27 @@ class UpdateInfo:
     actor_updated: jax.Array
 
 
-def soft_update(target: Any, online: Any, tau: float) -> Any:
+def soft_update(target: Any, online: Any, tau: float | jax.Array) -> Any:
     """Polyak averaging theta' <- tau theta + (1 - tau) theta' (Algorithm 1, step 15)."""
     return jax.tree_util.tree_map(lambda t, o: tau * o + (1.0 - tau) * t, target, online)
 
 
-def exploration_std(env_steps: jax.Array, config: TD3Config) -> jax.Array:
+def exploration_std(
+    env_steps: jax.Array, config: TD3Config, hyperparams: TD3Hyperparams | None = None
+) -> jax.Array:
     """Exploration noise std at ``env_steps``: linear from start to end (Algorithm 1, step 7).
 
     The anneal spans the first ``exploration_anneal_fraction * total_steps`` environment
-    steps and stays at ``exploration_noise_end`` afterwards.
+    steps and stays at ``exploration_noise_end`` afterwards. The noise settings come from
+    ``hyperparams`` (leaves) if given, else from ``config``.
     """
-    horizon = config.exploration_anneal_fraction * config.total_steps
-    frac = jnp.clip(jnp.asarray(env_steps, jnp.float32) / max(horizon, 1e-12), 0.0, 1.0)
-    if horizon <= 0:
-        frac = jnp.ones_like(frac)
-    start, end = config.exploration_noise_start, config.exploration_noise_end
+    hp = TD3Hyperparams.from_config(config) if hyperparams is None else hyperparams
+    horizon = hp.exploration_anneal_fraction * config.total_steps
+    # times the reciprocal, not a division: XLA rewrites a division by a constant into
+    # this product, so a leaf horizon gives the bits a constant one gave (tests/rl)
+    ratio = jnp.asarray(env_steps, jnp.float32) * (1.0 / jnp.maximum(horizon, 1e-12))
+    frac = jnp.where(horizon > 0, jnp.clip(ratio, 0.0, 1.0), 1.0)
+    start, end = hp.exploration_noise_start, hp.exploration_noise_end
     return jnp.asarray(start + frac * (end - start), jnp.float32)
 
 
@@ -105,11 +116,23 @@ class TD3:
         self.action_size = action_size
         self.actor = Actor(hidden_sizes=config.hidden_sizes, action_size=action_size)
         self.critic = Critic(hidden_sizes=config.hidden_sizes)
-        self.actor_opt = optax.adam(config.actor_lr)
-        self.critic_opt = optax.adam(config.critic_lr)
 
-    def init(self, key: jax.Array) -> AgentState:
-        """Random online networks, targets equal to them (Algorithm 1, steps 1-2)."""
+    @staticmethod
+    def optimizer(learning_rate: jax.Array) -> optax.GradientTransformation:
+        """Adam (Table 2) at a learning rate that may be a traced leaf.
+
+        optax scales by ``-learning_rate`` whether it is a float or an array, so a leaf
+        gives the same bits as the constant; the optimiser state has no learning rate in
+        it, which stays in :class:`TD3Hyperparams` alone.
+        """
+        return optax.adam(learning_rate)
+
+    def init(self, key: jax.Array, hyperparams: TD3Hyperparams | None = None) -> AgentState:
+        """Random online networks, targets equal to them (Algorithm 1, steps 1-2).
+
+        ``hyperparams`` defaults to the config's values.
+        """
+        hp = TD3Hyperparams.from_config(self.config) if hyperparams is None else hyperparams
         k_actor, k_critic = jax.random.split(key)
         obs = jnp.zeros((self.observation_size,), jnp.float32)
         act = jnp.zeros((self.action_size,), jnp.float32)
@@ -120,10 +143,11 @@ class TD3:
             critic_params=critic_params,
             target_actor_params=actor_params,
             target_critic_params=critic_params,
-            actor_opt_state=self.actor_opt.init(actor_params),
-            critic_opt_state=self.critic_opt.init(critic_params),
+            actor_opt_state=self.optimizer(hp.actor_lr).init(actor_params),
+            critic_opt_state=self.optimizer(hp.critic_lr).init(critic_params),
             critic_updates=jnp.zeros((), jnp.int32),
             actor_updates=jnp.zeros((), jnp.int32),
+            hyperparams=hp,
         )
 
     def act(self, actor_params: Any, obs: jax.Array) -> jax.Array:
@@ -132,21 +156,22 @@ class TD3:
 
     def target(self, state: AgentState, batch: Transition, key: jax.Array) -> jax.Array:
         """The clipped double-Q target y for a batch, with target policy smoothing."""
-        cfg = self.config
+        hp = state.hyperparams
         next_a = smoothed_target_action(
             self.actor.apply(state.target_actor_params, batch.next_obs),
             key,
-            cfg.target_noise,
-            cfg.target_noise_clip,
+            hp.target_noise,
+            hp.target_noise_clip,
         )
         q = apply_twin_critics(self.critic, state.target_critic_params, batch.next_obs, next_a)
-        return clipped_double_q_target(batch.reward, batch.terminated, q[0], q[1], cfg.gamma)
+        return clipped_double_q_target(batch.reward, batch.terminated, q[0], q[1], hp.gamma)
 
     def update(
         self, state: AgentState, batch: Transition, key: jax.Array
     ) -> tuple[AgentState, UpdateInfo]:
         """One critic update; every ``policy_delay``-th also updates actor and targets."""
         cfg = self.config
+        hp = state.hyperparams
         y = jax.lax.stop_gradient(self.target(state, batch, key))
 
         def c_loss(params: Any) -> tuple[jax.Array, jax.Array]:
@@ -154,7 +179,7 @@ class TD3:
             return critic_loss(q, y), jnp.mean(q)
 
         (closs, q_mean), grads = jax.value_and_grad(c_loss, has_aux=True)(state.critic_params)
-        updates, critic_opt_state = self.critic_opt.update(
+        updates, critic_opt_state = self.optimizer(hp.critic_lr).update(
             grads, state.critic_opt_state, state.critic_params
         )
         critic_params = optax.apply_updates(state.critic_params, updates)
@@ -174,13 +199,15 @@ class TD3:
                 return actor_loss(q1)
 
             aloss, agrads = jax.value_and_grad(a_loss)(s.actor_params)
-            aupd, actor_opt_state = self.actor_opt.update(agrads, s.actor_opt_state, s.actor_params)
+            aupd, actor_opt_state = self.optimizer(hp.actor_lr).update(
+                agrads, s.actor_opt_state, s.actor_params
+            )
             actor_params = optax.apply_updates(s.actor_params, aupd)
             s = s.replace(
                 actor_params=actor_params,
                 actor_opt_state=actor_opt_state,
-                target_actor_params=soft_update(s.target_actor_params, actor_params, cfg.tau),
-                target_critic_params=soft_update(s.target_critic_params, s.critic_params, cfg.tau),
+                target_actor_params=soft_update(s.target_actor_params, actor_params, hp.tau),
+                target_critic_params=soft_update(s.target_critic_params, s.critic_params, hp.tau),
                 actor_updates=s.actor_updates + 1,
             )
             return s, aloss

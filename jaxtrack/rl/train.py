@@ -21,12 +21,14 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 from tqdm.auto import tqdm
 
 from jaxtrack.rl.buffer import BufferState, Transition, buffer_add, buffer_init, buffer_sample
 from jaxtrack.rl.checkpoint import Checkpointer
 from jaxtrack.rl.config import TD3Config
+from jaxtrack.rl.hyperparams import TD3Hyperparams, as_leaves
 from jaxtrack.rl.networks import actor_from_params
 from jaxtrack.rl.protocol import check_environment
 from jaxtrack.rl.td3 import TD3, AgentState, exploration_std
@@ -47,7 +49,11 @@ METRIC_FIELDS = (
 
 @struct.dataclass
 class TrainState:
-    """Everything a run needs to continue exactly: networks, optimisers, buffer, keys, counters."""
+    """Everything a run needs to continue exactly: networks, optimisers, buffer, keys, counters.
+
+    ``env_model`` is the environment itself when it is a pytree (its leaves, e.g. reward
+    weights, are then per-agent parameters; docs/RL.md, "Environment protocol"), else None.
+    """
 
     agent: AgentState
     buffer: BufferState
@@ -55,6 +61,7 @@ class TrainState:
     key: jax.Array  # raw uint32[2]
     env_steps: jax.Array  # int32: transitions collected
     chunk: jax.Array  # int32: chunks completed
+    env_model: Any = None
 
     @property
     def actor_params(self) -> Any:
@@ -89,14 +96,37 @@ class Trainer:
         self.config = config
         self.env = env
         self.batched = BatchedAutoReset(env, config.num_envs)
+        self.env_is_pytree = is_pytree(env)
         self.td3 = TD3(config, env.observation_size, env.action_size)
         self.init = jax.jit(self._init)
         self.run_chunk = jax.jit(self._run_chunk)
         self._run_chunk_donating = jax.jit(self._run_chunk, donate_argnums=0)
 
     # -- pure parts -------------------------------------------------------------------
-    def _init(self, key: jax.Array) -> TrainState:
+    def _batched_env(self, env_model: Any) -> BatchedAutoReset:
+        """The batched environment of a state: its own ``env_model`` if it carries one."""
+        return (
+            self.batched
+            if env_model is None
+            else BatchedAutoReset(env_model, self.batched.num_envs)
+        )
+
+    def _init(
+        self,
+        key: jax.Array,
+        hyperparams: TD3Hyperparams | None = None,
+        env_model: Any = None,
+    ) -> TrainState:
+        """A fresh state; ``hyperparams`` and (for a pytree environment) ``env_model``
+        default to the config's values and the trainer's environment."""
         key = as_raw_key(key)
+        if self.env_is_pytree:
+            env_model = as_leaves(self.env if env_model is None else env_model)
+        elif env_model is not None:
+            raise ValueError(
+                f"env_model was given, but {type(self.env).__name__} is not a pytree, so it "
+                'has no parameters to vary (docs/RL.md, "Environment protocol").'
+            )
         k_agent, k_env, k_loop = jax.random.split(key, 3)
         obs_size, act_size = self.env.observation_size, self.env.action_size
         example = Transition(
@@ -107,12 +137,13 @@ class Trainer:
             terminated=jnp.zeros((), jnp.float32),
         )
         return TrainState(
-            agent=self.td3.init(k_agent),
+            agent=self.td3.init(k_agent, None if hyperparams is None else as_leaves(hyperparams)),
             buffer=buffer_init(example, self.config.buffer_size),
-            env=self.batched.reset(k_env),
+            env=self._batched_env(env_model).reset(k_env),
             key=k_loop,
             env_steps=jnp.zeros((), jnp.int32),
             chunk=jnp.zeros((), jnp.int32),
+            env_model=env_model,
         )
 
     def _agent_step(self, ts: TrainState, _: Any) -> tuple[TrainState, dict[str, jax.Array]]:
@@ -121,12 +152,12 @@ class Trainer:
         obs = ts.env.obs
         shape = (cfg.num_envs, self.env.action_size)
         # Algorithm 1, step 7: a = pi(s) + eps, after a warm-up of uniform random actions.
-        std = exploration_std(ts.env_steps, cfg)
+        std = exploration_std(ts.env_steps, cfg, ts.agent.hyperparams)
         noisy = self.td3.act(ts.agent.actor_params, obs) + std * jax.random.normal(k_noise, shape)
         random = jax.random.uniform(k_rand, shape, jnp.float32, -1.0, 1.0)
         action = jnp.where(ts.env_steps < cfg.learning_starts, random, jnp.clip(noisy, -1, 1))
         # Steps 8-9: execute, store (s, a, r, s', terminated); s' is the true final obs.
-        env_state, res = self.batched.step(ts.env, action)
+        env_state, res = self._batched_env(ts.env_model).step(ts.env, action)
         buffer = buffer_add(
             ts.buffer,
             Transition(
@@ -200,8 +231,13 @@ class Trainer:
         resume: bool = False,
         progress: bool = True,
         callback: Callable[[TrainState, dict[str, float]], bool | None] | None = None,
+        hyperparams: TD3Hyperparams | None = None,
+        env_model: Any = None,
     ) -> TrainState:
         """Run all ``config.num_chunks`` chunks and return the final :class:`TrainState`.
+
+        ``hyperparams`` and ``env_model`` (a pytree environment) replace the config's values
+        and the trainer's environment without compiling again (docs/RL.md, "Many agents").
 
         With ``run_dir``: writes ``config.json``, a ``metrics.csv`` row per chunk and a
         checkpoint every ``checkpoint_every`` chunks (and after the last). ``resume=True``
@@ -212,7 +248,9 @@ class Trainer:
         buffers are donated to the next chunk).
         """
         cfg = self.config
-        state = self.init(key)
+        if hyperparams is not None:  # validated; checkpoints record the values used
+            cfg = hyperparams.agent_config(cfg)
+        state = self.init(key, hyperparams, env_model)
         start_chunk = 0
         wall_offset = 0.0
         ckpt: Checkpointer | None = None
@@ -231,6 +269,7 @@ class Trainer:
             restored = ckpt.restore_latest(state) if resume else None
             if restored is not None:
                 start_chunk, leaves = restored
+                check_resumed_env(state.env_model, leaves.env_model, run)
                 state = jax.tree_util.tree_map(jnp.asarray, leaves)
                 if int(state.chunk) != start_chunk:
                     raise ValueError(
@@ -253,17 +292,7 @@ class Trainer:
                 state, m = self._run_chunk_donating(state)
                 m = jax.device_get(m)
                 now = time.perf_counter()
-                row = {
-                    "chunk": chunk + 1,
-                    "env_steps": int(m.env_steps),
-                    "updates": int(m.updates),
-                    "wall_s": wall_offset + now - t0,
-                    "env_steps_per_s": cfg.steps_per_chunk * cfg.num_envs / (now - t_chunk),
-                    "mean_episode_return": float(m.mean_episode_return),
-                    "critic_loss": float(m.critic_loss),
-                    "actor_loss": float(m.actor_loss),
-                    "mean_q": float(m.mean_q),
-                }
+                row = metrics_row(cfg, chunk + 1, m, wall_offset + now - t0, now - t_chunk)
                 if metrics_path is not None:
                     _append_metrics(metrics_path, row)
                 last = chunk + 1 == cfg.num_chunks
@@ -288,6 +317,33 @@ class Trainer:
         return self.train(key, progress=False)
 
 
+def check_resumed_env(given: Any, stored: Any, run_dir: Path) -> None:
+    """Refuse to resume with environment parameters (``env_model`` leaves) other than stored."""
+    pairs = zip(jax.tree_util.tree_leaves(given), jax.tree_util.tree_leaves(stored), strict=True)
+    if any(not np.array_equal(np.asarray(a), np.asarray(b)) for a, b in pairs):
+        raise ValueError(
+            f"{run_dir} was trained with other environment parameters than the environment "
+            "given now; resume with the same environment or use a new run directory."
+        )
+
+
+def metrics_row(
+    config: TD3Config, chunk: int, m: ChunkMetrics, wall_s: float, chunk_s: float
+) -> dict[str, float]:
+    """One ``metrics.csv`` row (:data:`METRIC_FIELDS`) from a chunk's (host) metrics."""
+    return {
+        "chunk": chunk,
+        "env_steps": int(m.env_steps),
+        "updates": int(m.updates),
+        "wall_s": wall_s,
+        "env_steps_per_s": config.steps_per_chunk * config.num_envs / chunk_s,
+        "mean_episode_return": float(m.mean_episode_return),
+        "critic_loss": float(m.critic_loss),
+        "actor_loss": float(m.actor_loss),
+        "mean_q": float(m.mean_q),
+    }
+
+
 def _rewrite_metrics(path: Path, keep_chunks: int) -> float:
     """Keep the rows of the first ``keep_chunks`` chunks; return the last kept wall time."""
     rows: list[dict[str, str]] = []
@@ -306,6 +362,11 @@ def _rewrite_metrics(path: Path, keep_chunks: int) -> float:
 def _append_metrics(path: Path, row: dict[str, float]) -> None:
     with open(path, "a", newline="") as f:
         csv.DictWriter(f, fieldnames=METRIC_FIELDS).writerow(row)
+
+
+def is_pytree(env: Any) -> bool:
+    """True if ``env`` is a registered pytree (e.g. a ``flax.struct.PyTreeNode``)."""
+    return not jax.tree_util.treedef_is_leaf(jax.tree_util.tree_structure(env))
 
 
 def make_train(config: TD3Config, env: Any) -> Trainer:

@@ -9,6 +9,7 @@ pendulum's ``speed_cost``) train the same number of steps three ways, in one run
 script, wall clock from construction on (compilation included, as a user runs it):
 
 * **vmapped**: ``make_train_many(config, env, 16)(keys, hyperparams, envs)``, one program;
+* **loop**: the same with ``batching="loop"`` (the single chunk per agent, ``lax.map``);
 * **sequential, one config each**: ``make_train(config_i, env_i).train(key_i)`` per agent,
   so each run compiles its own program, as sixteen separate runs do;
 * **sequential, one trainer**: one ``make_train(config, env)`` whose compiled chunk is
@@ -89,6 +90,10 @@ def main() -> None:
     t_many = time.perf_counter() - t
 
     t = time.perf_counter()
+    looped = block(make_train_many(config, Pendulum(), k, batching="loop")(keys, hp, envs))
+    t_loop = time.perf_counter() - t
+
+    t = time.perf_counter()
     for i in range(k):
         block(make_train(hp.agent_config(config, i), envs[i])(keys[i]))
     t_configs = time.perf_counter() - t
@@ -107,6 +112,15 @@ def main() -> None:
     errors = [
         rel_err(agents[i].agent.actor_params, singles[i].agent.actor_params) for i in range(k)
     ]
+    loop_equal = all(
+        np.array_equal(np.asarray(a), np.asarray(b))
+        for i in range(k)
+        for a, b in zip(
+            jax.tree_util.tree_leaves(many.agent_state(looped, i)),
+            jax.tree_util.tree_leaves(singles[i]),
+            strict=True,
+        )
+    )
     spread = min(
         rel_err(agents[i].agent.actor_params, agents[0].agent.actor_params) for i in range(1, k)
     )
@@ -124,17 +138,19 @@ def main() -> None:
         f"updates, {'-'.join(map(str, config.hidden_sizes))} networks, batch "
         f"{config.batch_size}. Wall clock from construction, compilation included.",
         "",
-        "| run | wall s | vmapped is faster by |",
-        "|---|---|---|",
-        f"| {k} agents vmapped in one program | {t_many:.1f} | |",
+        "| run | wall s | vmapped is faster by | loop is faster by |",
+        "|---|---|---|---|",
+        f"| {k} agents vmapped in one program (`batching='vmap'`) | {t_many:.1f} | | |",
+        f"| {k} agents one after another in one program (`batching='loop'`) | {t_loop:.1f} | | |",
         f"| {k} sequential runs, one config each (each compiles) | {t_configs:.1f} | "
-        f"{t_configs / t_many:.1f}x |",
+        f"{t_configs / t_many:.1f}x | {t_configs / t_loop:.1f}x |",
         f"| {k} sequential runs, one trainer (one compilation) | {t_one:.1f} | "
-        f"{t_one / t_many:.1f}x |",
+        f"{t_one / t_many:.1f}x | {t_one / t_loop:.1f}x |",
         "",
         "Largest difference of a vmapped agent's final actor parameters from its own "
         f"sequential run (relative to each leaf's scale): {max(errors):.1e}; between agent 0 "
-        f"and the others: at least {spread:.2f}.",
+        f"and the others: at least {spread:.2f}. `batching='loop'` agents bitwise equal to "
+        f"their sequential runs: {loop_equal}.",
         "",
         f"Load average (1 min) at start {load0[0]:.1f}, at end {load1[0]:.1f} on "
         f"{os.cpu_count()} cores: the machine was shared with other jobs.",

@@ -8,6 +8,8 @@ environment, its leaves (e.g. reward weights). The step and update counters and 
 buffer's fill count are the same for every agent (one schedule), so they are kept once,
 unbatched: the warm-up and ``policy_delay`` branches then stay real branches instead of
 both being computed for every agent. The agent axis is sharded over devices.
+``batching="loop"`` instead runs the single chunk for each agent in turn (``lax.map``), in
+the same one program, bitwise each agent's single run.
 """
 
 from __future__ import annotations
@@ -38,6 +40,8 @@ from jaxtrack.rl.train import (
 )
 
 AXIS = "agents"
+BATCHING = ("vmap", "loop")
+"""How the agents share the program: vectorised, or one after another (docs/RL.md)."""
 
 
 def agent_axes(state: TrainState) -> TrainState:
@@ -64,16 +68,27 @@ class ManyTrainer:
         env: Any,
         num_agents: int,
         devices: Sequence[jax.Device] | None = None,
+        batching: str = "vmap",
     ) -> None:
         if isinstance(num_agents, bool) or not isinstance(num_agents, int) or num_agents <= 0:
             raise ValueError(f"num_agents must be a positive integer, got {num_agents!r}.")
+        if batching not in BATCHING:
+            raise ValueError(f"batching must be one of {', '.join(BATCHING)}, got {batching!r}.")
         self.trainer = Trainer(config, env)
         self.config = config
         self.env = env
         self.num_agents = num_agents
-        self.devices = list(jax.local_devices() if devices is None else devices)
+        self.batching = batching
+        if devices is None:
+            devices = jax.local_devices()[:1] if batching == "loop" else jax.local_devices()
+        self.devices = list(devices)
         if not self.devices:
             raise ValueError("devices must name at least one device.")
+        if batching == "loop" and len(self.devices) > 1:
+            raise ValueError(
+                f"batching='loop' runs the agents one after another on one device, got "
+                f"{len(self.devices)} devices; pass one device or use batching='vmap'."
+            )
         if num_agents % len(self.devices):
             raise ValueError(
                 f"{num_agents} agents cannot be split evenly over {len(self.devices)} "
@@ -95,8 +110,10 @@ class ManyTrainer:
         per_agent = NamedSharding(self.mesh, PartitionSpec(AXIS))
         batched_init = jax.vmap(self.trainer._init, in_axes=(0, 0, 0), out_axes=self.axes)
         self._init = jax.jit(batched_init, out_shardings=self.shardings)
-        batched_chunk = jax.vmap(
-            self.trainer._run_chunk, in_axes=(self.axes,), out_axes=(self.axes, 0)
+        batched_chunk = (
+            jax.vmap(self.trainer._run_chunk, in_axes=(self.axes,), out_axes=(self.axes, 0))
+            if batching == "vmap"
+            else self._chunk_loop
         )
         self.run_chunk = jax.jit(
             batched_chunk, in_shardings=(self.shardings,), out_shardings=(self.shardings, per_agent)
@@ -107,6 +124,21 @@ class ManyTrainer:
             out_shardings=(self.shardings, per_agent),
             donate_argnums=0,
         )
+
+    def _chunk_loop(self, state: TrainState) -> tuple[TrainState, Any]:
+        """``batching='loop'``: the single chunk for each agent in turn (``lax.map``)."""
+        k = self.num_agents
+        full = jax.tree_util.tree_map(
+            lambda ax, x: jnp.broadcast_to(x, (k, *jnp.shape(x))) if ax is None else x,
+            self.axes,
+            state,
+            is_leaf=_is_none,
+        )
+        out, metrics = jax.lax.map(self.trainer._run_chunk, full)
+        out = jax.tree_util.tree_map(
+            lambda ax, x: x[0] if ax is None else x, self.axes, out, is_leaf=_is_none
+        )
+        return out, metrics
 
     # -- building a batch -------------------------------------------------------------
     def _env_batch(self, envs: Any) -> Any:
@@ -313,11 +345,18 @@ class ManyTrainer:
 
 
 def make_train_many(
-    config: TD3Config, env: Any, num_agents: int, devices: Sequence[jax.Device] | None = None
+    config: TD3Config,
+    env: Any,
+    num_agents: int,
+    devices: Sequence[jax.Device] | None = None,
+    batching: str = "vmap",
 ) -> ManyTrainer:
     """``make_train_many(config, env, K)(keys, hyperparams, envs)``: K agents in one program.
 
     ``devices`` (default: all local devices) shard the agent axis; their count must divide
-    ``num_agents``.
+    ``num_agents``. ``batching="vmap"`` vectorises the agents (one wide program, the fast
+    choice where the hardware has parallelism to spare; equal to the single runs up to
+    summation order); ``"loop"`` runs the single chunk for each agent in turn inside the
+    same program (``lax.map``, one device; bitwise the single runs).
     """
-    return ManyTrainer(config, env, num_agents, devices)
+    return ManyTrainer(config, env, num_agents, devices, batching)

@@ -381,7 +381,8 @@ def evaluate(
 
     Episode ``i`` starts from ``env.reset(jax.random.split(key, episodes)[i])`` and runs
     until it terminates or is truncated, for at most ``max_steps`` steps. ``params`` are
-    actor parameters (``state.actor_params``); the network shape is read from them.
+    actor parameters (``state.actor_params``); the network shape is read from them. A
+    pytree ``env`` may hold arrays (e.g. one agent's ``state.env_model``).
     """
     check_environment(env)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes <= 0:
@@ -389,7 +390,8 @@ def evaluate(
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps <= 0:
         raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}.")
     actor = actor_from_params(params, env.action_size)
-    return float(_evaluate(env, actor, episodes, max_steps, params, as_raw_key(key)))
+    run = _evaluate_pytree_env if is_pytree(env) else _evaluate
+    return float(run(env, actor, episodes, max_steps, params, as_raw_key(key)))
 
 
 def _evaluate_impl(
@@ -419,3 +421,5 @@ def _evaluate_impl(
 
 
 _evaluate = jax.jit(_evaluate_impl, static_argnums=(0, 1, 2, 3))
+# a pytree environment (e.g. an agent's ``state.env_model``) is an argument, not a constant
+_evaluate_pytree_env = jax.jit(_evaluate_impl, static_argnums=(1, 2, 3))

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtrack.rl import Pendulum, TD3Config, make_train
+from jaxtrack.rl import Pendulum, TD3Config, evaluate, make_train
 from jaxtrack.rl.hyperparams import TD3Hyperparams, hyperparams_batch
 from jaxtrack.rl.many import make_train_many
 
@@ -69,6 +69,11 @@ def many():
 @pytest.fixture(scope="module")
 def batch_result(many):
     return many(_keys(), _hyperparams(), _envs())
+
+
+@pytest.fixture(scope="module")
+def single_runs(single):
+    return [_single_run(single, i) for i in range(K)]
 
 
 def _single_run(single, i: int):
@@ -130,8 +135,8 @@ def test_configs_differing_in_hyperparameters_compile_to_one_program() -> None:
     assert jax.jit(sized._run_chunk).lower(template).as_text() != texts[0]
 
 
-def test_each_vmapped_agent_equals_its_own_single_run(single, many, batch_result) -> None:
-    singles = [_single_run(single, i) for i in range(K)]
+def test_each_vmapped_agent_equals_its_own_single_run(many, batch_result, single_runs) -> None:
+    singles = single_runs
     for i, (state, _) in enumerate(singles):
         agent = many.agent_state(batch_result, i)
         assert int(agent.env_steps) == int(state.env_steps) == 400
@@ -151,9 +156,21 @@ def test_each_vmapped_agent_equals_its_own_single_run(single, many, batch_result
         assert _rel_err(_params(ai), _params(a0)) > 100 * RTOL
 
 
-def test_hyperparameters_and_env_params_change_the_run(single) -> None:
+def test_loop_batching_is_bitwise_each_single_run(single_runs) -> None:
+    """batching='loop': the single chunk per agent inside one program, the same bits."""
+    looped = make_train_many(CONFIG, Pendulum(), K, batching="loop")
+    state = looped(_keys(), _hyperparams(), _envs())
+    for i, (single_state, _) in enumerate(single_runs):
+        agent = looped.agent_state(state, i)
+        for a, b in zip(
+            jax.tree_util.tree_leaves(agent), jax.tree_util.tree_leaves(single_state), strict=True
+        ):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_hyperparameters_and_env_params_change_the_run(single, single_runs) -> None:
     """Only the learning rate, or only the torque, differs from the reference: both matter."""
-    base, _ = _single_run(single, 0)
+    base, _ = single_runs[0]
     lr_only = jax.tree_util.tree_map(lambda x: x[0], _hyperparams()).replace(
         actor_lr=jnp.float32(3e-3)
     )
@@ -172,7 +189,7 @@ def _agent_steps(run: Path, i: int) -> list[int]:
     )
 
 
-def test_batch_run_dirs_and_exact_resume(many, batch_result, tmp_path) -> None:
+def test_batch_run_dirs_and_exact_resume(single, many, batch_result, tmp_path) -> None:
     run = tmp_path / "run"
     many.train(_keys(), _hyperparams(), _envs(), run_dir=run, progress=False)
     for i in range(K):
@@ -196,6 +213,21 @@ def test_batch_run_dirs_and_exact_resume(many, batch_result, tmp_path) -> None:
         assert _agent_steps(run, i) == [2, 4]
         rows = (run / f"agent-{i}" / "metrics.csv").read_text().strip().splitlines()
         assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3", "4"]
+    # one agent's directory is an ordinary single run: Trainer.train resumes it alone
+    alone = single.train(
+        _keys()[1],
+        progress=False,
+        hyperparams=jax.tree_util.tree_map(lambda x: x[1], _hyperparams()),
+        env_model=_envs()[1],
+        run_dir=run / "agent-1",
+        resume=True,
+    )
+    for a, b in zip(
+        jax.tree_util.tree_leaves(alone),
+        jax.tree_util.tree_leaves(many.agent_state(batch_result, 1)),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # resuming with other environment parameters is refused
     other = [Pendulum(max_torque=1.0)] * K
     with pytest.raises(ValueError, match="other environment parameters"):
@@ -219,6 +251,8 @@ def test_bad_batches_get_one_sentence(many) -> None:
         many.init(_keys(), envs=[Pendulum(max_episode_steps=100)] * 3)
     with pytest.raises(ValueError, match="num_agents must be a positive integer"):
         make_train_many(CONFIG, Pendulum(), 0)
+    with pytest.raises(ValueError, match="batching must be one of vmap, loop, got 'pmap'"):
+        make_train_many(CONFIG, Pendulum(), 3, batching="pmap")
 
 
 _DEVICES_SCRIPT = """
@@ -237,6 +271,10 @@ state = many.init(jax.random.split(jax.random.key(0), 2))
 kernel = state.agent.actor_params["params"]["Dense_0"]["kernel"]
 print("SHARDS:", sorted(s.device.id for s in kernel.addressable_shards), kernel.shape)
 print("SHARED:", len(state.env_steps.sharding.device_set))
+try:
+    make_train_many(cfg, Pendulum(), 2, devices=jax.devices(), batching="loop")
+except ValueError as e:
+    print("LOOP:", e)
 """
 
 
@@ -259,3 +297,57 @@ def test_agent_count_must_divide_the_device_count() -> None:
     )
     assert "SHARDS: [0, 1] (2, 3, 4)" in out.stdout  # one agent's kernel on each device
     assert "SHARED: 2" in out.stdout  # the shared counters are replicated
+    assert "LOOP: batching='loop' runs the agents one after another on one device" in out.stdout
+
+
+class _PlainPendulum:
+    """The pendulum as a plain object (not a pytree): a constant of the program."""
+
+    observation_size = 3
+    action_size = 1
+
+    def __init__(self) -> None:
+        self.inner = Pendulum()
+
+    def reset(self, key: jax.Array):
+        return self.inner.reset(key)
+
+    def step(self, state, action: jax.Array):
+        return self.inner.step(state, action)
+
+
+def test_plain_environment_and_evaluating_an_agents_env(many, batch_result) -> None:
+    cfg = TD3Config(
+        num_envs=2,
+        total_steps=200,
+        batch_size=8,
+        buffer_size=100,
+        learning_starts=10,
+        hidden_sizes=(4,),
+        steps_per_chunk=10,
+    )
+    plain = make_train_many(cfg, _PlainPendulum(), 2)
+    state = plain.init(jax.random.split(jax.random.key(0), 2))
+    assert state.env_model is None and plain.agent_state(state, 1).env_model is None
+    with pytest.raises(ValueError, match="_PlainPendulum is not a pytree"):
+        plain.init(jax.random.split(jax.random.key(0), 2), envs=[_PlainPendulum()] * 2)
+    # an agent's own environment (array leaves) evaluates like the equal Python object
+    agent = many.agent_state(batch_result, 1)
+    key = jax.random.key(5)
+    got = evaluate(agent.env_model, agent.actor_params, key, episodes=2, max_steps=20)
+    want = evaluate(_envs()[1], agent.actor_params, key, episodes=2, max_steps=20)
+    assert got == pytest.approx(want, rel=1e-6)
+
+
+def test_pendulum_leaves_enter_its_step() -> None:
+    """The reward weights and the torque limit are used, as in gymnasium's formula."""
+    env = Pendulum(max_torque=1.5, speed_cost=0.3, torque_cost=0.01)
+    th, thdot, a = 0.7, -2.0, 0.8
+    nxt = jax.jit(env.step)(env.state_from(th, thdot), jnp.array([a]))
+    u = 1.5 * a
+    assert float(nxt.reward) == pytest.approx(-(th**2 + 0.3 * thdot**2 + 0.01 * u**2), rel=1e-6)
+    new_thdot = thdot + (3 * 10.0 / 2 * np.sin(th) + 3.0 * u) * 0.05
+    assert float(nxt.thdot) == pytest.approx(new_thdot, rel=1e-6)
+    # the same step with the leaves as traced arrays (as in a batch of agents)
+    traced = jax.jit(lambda e, s: e.step(s, jnp.array([a])))(env, env.state_from(th, thdot))
+    assert float(traced.reward) == float(nxt.reward)

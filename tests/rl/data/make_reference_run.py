@@ -2,9 +2,10 @@
 hyper-parameters became pytree leaves (commit c99c537), for ``test_rl_many.py``'s bitwise
 backwards-compatibility check.
 
-Run it from a checkout of that commit (``git worktree add /tmp/old c99c537``)::
+Run it with that commit's ``jaxtrack`` first on the path (``git worktree add OLD c99c537``,
+then, from this repository's root)::
 
-    PYTHONPATH=/tmp/old python tests/rl/data/make_reference_run.py tests/rl/data/reference_run.npz
+    PYTHONPATH=OLD python tests/rl/data/make_reference_run.py tests/rl/data/reference_run.npz
 
 It uses only the public API that both versions share (``TD3Config``, ``make_train``,
 ``Pendulum``; ``checkpoint_every`` is for the batch-resume test and does not change the

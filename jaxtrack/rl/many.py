@@ -244,8 +244,8 @@ class ManyTrainer:
         paths: list[Path] = []
         try:
             if run_dir is not None:
-                start_chunk, state, wall_offset, ckpts, paths = self._open_run(
-                    Path(run_dir), state, hp, resume
+                start_chunk, state, wall_offset, paths = self._open_run(
+                    Path(run_dir), state, hp, resume, ckpts
                 )
             per_agent = cfg.steps_per_chunk * cfg.num_envs
             bar = tqdm(
@@ -290,8 +290,15 @@ class ManyTrainer:
         return state
 
     def _open_run(
-        self, run: Path, state: TrainState, hp: TD3Hyperparams, resume: bool
-    ) -> tuple[int, TrainState, float, list[Checkpointer], list[Path]]:
+        self,
+        run: Path,
+        state: TrainState,
+        hp: TD3Hyperparams,
+        resume: bool,
+        ckpts: list[Checkpointer],
+    ) -> tuple[int, TrainState, float, list[Path]]:
+        """Prepare the agents' directories; opens their checkpointers into ``ckpts``
+        (the caller closes them, also when this raises)."""
         paths = [run / f"agent-{i}" for i in range(self.num_agents)]
         for path in paths:
             if ((path / "checkpoints").exists() or (path / "metrics.csv").exists()) and not resume:
@@ -300,7 +307,6 @@ class ManyTrainer:
                     "or choose a new run directory."
                 )
         configs = [hp.agent_config(self.config, i) for i in range(self.num_agents)]
-        ckpts = []
         for path, config in zip(paths, configs, strict=True):
             path.mkdir(parents=True, exist_ok=True)
             ckpts.append(Checkpointer(path, config))
@@ -335,7 +341,7 @@ class ManyTrainer:
                 leaves = jax.tree_util.tree_leaves_with_path(env_model)
                 values = {jax.tree_util.keystr(k): np.asarray(v).tolist() for k, v in leaves}
                 (path / "env.json").write_text(json.dumps(values, indent=2) + "\n")
-        return start_chunk, state, max(wall), ckpts, paths
+        return start_chunk, state, max(wall), paths
 
     def __call__(
         self, keys: jax.Array, hyperparams: TD3Hyperparams | None = None, envs: Any = None

@@ -1,13 +1,13 @@
 """jaxtrack: learning-augmented trajectory tracking of wheeled robots in JAX.
 
-The public API: :func:`simulate`, :func:`check_feasibility`, :class:`RobotParams`, the
+The public API: :func:`simulate`, :func:`evaluate_metrics`, :func:`check_feasibility`, :class:`RobotParams`, the
 ``references``, ``controllers``, ``disturbances`` and ``metrics`` modules.
 """
 
 from jaxtrack import controllers, disturbances, metrics, references
 from jaxtrack.references import check_feasibility
 from jaxtrack.robot import RobotParams
-from jaxtrack.rollout import Rollout, simulate
+from jaxtrack.rollout import Rollout, evaluate_metrics, simulate
 
 __all__ = [
     "RobotParams",
@@ -15,6 +15,7 @@ __all__ = [
     "check_feasibility",
     "controllers",
     "disturbances",
+    "evaluate_metrics",
     "metrics",
     "references",
     "simulate",

@@ -1,23 +1,38 @@
-"""Tracking metrics of Tables 4-6 (SPEC §9), defined once.
+"""Tracking metrics of Tables 4-6 and the Lyapunov check (eq. 33-36), defined once.
 
-Every metric is a per-robot function of recorded arrays over time, all on the TRUE
-pose; :func:`summarize` applies them to a :class:`~jaxtrack.rollout.Rollout` and
+Every metric is a running accumulator over one robot's samples: :func:`update` folds one
+sample (the TRUE pose's errors, the applied command, the true body velocity) into an
+:class:`Accumulator` and :func:`finalize` turns it into the numbers. The same pair serves
+both paths (docs/EVALUATION.md, "Metrics"):
+
+* streaming, inside the rollout's ``lax.scan`` (``jaxtrack.evaluate_metrics``, the sweep):
+  nothing per time step is stored;
+* recorded, :func:`summarize` on a :class:`~jaxtrack.rollout.Rollout`: the same
+  accumulator scanned over the stored arrays.
+
 :func:`aggregate` reports a mean with a 95 % confidence interval over robots (Student's
 t), leaving out robots flagged as diverged (and counting them).
 
 Integrals are left Riemann sums over the samples ``t_k = k Ts`` (the command is held
-over each sample, so for the control effort this is exact).
+over each sample, so for the control effort this is exact). Sums are compensated
+(Kahan), so a 6000-sample sum in float32 is as accurate as a pairwise one.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from functools import partial
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
+
+from jaxtrack.controllers.smc import SMCGains, sliding_surface
+from jaxtrack.references import ReferenceSample
 
 Array = jax.Array
 
@@ -25,8 +40,16 @@ Array = jax.Array
 THRESHOLD = 0.05
 #: Transient excluded from the steady-state RMSE (s).
 TRANSIENT = 10.0
+#: Sliding-surface slopes ``lambda`` of ``s = de + lambda e`` (eq. 25) in the Lyapunov
+#: candidate of eq. 33 (1/s, rad/(m s)); the same for every controller, so the check is
+#: comparable across them.
+LYAPUNOV_LAMBDA = (2.0, 1.0)
+#: Radius of the ultimate bound of eq. 36, ``|e| <= sqrt(2 delta / lambda_min(Q))``, on
+#: ``e = (e1, e2, e3)`` in (m, m, rad); with ``P = I``, ``Q = I`` in eq. 33 this is
+#: ``delta = 1.25e-3`` (docs/EVALUATION.md, "Lyapunov check").
+LYAPUNOV_BOUND = 0.05
 
-#: The columns of Tables 4 and 5, with units, in display order.
+#: The columns of Tables 4 and 5, with units, in display order, and the Lyapunov check.
 METRICS = {
     "rmse": "RMSE (m)",
     "iae": "IAE (m s)",
@@ -38,68 +61,182 @@ METRICS = {
     "overshoot": "Overshoot (%)",
     "steady_rmse": "Steady-state RMSE (m)",
     "chattering": "Chattering (rad/s)",
+    "lyapunov_decrease": "Lyapunov decrease fraction",
 }
 
 
-def rmse(position_error: Array) -> Array:
-    """``sqrt(mean e_p^2)`` (m)."""
-    return jnp.sqrt(jnp.mean(position_error**2))
+@dataclasses.dataclass(frozen=True)
+class MetricConfig:
+    """The constants of one run's metrics (static: hashable, compiled in)."""
+
+    ts: float
+    steps: int
+    threshold: float = THRESHOLD
+    transient: float = TRANSIENT
+    bound: float = LYAPUNOV_BOUND
+    lam: tuple[float, float] = LYAPUNOV_LAMBDA
+
+    @property
+    def steady_start(self) -> int:
+        """First sample of the steady-state window (the last sample if the run is shorter
+        than the transient)."""
+        return min(int(round(self.transient / self.ts)), self.steps - 1)
 
 
-def iae(position_error: Array, ts: float) -> Array:
-    """``int e_p dt`` (m s)."""
-    return jnp.sum(position_error) * ts
+@struct.dataclass
+class MetricSample:
+    """One robot at one sample: the true errors before the step, the applied command,
+    the true body velocity and the reference's ``(v_d, w_d)``."""
+
+    position_error: Array
+    error: Array
+    command: Array
+    velocity: Array
+    reference_velocity: Array
 
 
-def control_effort(command: Array, ts: float) -> Array:
-    """``int (v^2 + w^2) dt`` of the applied command."""
-    return jnp.sum(command[:, 0] ** 2 + command[:, 1] ** 2) * ts
+@struct.dataclass
+class Accumulator:
+    """Running sums (with Kahan compensations ``c_*``), maxima, first and last threshold
+    crossings, the initial lateral error and its opposite-side excursion, the previous
+    ``w`` and Lyapunov value, and the Lyapunov decrease counts, of one robot."""
+
+    k: Array
+    sq: Array
+    c_sq: Array
+    abs: Array
+    c_abs: Array
+    effort: Array
+    c_effort: Array
+    steady: Array
+    c_steady: Array
+    chatter: Array
+    c_chatter: Array
+    max_position: Array
+    max_heading: Array
+    first_below: Array
+    last_above: Array
+    e2_initial: Array
+    excursion: Array
+    prev_w: Array
+    prev_value: Array
+    prev_outside: Array
+    outside: Array
+    decreasing: Array
 
 
-def convergence_time(position_error: Array, ts: float, threshold: float = THRESHOLD) -> Array:
-    """First time ``e_p < threshold`` (s); NaN if it never gets there."""
-    below = position_error < threshold
-    return jnp.where(jnp.any(below), jnp.argmax(below) * ts, jnp.nan)
+def init() -> Accumulator:
+    """The accumulator before the first sample (one robot)."""
+    zero, minus_one = jnp.float32(0.0), jnp.int32(-1)
+    return Accumulator(
+        k=jnp.int32(0),
+        **{name: zero for name in ("sq", "c_sq", "abs", "c_abs", "effort", "c_effort")},
+        **{name: zero for name in ("steady", "c_steady", "chatter", "c_chatter")},
+        max_position=zero,
+        max_heading=zero,
+        first_below=minus_one,
+        last_above=minus_one,
+        e2_initial=zero,
+        excursion=zero,
+        prev_w=zero,
+        prev_value=zero,
+        prev_outside=jnp.bool_(False),
+        outside=jnp.int32(0),
+        decreasing=jnp.int32(0),
+    )
 
 
-def settling_time(position_error: Array, ts: float, threshold: float = THRESHOLD) -> Array:
-    """Time after which ``e_p`` stays below ``threshold`` to the end (s); 0 if it always
-    is, NaN if it is above at the last sample."""
-    above = position_error >= threshold
-    n = position_error.shape[0]
-    last_above = n - 1 - jnp.argmax(above[::-1])
-    settled = jnp.where(jnp.any(above), (last_above + 1) * ts, 0.0)
-    return jnp.where(above[-1], jnp.nan, settled)
+def _kahan(total: Array, comp: Array, x: Array) -> tuple[Array, Array]:
+    """Compensated ``total + x``: returns the new sum and compensation."""
+    y = x - comp
+    t = total + y
+    return t, (t - total) - y
 
 
-def overshoot(lateral_error: Array) -> Array:
-    """Largest excursion of ``e2`` to the side opposite its initial sign, in % of
-    ``|e2(0)|`` (0 if it never crosses; NaN if ``e2(0) = 0``)."""
-    initial = lateral_error[0]
-    excursion = jnp.maximum(jnp.max(-jnp.sign(initial) * lateral_error), 0.0)
-    return jnp.where(initial == 0, jnp.nan, 100 * excursion / jnp.abs(initial))
+def lyapunov_value(sample: MetricSample, lam: tuple[float, float] = LYAPUNOV_LAMBDA) -> Array:
+    """Eq. 33 with ``P = I``, ``Q = I``: ``V = (s.s + e.e) / 2``, ``s`` the sliding surface
+    of eq. 25 (``s = de + lambda e``, ``de`` from eq. 7-8 at the true body velocity)."""
+    zero = jnp.zeros_like(sample.position_error)
+    v_d, w_d = sample.reference_velocity[0], sample.reference_velocity[1]
+    ref = ReferenceSample(x=zero, y=zero, theta=zero, v=v_d, w=w_d, dv=zero, dw=zero)
+    gains = SMCGains(lam=jnp.asarray(lam, jnp.float32), eta=None, phi=None)
+    s1, s2 = sliding_surface(gains, sample.error, sample.velocity[0], sample.velocity[1], ref)
+    return 0.5 * (s1 * s1 + s2 * s2 + jnp.sum(sample.error * sample.error))
 
 
-def steady_rmse(position_error: Array, ts: float, transient: float = TRANSIENT) -> Array:
-    """RMSE after the first ``transient`` seconds (the whole run if it is shorter)."""
-    n = position_error.shape[0]
-    start = min(int(round(transient / ts)), n - 1)
-    return jnp.sqrt(jnp.mean(position_error[start:] ** 2))
+def update(acc: Accumulator, sample: MetricSample, config: MetricConfig) -> Accumulator:
+    """Fold sample ``acc.k`` of one robot into ``acc`` (the one definition of every metric)."""
+    k, ep, e2 = acc.k, sample.position_error, sample.error[1]
+    v, w = sample.command[0], sample.command[1]
+    first = k == 0
+    sq, c_sq = _kahan(acc.sq, acc.c_sq, ep * ep)
+    ab, c_ab = _kahan(acc.abs, acc.c_abs, ep)
+    effort, c_effort = _kahan(acc.effort, acc.c_effort, v * v + w * w)
+    in_steady = k >= config.steady_start
+    steady, c_steady = _kahan(acc.steady, acc.c_steady, jnp.where(in_steady, ep * ep, 0.0))
+    dw = jnp.where(first, 0.0, jnp.abs(w - acc.prev_w))
+    chatter, c_chatter = _kahan(acc.chatter, acc.c_chatter, dw)
+    e2_initial = jnp.where(first, e2, acc.e2_initial)
+    side = -jnp.sign(e2_initial) * e2
+    value = lyapunov_value(sample, config.lam)
+    counted = acc.prev_outside & ~first
+    return Accumulator(
+        k=k + 1,
+        sq=sq,
+        c_sq=c_sq,
+        abs=ab,
+        c_abs=c_ab,
+        effort=effort,
+        c_effort=c_effort,
+        steady=steady,
+        c_steady=c_steady,
+        chatter=chatter,
+        c_chatter=c_chatter,
+        max_position=jnp.maximum(acc.max_position, ep),
+        max_heading=jnp.maximum(acc.max_heading, jnp.abs(sample.error[2])),
+        first_below=jnp.where((acc.first_below < 0) & (ep < config.threshold), k, acc.first_below),
+        last_above=jnp.where(ep >= config.threshold, k, acc.last_above),
+        e2_initial=e2_initial,
+        excursion=jnp.where(first, side, jnp.maximum(acc.excursion, side)),
+        prev_w=w,
+        prev_value=value,
+        prev_outside=jnp.sqrt(jnp.sum(sample.error * sample.error)) > config.bound,
+        outside=acc.outside + counted,
+        decreasing=acc.decreasing + (counted & (value < acc.prev_value)),
+    )
 
 
-def chattering(command: Array) -> Array:
-    """Total variation of the applied ``w`` (rad/s)."""
-    return jnp.sum(jnp.abs(jnp.diff(command[:, 1])))
+def finalize(acc: Accumulator, config: MetricConfig) -> dict[str, Array]:
+    """The metrics of one robot from its accumulator after ``config.steps`` samples:
 
-
-def lyapunov_decrease_fraction(value: Array, error: Array, bound: float) -> Array:
-    """Fraction of samples outside the ball ``|e| > bound`` (the ultimate bound of
-    eq. 36) where the Lyapunov values ``value`` (e.g. eq. 33 along a run) decrease to
-    the next sample; NaN if never outside."""
-    outside = jnp.linalg.norm(error[:-1], axis=-1) > bound
-    decreasing = jnp.diff(value) < 0
-    count = jnp.sum(outside)
-    return jnp.where(count > 0, jnp.sum(outside & decreasing) / jnp.maximum(count, 1), jnp.nan)
+    RMSE ``sqrt(mean e_p^2)``; IAE ``sum e_p Ts``; effort ``sum (v^2 + w^2) Ts``; the largest
+    ``e_p`` and ``|e3|``; convergence time (first ``e_p < threshold``, NaN if never);
+    settling time (after which ``e_p`` stays below ``threshold``; 0 if always, NaN if above
+    at the last sample); overshoot (largest excursion of ``e2`` to the side opposite its
+    initial sign, % of ``|e2(0)|``; NaN if ``e2(0) = 0``); steady-state RMSE (from
+    ``config.steady_start``); chattering (total variation of the applied ``w``); and the
+    fraction of samples outside the bound of eq. 36 after which eq. 33 decreases (NaN if
+    never outside).
+    """
+    n, ts = config.steps, config.ts
+    nan = jnp.float32(jnp.nan)
+    settled = jnp.where(acc.last_above >= 0, (acc.last_above + 1) * ts, 0.0)
+    initial = jnp.abs(acc.e2_initial)
+    return {
+        "rmse": jnp.sqrt(acc.sq / n),
+        "iae": acc.abs * ts,
+        "effort": acc.effort * ts,
+        "max_position_error": acc.max_position,
+        "max_heading_error": acc.max_heading,
+        "convergence_time": jnp.where(acc.first_below >= 0, acc.first_below * ts, nan),
+        "settling_time": jnp.where(acc.last_above == n - 1, nan, settled),
+        "overshoot": jnp.where(initial == 0, nan, 100 * jnp.maximum(acc.excursion, 0.0) / initial),
+        "steady_rmse": jnp.sqrt(acc.steady / (n - config.steady_start)),
+        "chattering": acc.chatter,
+        "lyapunov_decrease": jnp.where(
+            acc.outside > 0, acc.decreasing / jnp.maximum(acc.outside, 1), nan
+        ),
+    }
 
 
 def robot_metrics(
@@ -109,41 +246,70 @@ def robot_metrics(
     ts: float,
     threshold: float = THRESHOLD,
     transient: float = TRANSIENT,
+    velocity: Array | None = None,
+    reference_velocity: Array | None = None,
 ) -> dict[str, Array]:
-    """Every SPEC §9 metric for one robot's recorded run."""
-    return {
-        "rmse": rmse(position_error),
-        "iae": iae(position_error, ts),
-        "effort": control_effort(command, ts),
-        "max_position_error": jnp.max(position_error),
-        "max_heading_error": jnp.max(jnp.abs(error[:, 2])),
-        "convergence_time": convergence_time(position_error, ts, threshold),
-        "settling_time": settling_time(position_error, ts, threshold),
-        "overshoot": overshoot(error[:, 1]),
-        "steady_rmse": steady_rmse(position_error, ts, transient),
-        "chattering": chattering(command),
-    }
-
-
-@partial(jax.jit, static_argnames=("ts", "threshold", "transient"))
-def _batch_metrics(position_error, error, command, *, ts, threshold, transient):
-    return jax.vmap(lambda p, e, u: robot_metrics(p, e, u, ts, threshold, transient))(
-        position_error, error, command
+    """Every metric of one robot's recorded run (arrays over time; ``velocity`` and
+    ``reference_velocity`` ``(steps, 2)`` default to zero, which matters only for the
+    Lyapunov check)."""
+    steps = position_error.shape[0]
+    zeros = jnp.zeros((steps, 2), jnp.float32)
+    samples = MetricSample(
+        position_error=position_error,
+        error=error,
+        command=command,
+        velocity=zeros if velocity is None else velocity,
+        reference_velocity=zeros if reference_velocity is None else reference_velocity,
     )
+    config = MetricConfig(float(ts), steps, threshold, transient)
+    acc, _ = jax.lax.scan(lambda a, s: (update(a, s, config), None), init(), samples)
+    return finalize(acc, config)
 
 
-def summarize(rollout, threshold: float = THRESHOLD, transient: float = TRANSIENT) -> dict:
-    """Per-robot metrics of a rollout: ``{name: array (robots,)}`` plus ``diverged``."""
-    out = _batch_metrics(
-        rollout.position_error,
-        rollout.error,
-        rollout.command,
-        ts=rollout.ts,
-        threshold=threshold,
-        transient=transient,
+@partial(jax.jit, static_argnames=("config",))
+def _batch_metrics(samples: MetricSample, config: MetricConfig) -> dict[str, Array]:
+    """``samples`` time-major ``(steps, robots, ...)``: one scan over time of the
+    vmapped update, as in the rollout."""
+    robots = samples.position_error.shape[1]
+    acc0 = jax.vmap(lambda _: init())(jnp.arange(robots))
+    step = jax.vmap(update, in_axes=(0, 0, None))
+    acc, _ = jax.lax.scan(lambda a, s: (step(a, s, config), None), acc0, samples)
+    return jax.vmap(finalize, in_axes=(0, None))(acc, config)
+
+
+def summarize(rollout: Any, threshold: float = THRESHOLD, transient: float = TRANSIENT) -> dict:
+    """Per-robot metrics of a recorded rollout: ``{name: array (robots,)}`` plus
+    ``diverged``; the same accumulators as the streaming path, scanned over the stored
+    arrays."""
+    from jaxtrack.rollout import Rollout
+
+    if not isinstance(rollout, Rollout):
+        raise ValueError(
+            "summarize needs a Rollout from jt.simulate(..., record=True), got "
+            f"{type(rollout).__name__}."
+        )
+    time_major = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731
+    samples = MetricSample(
+        position_error=time_major(rollout.position_error),
+        error=time_major(rollout.error),
+        command=time_major(rollout.command),
+        velocity=time_major(rollout.velocity),
+        reference_velocity=time_major(rollout.reference_velocity),
     )
+    config = MetricConfig(float(rollout.ts), int(rollout.time.shape[0]), threshold, transient)
+    out = _batch_metrics(samples, config)
     out["diverged"] = rollout.diverged
     return out
+
+
+def select(per_robot: Mapping[str, Array], names: Any) -> dict[str, Array]:
+    """The metrics ``names`` of a per-robot summary (plus ``diverged``); one sentence for
+    a name that does not exist."""
+    names = [names] if isinstance(names, str) else list(names)
+    for name in names:
+        if name not in METRICS:
+            raise ValueError(f"unknown metric {name!r}; choose from {', '.join(METRICS)}.")
+    return {**{name: per_robot[name] for name in names}, "diverged": per_robot["diverged"]}
 
 
 def student_t_quantile(p: float, dof: int) -> float:

@@ -1,21 +1,32 @@
-"""Closed-loop simulation: ``lax.scan`` over time, ``vmap`` over robots (SPEC §1, §11).
+"""Closed-loop simulation: ``lax.scan`` over time, ``vmap`` over robots.
 
-One control sample at time ``t_k = k Ts``:
+The simulation core (docs/DESIGN.md, "The hierarchy and the environment"): a reset,
+:func:`init_robot` (after :func:`resolve_scenario`), and one control sample,
+:func:`control_step`, shared by :func:`run_batch` (and so :func:`simulate` and
+:func:`evaluate_metrics`) and the training environment. One control sample at
+``t_k = k Ts``:
 
 1. sample the reference (``references.sample``);
-2. record the true pose and its tracking error (metrics use the TRUE pose);
+2. the true tracking error of the pose before the step (eq. 5-6; metrics use the TRUE pose);
 3. the controller sees the measured pose (noisy under the ``noise`` scenario) and the
    body velocities, and returns a raw command;
 4. saturation, rate limit and latency (``robot.actuate``), shared by every controller;
 5. the plant advances one sample (kinematic, or dynamic under the scenario's load).
 
-A robot whose state becomes NaN or infinite is flagged in ``Rollout.diverged``; the
-metrics and mean curves leave it out, so it cannot poison the averages (SPEC §12).
+What a run keeps (docs/EVALUATION.md, "Memory"): everything per step (``record``, a
+:class:`Rollout`: 60 bytes per robot-step, checked against a memory budget), the final
+states only, or the streaming metrics of ``jaxtrack.metrics`` accumulated in the scan
+carry with per-group mean curves and a few traced robots.
+
+A robot whose state becomes NaN or infinite is flagged in ``diverged``; the metrics and
+mean curves leave it out, so it cannot poison the averages (docs/DESIGN.md, "Bad input
+and NaN handling").
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 from functools import partial
 from typing import Any
 
@@ -25,6 +36,7 @@ import numpy as np
 from flax import struct
 
 from jaxtrack import disturbances as dist
+from jaxtrack import metrics as metrics_lib
 from jaxtrack.controllers.base import Controller
 from jaxtrack.references import Reference, ReferenceSample, sample
 from jaxtrack.robot import (
@@ -46,7 +58,18 @@ Array = jax.Array
 
 PLANTS = ("kinematic", "dynamic")
 
-#: Evaluation initial conditions (SPEC §9): position uniform in a disc of this radius
+#: Default memory budget of one run's arrays (GiB): :func:`simulate` and
+#: :func:`evaluate_metrics` refuse a request whose estimate (:func:`memory_estimate`) is
+#: above it, unless called with a larger ``max_memory_gb`` (or ``None``: no limit).
+MEMORY_BUDGET_GB = 4.0
+#: Bytes per robot-step of a recorded :class:`Rollout`: the 15 float32 of :class:`Step`,
+#: twice (the scan's time-major output and its robot-major copy).
+RECORD_BYTES_PER_ROBOT_STEP = 15 * 4 * 2
+#: Copies of the per-robot carry (state and accumulators) a scan step holds at once
+#: (input, output and the step's intermediates), in the estimate.
+CARRY_COPIES = 3
+
+#: Evaluation initial conditions (docs/EVALUATION.md): position uniform in a disc of this radius
 #: around the reference's start (m) and heading offset uniform in +- this (rad).
 OFFSET_RADIUS = 0.3
 HEADING_OFFSET = 0.3
@@ -89,7 +112,7 @@ class Rollout(Step):
 
     @property
     def position_error(self) -> Array:
-        """``e_p = |(x_d - x, y_d - y)|`` per robot and step (SPEC §9)."""
+        """``e_p = |(x_d - x, y_d - y)|`` per robot and step (docs/EVALUATION.md, "Metrics")."""
         return jnp.linalg.norm(self.reference[..., :2] - self.pose[..., :2], axis=-1)
 
 
@@ -104,12 +127,35 @@ def initial_pose(reference: Reference, offset: Array) -> Array:
 def random_offsets(
     key: Array, robots: int, radius: float = OFFSET_RADIUS, heading: float = HEADING_OFFSET
 ) -> Array:
-    """SPEC §9 initial offsets: uniform in a disc of ``radius`` and in ``+-heading``."""
+    """Evaluation initial offsets: uniform in a disc of ``radius`` and in ``+-heading``."""
     k_r, k_a, k_h = jax.random.split(key, 3)
     r = radius * jnp.sqrt(jax.random.uniform(k_r, (robots,)))
     angle = jax.random.uniform(k_a, (robots,), minval=-jnp.pi, maxval=jnp.pi)
     dtheta = jax.random.uniform(k_h, (robots,), minval=-heading, maxval=heading)
     return jnp.stack([r * jnp.cos(angle), r * jnp.sin(angle), dtheta], axis=-1)
+
+
+def resolve_scenario(scenario: str | dist.Scenario, plant: str) -> dist.Scenario:
+    """A scenario by name (or as given) with float32 leaves, checked against ``plant``.
+
+    Python floats would be weakly typed and compile apart, so every leaf becomes a float32
+    array. Raises ``ValueError`` with one sentence for an unknown plant or scenario name,
+    or for forces and mass changes on the kinematic plant."""
+    if plant not in PLANTS:
+        raise ValueError(f"unknown plant {plant!r}; choose 'kinematic' or 'dynamic'.")
+    if isinstance(scenario, str):
+        scenario = dist.scenario(scenario)
+    if not isinstance(scenario, dist.Scenario):
+        raise ValueError(
+            "scenario must be a name (nominal, force, params, noise, combined) or a "
+            f"jaxtrack.disturbances.Scenario, got {type(scenario).__name__}."
+        )
+    scenario = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), scenario)
+    if scenario.needs_dynamics and plant != "dynamic":
+        raise ValueError(
+            f"scenario {scenario.name!r} acts on forces and masses and needs plant='dynamic'."
+        )
+    return scenario
 
 
 def control_step(
@@ -119,14 +165,17 @@ def control_step(
     plant: str,
     state: RobotState,
     ref: ReferenceSample,
-) -> tuple[RobotState, Array]:
-    """Advance one robot by one control sample; returns the new state and the applied
-    command. ``ref`` is the reference sampled at this step's time.
+) -> tuple[RobotState, Array, Array]:
+    """Advance one robot by one control sample; ``ref`` is the reference sampled at this
+    step's time. Returns the new state, the applied command ``u`` (2,) (after the limits)
+    and the robot-frame error (3,) of the TRUE pose BEFORE the step against ``ref``
+    (eq. 5-6).
 
     A non-finite pose, velocity or command sets ``diverged`` for good. The robot's own
     values may then turn NaN, but the other robots are untouched (separate lanes of the
     ``vmap``) and metrics and mean curves leave flagged robots out."""
     t = state.step.astype(jnp.float32) * robot.ts
+    error = tracking_error(state.plant.pose, ref)
     measured = dist.measure(scenario, state.disturbance, state.plant.pose, state.step)
     u_raw, ctrl_state = controller.apply(
         state.controller, Measurement(pose=measured, velocity=state.plant.velocity), ref
@@ -151,7 +200,7 @@ def control_step(
         step=state.step + 1,
         diverged=state.diverged | ~finite,
     )
-    return new, u
+    return new, u, error
 
 
 def init_robot(
@@ -183,7 +232,28 @@ def _time_major_to_robot_major(tree: Any) -> Any:
     return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), tree)
 
 
-@partial(jax.jit, static_argnames=("steps", "plant", "record", "batched"))
+def _position_error(pose: Array, ref: ReferenceSample) -> Array:
+    """``e_p = |(x_d - x, y_d - y)|`` of one robot (as :attr:`Rollout.position_error`)."""
+    return jnp.linalg.norm(jnp.stack([ref.x, ref.y]) - pose[:2])
+
+
+@struct.dataclass
+class Stream:
+    """What a streaming run returns besides the final states: per-robot ``metrics``
+    (``{name: (robots,)}``, see ``jaxtrack.metrics``), per-group ``mean_curves``
+    ``(groups, steps, 3)`` (mean position error, mean ``|e3|``, mean ``v^2 + w^2`` over the
+    group's robots not diverged by that sample) and ``traces`` ``(groups, trace, steps, 2)``
+    (the true ``(x, y)`` of each group's first ``trace`` robots)."""
+
+    metrics: dict
+    mean_curves: Array
+    traces: Array
+
+
+@partial(
+    jax.jit,
+    static_argnames=("steps", "plant", "output", "batched", "groups", "trace", "metric_config"),
+)
 def run_batch(
     controller: Controller,
     reference: Reference,
@@ -194,40 +264,63 @@ def run_batch(
     *,
     steps: int,
     plant: str,
-    record: bool,
-    batched: tuple[bool, bool, bool, bool],
-) -> tuple[RobotState, Step | None]:
+    output: str = "final",
+    batched: tuple[bool, bool | str, bool, bool] = (False, False, False, False),
+    groups: int = 1,
+    trace: int = 0,
+    metric_config: metrics_lib.MetricConfig | None = None,
+) -> tuple[RobotState, Step | Stream | None]:
     """A batch of robots for ``steps`` samples: ``lax.scan`` over time of the
     ``vmap``-ed per-robot :func:`control_step`.
 
     ``batched`` says which of (controller, reference, scenario, robot) carry a leading
-    robot axis. A shared reference is sampled once per step for all robots. With
-    ``record`` the per-step :class:`Step` comes back as ``(robots, steps, ...)``;
-    without, only the final states."""
+    robot axis; for the reference, ``"groups"`` means a leading axis of ``groups`` (the
+    robots come in ``groups`` equal consecutive blocks, one reference each, sampled once
+    per block and step). A shared reference is sampled once per step for all robots.
+
+    ``output``: ``"final"``, only the final states; ``"record"``, also the per-step
+    :class:`Step` as ``(robots, steps, ...)``; ``"stream"``, also a :class:`Stream`
+    (metrics accumulated in the scan carry with ``metric_config``, mean curves per group,
+    ``trace`` traced robots per group)."""
+    if output not in ("final", "record", "stream"):
+        raise ValueError(f"unknown output {output!r}; choose 'final', 'record' or 'stream'.")
+    grouped = batched[1] == "groups"
     c_ax, r_ax, s_ax, p_ax = (
-        _batched_axes(x, b)
+        _batched_axes(x, bool(b))
         for x, b in zip((controller, reference, scenario, robot), batched, strict=True)
     )
+    n = offsets.shape[0]
+    per_group = n // groups
     duration = steps * robot.ts
-    states = jax.vmap(init_robot, in_axes=(c_ax, r_ax, s_ax, p_ax, 0, 0, None))(
-        controller, reference, scenario, robot, offsets, keys, duration
-    )
+    if grouped:
+        robot_reference = jax.tree_util.tree_map(lambda x: jnp.repeat(x, per_group, 0), reference)
+        states = jax.vmap(init_robot, in_axes=(c_ax, 0, s_ax, p_ax, 0, 0, None))(
+            controller, robot_reference, scenario, robot, offsets, keys, duration
+        )
+    else:
+        states = jax.vmap(init_robot, in_axes=(c_ax, r_ax, s_ax, p_ax, 0, 0, None))(
+            controller, reference, scenario, robot, offsets, keys, duration
+        )
     ref_ax = 0 if batched[1] else None
-    sample_at = jax.vmap(sample, in_axes=(0, None)) if batched[1] else sample
+
+    def sample_at(t):
+        if grouped:
+            ref = jax.vmap(sample, in_axes=(0, None))(reference, t)
+            return jax.tree_util.tree_map(lambda x: jnp.repeat(x, per_group), ref)
+        if batched[1]:
+            return jax.vmap(sample, in_axes=(0, None))(reference, t)
+        return sample(reference, t)
 
     def step_one(c, s, r, state, ref):
         return control_step(c, s, r, plant, state, ref)
 
     step_all = jax.vmap(step_one, in_axes=(c_ax, s_ax, p_ax, 0, ref_ax))
-    error_all = jax.vmap(tracking_error, in_axes=(0, ref_ax))
+    position_error_all = jax.vmap(_position_error, in_axes=(0, ref_ax))
 
-    def body(states, k):
-        ref = sample_at(reference, k.astype(jnp.float32) * robot.ts)
+    def record_body(states, k):
+        ref = sample_at(k.astype(jnp.float32) * robot.ts)
         pose, velocity = states.plant.pose, states.plant.velocity
-        new, u = step_all(controller, scenario, robot, states, ref)
-        if not record:
-            return new, None
-        n = pose.shape[0]
+        new, u, error = step_all(controller, scenario, robot, states, ref)
         ref_pose = jnp.broadcast_to(ref.pose.T if batched[1] else ref.pose, (n, 3))
         ref_vel = jnp.broadcast_to(jnp.stack([ref.v, ref.w], -1), (n, 2))
         return new, Step(
@@ -235,16 +328,62 @@ def run_batch(
             reference=ref_pose,
             reference_velocity=ref_vel,
             command=u,
-            error=error_all(pose, ref),
+            error=error,
             velocity=velocity,
         )
 
-    final, steps_out = jax.lax.scan(body, states, jnp.arange(steps), unroll=2)
-    return final, (_time_major_to_robot_major(steps_out) if record else None)
+    def final_body(states, k):
+        ref = sample_at(k.astype(jnp.float32) * robot.ts)
+        return step_all(controller, scenario, robot, states, ref)[0], None
+
+    sample_axes = metrics_lib.MetricSample(0, 0, 0, 0, ref_ax)
+    update_all = jax.vmap(metrics_lib.update, in_axes=(0, sample_axes, None))
+
+    def by_group(x):
+        return x.reshape((groups, per_group) + x.shape[1:])
+
+    def stream_body(carry, k):
+        states, acc = carry
+        ref = sample_at(k.astype(jnp.float32) * robot.ts)
+        pose, velocity = states.plant.pose, states.plant.velocity
+        new, u, error = step_all(controller, scenario, robot, states, ref)
+        pe = position_error_all(pose, ref)
+        ref_vel = jnp.stack([ref.v, ref.w], -1)
+        acc = update_all(
+            acc, metrics_lib.MetricSample(pe, error, u, velocity, ref_vel), metric_config
+        )
+        keep = by_group(~new.diverged)
+        count = jnp.maximum(jnp.sum(keep, axis=1), 1)
+        curves = jnp.stack(
+            [
+                jnp.sum(jnp.where(keep, by_group(x), 0.0), axis=1) / count
+                for x in (pe, jnp.abs(error[:, 2]), u[:, 0] ** 2 + u[:, 1] ** 2)
+            ],
+            axis=-1,
+        )
+        traced = jnp.stack([by_group(new_x)[:, :trace] for new_x in (pose[:, 0], pose[:, 1])], -1)
+        return (new, acc), (curves, traced)
+
+    if output == "final":
+        final, _ = jax.lax.scan(final_body, states, jnp.arange(steps), unroll=2)
+        return final, None
+    if output == "record":
+        final, steps_out = jax.lax.scan(record_body, states, jnp.arange(steps), unroll=2)
+        return final, _time_major_to_robot_major(steps_out)
+    acc0 = jax.vmap(lambda _: metrics_lib.init())(jnp.arange(n))
+    (final, acc), (curves, traced) = jax.lax.scan(
+        stream_body, (states, acc0), jnp.arange(steps), unroll=2
+    )
+    return final, Stream(
+        metrics=jax.vmap(metrics_lib.finalize, in_axes=(0, None))(acc, metric_config),
+        mean_curves=jnp.swapaxes(curves, 0, 1),
+        traces=jnp.transpose(traced, (1, 2, 0, 3)),
+    )
 
 
 def shard_robots(tree: Any, robots: int) -> Any:
-    """Place the leading (robot) axis of every leaf across all local devices (SPEC §11).
+    """Place the leading (robot) axis of every leaf across all local devices
+    (docs/DESIGN.md, "Scale").
 
     With one device, or a robot count the devices do not divide, the tree is returned
     as it is. The rollout is data-parallel over robots, so ``jit`` partitions it without
@@ -264,68 +403,181 @@ def _leading(tree: Any) -> int | None:
     return int(jnp.shape(leaves[0])[0]) if leaves and jnp.ndim(leaves[0]) > 0 else None
 
 
-def simulate(
+def _bytes(tree: Any) -> int:
+    """Bytes of the array leaves of ``tree`` (arrays or shape structs; a key counts 8)."""
+    total = 0
+    for x in jax.tree_util.tree_leaves(tree):
+        if hasattr(x, "dtype"):
+            key = jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+            total += math.prod(x.shape) * (8 if key else np.dtype(x.dtype).itemsize)
+    return total
+
+
+def memory_estimate(
     controller: Controller,
     reference: Reference,
-    duration: float = 60.0,
+    scenario: dist.Scenario,
+    robot: RobotParams,
+    robots: int,
+    steps: int,
+    output: str,
+    batched: tuple = (False, False, False, False),
+    groups: int = 1,
+    trace: int = 0,
+) -> int:
+    """Bytes of the arrays a :func:`run_batch` call holds, estimated before running it:
+    ``CARRY_COPIES`` copies of the per-robot carry (the state from :func:`init_robot`,
+    disturbance draws included, and for ``"stream"`` the metric accumulators) plus what
+    comes back over time (``RECORD_BYTES_PER_ROBOT_STEP`` per robot-step for ``"record"``;
+    ``(3 + 2 trace)`` float32 per group and step for ``"stream"``). The process adds its
+    runtime and compiled code (about 0.5 GB)."""
+    c, r, s, p = (
+        jax.tree_util.tree_map(lambda x: x[0], tree) if flag else tree
+        for tree, flag in zip((controller, reference, scenario, robot), batched, strict=True)
+    )
+    state = jax.eval_shape(
+        lambda: init_robot(c, r, s, p, jnp.zeros(3), jax.random.key(0), steps * robot.ts)
+    )
+    per_robot = _bytes(state)
+    if output == "stream":
+        per_robot += _bytes(jax.eval_shape(metrics_lib.init))
+    total = CARRY_COPIES * per_robot * robots
+    if output == "record":
+        total += RECORD_BYTES_PER_ROBOT_STEP * robots * steps
+    elif output == "stream":
+        total += 4 * (3 + 2 * trace) * groups * steps * 2
+    return total
+
+
+def check_memory(estimate: int, max_memory_gb: float | None, what: str) -> None:
+    """One sentence when ``estimate`` bytes exceed ``max_memory_gb`` GiB (``None``: no
+    limit)."""
+    if max_memory_gb is None:
+        return
+    if not (
+        isinstance(max_memory_gb, numbers.Real)
+        and not isinstance(max_memory_gb, bool)
+        and math.isfinite(max_memory_gb)
+        and max_memory_gb > 0
+    ):
+        raise ValueError(
+            f"max_memory_gb must be a positive number of GiB or None, got {max_memory_gb!r}."
+        )
+    if estimate > max_memory_gb * 2**30:
+        raise ValueError(
+            f"{what} needs about {estimate / 2**30:.3g} GiB, above the memory budget of "
+            f"{max_memory_gb:g} GiB; use fewer robots or a shorter duration, or pass a "
+            "larger max_memory_gb (None for no limit)."
+        )
+
+
+@struct.dataclass
+class Prepared:
+    """Checked, float32, sharded inputs of one :func:`run_batch` call."""
+
+    controller: Any
+    reference: Any
+    scenario: Any
+    robot: RobotParams
+    offsets: Array
+    keys: Array
+    steps: int = struct.field(pytree_node=False)
+    plant: str = struct.field(pytree_node=False)
+    batched: tuple = struct.field(pytree_node=False)
+
+
+def _count(value: Any, name: str) -> int:
+    """A positive integer (Python or NumPy), or one sentence."""
+    if isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= 1:
+        return int(value)
+    raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+
+
+def _seconds(value: Any, name: str) -> float:
+    """A positive finite number of seconds (Python, NumPy or a 0-d array), or one sentence."""
+    real = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    scalar = getattr(value, "shape", None) == () and jnp.issubdtype(
+        getattr(value, "dtype", np.dtype(object)), jnp.floating
+    )
+    if (real or scalar) and math.isfinite(float(value)) and float(value) > 0:
+        return float(value)
+    raise ValueError(f"{name} must be a positive number of seconds, got {value!r}.")
+
+
+def as_key(key: Any) -> Array:
+    """``None`` (seed 0), an integer seed, or a JAX key; one sentence for anything else."""
+    if key is None:
+        return jax.random.key(0)
+    if isinstance(key, numbers.Integral) and not isinstance(key, bool):
+        try:
+            return jax.random.key(int(key))
+        except (OverflowError, TypeError, ValueError):
+            raise ValueError(f"key {key} is out of range for a seed.") from None
+    dtype = getattr(key, "dtype", None)
+    if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key) and key.shape == ():
+        return key
+    if dtype == jnp.uint32 and getattr(key, "shape", None) == (2,):
+        return key
+    raise ValueError(
+        f"key must be an integer seed or a key from jax.random.key, got {type(key).__name__}."
+    )
+
+
+def prepare(
+    controller: Controller,
+    reference: Reference,
+    duration: Any = 60.0,
     plant: str = "dynamic",
     scenario: str | dist.Scenario = "nominal",
     initial_offset: Any = None,
-    robots: int = 1,
-    key: Array | None = None,
+    robots: Any = 1,
+    key: Any = None,
     robot: RobotParams | None = None,
-    record: bool = True,
     batched_controller: bool = False,
     batched_reference: bool = False,
     batched_scenario: bool = False,
     robot_keys: Array | None = None,
-) -> Rollout | RobotState:
-    """Simulate ``robots`` robots tracking ``reference`` with ``controller``.
-
-    ``initial_offset`` is the start pose minus the reference's start pose in the world
-    frame: ``(dx, dy, dtheta)`` for every robot, an array ``(robots, 3)``, or ``None`` for
-    SPEC §9's random draws (disc of 0.3 m, +-0.3 rad) from ``key``. Each robot draws its
-    own disturbances from ``key``; the same key gives the same draws whatever the
-    controller (paired comparisons) and bitwise-identical results.
-
-    ``batched_*`` marks a controller, reference or scenario whose leaves carry a leading
-    robot axis (a gain search, a training family). ``robot_keys`` (shape ``(robots,)``)
-    overrides the per-robot keys split from ``key`` (to pair runs across a grid).
-    Returns a :class:`Rollout`, or with ``record=False`` only the final per-robot
-    :class:`RobotState` (for benchmarks).
-    """
+) -> Prepared:
+    """The input handling of :func:`simulate` (the reset's half of the simulation core):
+    every check with one sentence, the offsets and per-robot keys, float32 scenario
+    leaves, the robot axis sharded over the local devices."""
+    if not isinstance(controller, Controller):
+        raise ValueError(
+            "controller must be a jaxtrack Controller such as jt.controllers.smc(), got "
+            f"{type(controller).__name__}."
+        )
+    if not isinstance(reference, Reference):
+        shown = (
+            f"the string {reference!r}" if isinstance(reference, str) else type(reference).__name__
+        )
+        raise ValueError(
+            f"reference must be a Reference such as jt.references.circle(), got {shown}."
+        )
     robot = RobotParams() if robot is None else robot
     validate_robot(robot)
-    if plant not in PLANTS:
-        raise ValueError(f"unknown plant {plant!r}; choose 'kinematic' or 'dynamic'.")
-    if isinstance(scenario, str):
-        scenario = dist.scenario(scenario)
-    # Leaves as float32 arrays: Python floats would be weakly typed and compile apart.
-    scenario = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), scenario)
-    if scenario.needs_dynamics and plant != "dynamic":
-        raise ValueError(
-            f"scenario {scenario.name!r} acts on forces and masses and needs plant='dynamic'."
-        )
-    if not isinstance(robots, int) or isinstance(robots, bool) or robots < 1:
-        raise ValueError(f"robots must be a positive integer, got {robots!r}.")
-    if not (isinstance(duration, int | float) and math.isfinite(duration) and duration > 0):
-        raise ValueError(f"duration must be a positive number of seconds, got {duration!r}.")
+    scenario = resolve_scenario(scenario, plant)
+    robots = _count(robots, "robots")
+    duration = _seconds(duration, "duration")
     steps = int(round(duration / robot.ts))
     if steps < 1:
         raise ValueError(f"duration {duration} s is shorter than one sample ({robot.ts} s).")
-    key = jax.random.key(0) if key is None else key
-    k_offset, k_robots = jax.random.split(key)
+    k_offset, k_robots = jax.random.split(as_key(key))
     if initial_offset is None:
         offsets = random_offsets(k_offset, robots)
     else:
-        offsets = jnp.asarray(initial_offset, jnp.float32)
+        try:
+            offsets = jnp.asarray(initial_offset, jnp.float32)
+        except (TypeError, ValueError):
+            offsets = jnp.zeros((0,))
         if offsets.shape == (3,):
             offsets = jnp.tile(offsets, (robots, 1))
-        if offsets.shape != (robots, 3) or not bool(jnp.all(jnp.isfinite(offsets))):
+        if offsets.shape != (robots, 3):
             raise ValueError(
-                "initial_offset must be finite (dx, dy, dtheta) or an array of "
-                f"shape ({robots}, 3), got shape {tuple(offsets.shape)}."
+                f"initial_offset must be (dx, dy, dtheta) or an array of shape ({robots}, 3), "
+                f"got {initial_offset!r:.60}."
             )
+        if not bool(jnp.all(jnp.isfinite(offsets))):
+            raise ValueError("initial_offset must be finite; it holds NaN or infinite values.")
     batched = (batched_controller, batched_reference, batched_scenario, False)
     for flag, tree, what in zip(
         batched,
@@ -337,30 +589,149 @@ def simulate(
             raise ValueError(f"a batched {what} needs a leading axis of {robots} robots.")
     if robot_keys is None:
         robot_keys = jax.random.split(k_robots, robots)
-    elif robot_keys.shape != (robots,):
-        raise ValueError(f"robot_keys must have shape ({robots},), got {robot_keys.shape}.")
+    elif getattr(robot_keys, "shape", None) != (robots,):
+        raise ValueError(
+            f"robot_keys must have shape ({robots},), got {getattr(robot_keys, 'shape', None)}."
+        )
     offsets, robot_keys = shard_robots((offsets, robot_keys), robots)
     controller, reference, scenario = (
         shard_robots(tree, robots) if flag else tree
         for tree, flag in zip((controller, reference, scenario), batched, strict=False)
     )
-    final, steps_out = run_batch(
+    return Prepared(
+        controller, reference, scenario, robot, offsets, robot_keys, steps, plant, batched
+    )
+
+
+def _run(p: Prepared, output: str, max_memory_gb: float | None, **kwargs) -> tuple:
+    robots = p.offsets.shape[0]
+    estimate = memory_estimate(
+        p.controller, p.reference, p.scenario, p.robot, robots, p.steps, output, p.batched
+    )
+    what = {"record": "recording", "final": "simulating", "stream": "evaluating"}[output]
+    check_memory(estimate, max_memory_gb, f"{what} {robots} robots for {p.steps} steps")
+    return run_batch(
+        p.controller,
+        p.reference,
+        p.scenario,
+        p.robot,
+        p.offsets,
+        p.keys,
+        steps=p.steps,
+        plant=p.plant,
+        output=output,
+        batched=p.batched,
+        **kwargs,
+    )
+
+
+def simulate(
+    controller: Controller,
+    reference: Reference,
+    duration: float = 60.0,
+    plant: str = "dynamic",
+    scenario: str | dist.Scenario = "nominal",
+    initial_offset: Any = None,
+    robots: int = 1,
+    key: Array | int | None = None,
+    robot: RobotParams | None = None,
+    record: bool = True,
+    batched_controller: bool = False,
+    batched_reference: bool = False,
+    batched_scenario: bool = False,
+    robot_keys: Array | None = None,
+    max_memory_gb: float | None = MEMORY_BUDGET_GB,
+) -> Rollout | RobotState:
+    """Simulate ``robots`` robots tracking ``reference`` with ``controller``.
+
+    ``initial_offset`` is the start pose minus the reference's start pose in the world
+    frame: ``(dx, dy, dtheta)`` for every robot, an array ``(robots, 3)``, or ``None`` for
+    the evaluation's random draws (disc of 0.3 m, +-0.3 rad) from ``key`` (a JAX key or an
+    integer seed; ``None`` is seed 0). Each robot draws its own disturbances from ``key``;
+    the same key gives the same draws whatever the controller (paired comparisons) and
+    bitwise-identical results.
+
+    ``batched_*`` marks a controller, reference or scenario whose leaves carry a leading
+    robot axis (a gain search, a training family). ``robot_keys`` (shape ``(robots,)``)
+    overrides the per-robot keys split from ``key`` (to pair runs across a grid).
+
+    Returns a :class:`Rollout` (``record=True``): every step of every robot, 60 bytes per
+    robot-step (120 while it is being built), e.g. 1.4 GiB for 1024 robots x 60 s. A
+    request estimated above ``max_memory_gb`` GiB (:data:`MEMORY_BUDGET_GB` by default,
+    :func:`memory_estimate`) is refused with one sentence; ``None`` lifts the limit. With
+    ``record=False`` only the final per-robot :class:`RobotState` comes back (for
+    benchmarks); for the metrics without the trajectories use :func:`evaluate_metrics`.
+    """
+    p = prepare(
         controller,
         reference,
+        duration,
+        plant,
         scenario,
+        initial_offset,
+        robots,
+        key,
         robot,
-        offsets,
+        batched_controller,
+        batched_reference,
+        batched_scenario,
         robot_keys,
-        steps=steps,
-        plant=plant,
-        record=record,
-        batched=batched,
     )
+    final, steps_out = _run(p, "record" if record else "final", max_memory_gb)
     if not record:
         return final
     return Rollout(
         **vars(steps_out),
-        time=jnp.arange(steps, dtype=jnp.float32) * robot.ts,
+        time=jnp.arange(p.steps, dtype=jnp.float32) * p.robot.ts,
         diverged=final.diverged,
-        ts=float(robot.ts),
+        ts=float(p.robot.ts),
     )
+
+
+def evaluate_metrics(
+    controller: Controller,
+    reference: Reference,
+    duration: float = 60.0,
+    plant: str = "dynamic",
+    scenario: str | dist.Scenario = "nominal",
+    initial_offset: Any = None,
+    robots: int = 1,
+    key: Array | int | None = None,
+    robot: RobotParams | None = None,
+    batched_controller: bool = False,
+    batched_reference: bool = False,
+    batched_scenario: bool = False,
+    robot_keys: Array | None = None,
+    metrics: Any = None,
+    threshold: float = metrics_lib.THRESHOLD,
+    transient: float = metrics_lib.TRANSIENT,
+    max_memory_gb: float | None = MEMORY_BUDGET_GB,
+) -> dict[str, Array]:
+    """The per-robot metrics of the run :func:`simulate` would record, computed inside the
+    scan (nothing per time step is kept): ``{name: (robots,)}`` plus ``diverged``, equal to
+    ``jaxtrack.metrics.summarize(simulate(...))`` to float32 rounding. Arguments as in
+    :func:`simulate`; ``metrics`` selects names of ``jaxtrack.metrics.METRICS`` (default:
+    all). Memory: the robots' states only (e.g. 2.9 KiB per robot for the adapting NNFZ)."""
+    if metrics is not None:
+        metrics_lib.select(dict.fromkeys([*metrics_lib.METRICS, "diverged"]), metrics)
+    p = prepare(
+        controller,
+        reference,
+        duration,
+        plant,
+        scenario,
+        initial_offset,
+        robots,
+        key,
+        robot,
+        batched_controller,
+        batched_reference,
+        batched_scenario,
+        robot_keys,
+    )
+    config = metrics_lib.MetricConfig(
+        float(p.robot.ts), p.steps, float(threshold), float(transient)
+    )
+    final, stream = _run(p, "stream", max_memory_gb, metric_config=config)
+    out = {**stream.metrics, "diverged": final.diverged}
+    return out if metrics is None else metrics_lib.select(out, metrics)

@@ -1,7 +1,7 @@
 """jaxtrack: learning-augmented trajectory tracking of wheeled robots in JAX.
 
-The public API: :func:`simulate`, :func:`evaluate_metrics`, :func:`check_feasibility`, :class:`RobotParams`, the
-``references``, ``controllers``, ``disturbances`` and ``metrics`` modules.
+The public API: :func:`simulate`, :func:`evaluate_metrics`, :func:`check_feasibility`,
+:class:`RobotParams`, the ``references``, ``controllers``, ``disturbances`` and ``metrics`` modules.
 """
 
 from jaxtrack import controllers, disturbances, metrics, references

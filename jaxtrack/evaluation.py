@@ -1,9 +1,11 @@
 """Evaluation sweeps: controllers x references (paper / feasible) x scenarios x robots.
 
-SPEC §9-§10. Each (controller, reference) pair is compiled once: the five scenarios run
-through the same compiled rollout with the union of their components switched on and
-the absent ones at zero magnitude (the same as switching them off, to float32 rounding), and the two
-variants differ only in the time scale (a pytree leaf). Every cell uses the same initial
+docs/EVALUATION.md. Each (controller, reference) pair is one compiled streaming rollout
+whose robot axis holds every (variant, scenario) cell as a block: the five scenarios run
+through the union of their components with the absent ones at zero magnitude (the same as
+switching them off, to float32 rounding), and the two variants differ only in the time
+scale (a pytree leaf). The metrics accumulate inside the scan (``jaxtrack.metrics``);
+only per-cell mean curves and a few traces come back. Every cell uses the same initial
 offsets and disturbance draws for every controller (a paired comparison): the cell key
 depends on (reference, variant, scenario) and the seed only.
 """
@@ -30,9 +32,20 @@ from jaxtrack.references import (
     circle,
     feasible_variant,
     figure_eight,
+    sample,
 )
 from jaxtrack.robot import RobotParams
-from jaxtrack.rollout import simulate
+from jaxtrack.rollout import (
+    MEMORY_BUDGET_GB,
+    check_memory,
+    memory_estimate,
+    positive_int,
+    positive_seconds,
+    random_offsets,
+    resolve_scenario,
+    run_batch,
+    shard_robots,
+)
 
 #: Evaluation references: the paper's eq. 41 and 42.
 REFERENCES: dict[str, Callable[[], Reference]] = {"circle": circle, "figure_eight": figure_eight}
@@ -121,6 +134,65 @@ def cell_key(seed: int, reference: str, variant: str, scenario: str) -> jax.Arra
     return jax.random.fold_in(jax.random.key(seed), tag)
 
 
+def cell_draws(seed: int, reference: str, variant: str, scenario: str, robots: int):
+    """The cell's initial offsets ``(robots, 3)`` and per-robot keys, split from
+    :func:`cell_key` exactly as ``simulate(..., key=cell_key(...))`` splits its key."""
+    k_offset, k_robots = jax.random.split(cell_key(seed, reference, variant, scenario))
+    return random_offsets(k_offset, robots), jax.random.split(k_robots, robots)
+
+
+def _stack(trees: list) -> object:
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+
+@jax.jit
+def _reference_path(reference: Reference, time: jax.Array) -> jax.Array:
+    """``(x_d, y_d)`` at every sample, ``(steps, 2)``."""
+    ref = jax.vmap(sample, in_axes=(None, 0))(reference, time)
+    return jnp.stack([ref.x, ref.y], -1)
+
+
+@dataclass(frozen=True)
+class SwitchedCurve:
+    """A curve that is one of ``curves``, chosen by the ``branch`` leaf of its params
+    (``lax.switch``): references with different curves then share one pytree structure and
+    one compiled rollout. Each reference is sampled once per cell and step, so evaluating
+    every branch under ``vmap`` costs little."""
+
+    curves: tuple
+
+    def __call__(self, p: dict, s: jax.Array) -> tuple[jax.Array, jax.Array]:
+        branches = [
+            lambda p, s, i=i, curve=curve: curve(p["parts"][i], s)
+            for i, curve in enumerate(self.curves)
+        ]
+        return jax.lax.switch(p["branch"], branches, p, s)
+
+
+def as_member(reference: Reference, branch: int, curve: SwitchedCurve, names) -> Reference:
+    """``reference`` as branch ``branch`` of ``curve``: the same positions (and so the
+    same samples), in the structure shared by every reference of ``names``."""
+    parts = tuple(
+        reference.params if i == branch else REFERENCES[name]().params
+        for i, name in enumerate(names)
+    )
+    params = {"branch": jnp.int32(branch), "time_scale": reference.time_scale, "parts": parts}
+    return Reference(params, curve, "+".join(names), None)
+
+
+def plan_batches(cells: int, cell_bytes: int, max_memory_gb: float | None) -> list[int]:
+    """Cells per compiled batch: as many as the memory budget allows, in batches of
+    near-equal size (so at most two batch shapes are compiled)."""
+    if max_memory_gb is None:
+        per_batch = cells
+    else:
+        per_batch = max(1, min(cells, int(max_memory_gb * 2**30 // max(cell_bytes, 1))))
+    count = -(-cells // per_batch)
+    size = -(-cells // count)
+    sizes = [size] * (cells // size)
+    return sizes + ([cells - sum(sizes)] if cells - sum(sizes) else [])
+
+
 def sweep(
     controllers: Sequence[str] | dict[str, Controller],
     references: Sequence[str] = tuple(REFERENCES),
@@ -131,8 +203,17 @@ def sweep(
     seed: int = 0,
     robot: RobotParams | None = None,
     progress: Callable[[str], None] | None = None,
+    max_memory_gb: float | None = MEMORY_BUDGET_GB,
 ) -> SweepResult:
-    """Run the sweep; ``controllers`` are registry names or ``{name: Controller}``."""
+    """Run the sweep; ``controllers`` are registry names or ``{name: Controller}``.
+
+    Per controller and reference, the cells of every variant and scenario run as ONE
+    compiled streaming rollout (docs/EVALUATION.md, "How the sweep runs"): the cells
+    are consecutive blocks of the robot axis (variants through the reference's time scale,
+    scenarios through their zero-magnitude superset), the metrics accumulate in the scan
+    carry, and only the per-cell mean curves and :data:`TRACE_ROBOTS` traces come back.
+    A batch whose estimated memory exceeds ``max_memory_gb`` GiB is split; a single cell
+    above it is refused with one sentence."""
     robot = RobotParams() if robot is None else robot
     if not isinstance(controllers, dict):
         validate_names("controllers", controllers, tuple(REGISTRY))
@@ -140,38 +221,66 @@ def sweep(
     validate_names("references", references, tuple(REFERENCES))
     validate_names("variants", variants, VARIANTS)
     validate_names("scenarios", scenarios, dist.SCENARIOS)
-    if not isinstance(robots, int) or robots < 1:
-        raise ValueError(f"robots must be a positive integer, got {robots!r}.")
-    if not (math.isfinite(duration) and duration > 0):
-        raise ValueError(f"duration must be a positive number of seconds, got {duration!r}.")
+    robots = positive_int(robots, "robots")
+    duration = positive_seconds(duration, "duration")
+    steps = int(round(duration / robot.ts))
+    if steps < 1:
+        raise ValueError(f"duration {duration} s is shorter than one sample ({robot.ts} s).")
     chosen = [dist.scenario(s) for s in scenarios]
     template = dist.union_flags(chosen)
+    supersets = {s.name: resolve_scenario(dist.as_superset(s, template), "dynamic") for s in chosen}
     feasibility = {
         r: {v: check_feasibility(reference_variant(r, v, robot), robot) for v in variants}
         for r in references
     }
-    cells: list[Cell] = []
-    time_axis = None
+    time_axis = np.arange(steps, dtype=np.float32) * np.float32(robot.ts)
+    trace = min(TRACE_ROBOTS, robots)
+    config = metrics.MetricConfig(float(robot.ts), steps)
+    plans = {}
     for cname, controller in controllers.items():
-        for rname in references:
-            for variant in variants:
-                reference = reference_variant(rname, variant, robot)
-                for sc in chosen:
-                    if progress:
-                        progress(f"{cname} / {rname} ({variant}) / {sc.name}")
-                    rollout = simulate(
-                        controller,
-                        reference,
-                        duration=duration,
-                        plant="dynamic",
-                        scenario=dist.as_superset(sc, template),
-                        robots=robots,
-                        key=cell_key(seed, rname, variant, sc.name),
-                        robot=robot,
-                    )
-                    cells.append(_cell(cname, rname, variant, sc.name, rollout))
-                    time_axis = np.asarray(rollout.time)
-    config = {
+        cell_bytes = max(
+            memory_estimate(
+                controller,
+                reference_variant(rname, variants[0], robot),
+                supersets[chosen[0].name],
+                robot,
+                robots,
+                steps,
+                "stream",
+                trace=trace,
+            )
+            for rname in references
+        )
+        check_memory(
+            cell_bytes, max_memory_gb, f"one sweep cell of {robots} robots for {steps} steps"
+        )
+        cell_count = len(references) * len(variants) * len(chosen)
+        plans[cname] = plan_batches(cell_count, cell_bytes, max_memory_gb)
+    cells: list[Cell] = []
+    grid = [(r, v, s) for r in references for v in variants for s in chosen]
+    for cname, controller in controllers.items():
+        start = 0
+        for size in plans[cname]:
+            batch = grid[start : start + size]
+            start += size
+            if progress:
+                progress(f"{cname}: {len(batch)} cells x {robots} robots in one rollout")
+            cells.extend(
+                _run_cells(
+                    controller,
+                    cname,
+                    batch,
+                    robots,
+                    steps,
+                    seed,
+                    robot,
+                    supersets,
+                    trace,
+                    config,
+                    time_axis,
+                )
+            )
+    result_config = {
         "controllers": list(controllers),
         "references": list(references),
         "variants": list(variants),
@@ -181,45 +290,72 @@ def sweep(
         "seed": seed,
         "plant": "dynamic",
     }
-    return SweepResult(cells, feasibility, time_axis, config)
+    return SweepResult(cells, feasibility, time_axis, result_config)
 
 
-@jax.jit
-def _mean_curves(position_error, error, command, diverged):
-    """Means over the robots that did not diverge, per time step."""
-    keep = ~diverged[:, None]
-    count = jnp.maximum(jnp.sum(keep), 1)
-
-    def mean(x):
-        return jnp.sum(jnp.where(keep, x, 0.0), 0) / count
-
-    return (
-        mean(position_error),
-        mean(jnp.abs(error[..., 2])),
-        mean(command[..., 0] ** 2 + command[..., 1] ** 2),
+def _run_cells(
+    controller, cname, batch, robots, steps, seed, robot, supersets, trace, config, time_axis
+) -> list[Cell]:
+    """One compiled streaming rollout for the cells ``batch`` (reference, variant,
+    scenario) of one controller, split back into :class:`Cell` s."""
+    groups = len(batch)
+    names = tuple(dict.fromkeys(r for r, _, _ in batch))
+    curve = SwitchedCurve(tuple(REFERENCES[r]().curve for r in names))
+    members = {}
+    for rname, variant, _ in batch:
+        if (rname, variant) not in members:
+            own = reference_variant(rname, variant, robot)
+            members[rname, variant] = (own, as_member(own, names.index(rname), curve, names))
+    reference = _stack([members[r, v][1] for r, v, _ in batch])
+    per_robot = lambda tree: jax.tree_util.tree_map(  # noqa: E731
+        lambda x: jnp.repeat(x, robots, axis=0), tree
     )
-
-
-def _cell(controller, reference, variant, scenario, rollout) -> Cell:
-    summary = metrics.aggregate(metrics.summarize(rollout))
-    pe, he, eff = (
-        np.asarray(x)
-        for x in _mean_curves(
-            rollout.position_error, rollout.error, rollout.command, rollout.diverged
-        )
-    )
-    return Cell(
+    scenario = per_robot(_stack([supersets[s.name] for _, _, s in batch]))
+    draws = [cell_draws(seed, r, v, s.name, robots) for r, v, s in batch]
+    offsets = jnp.concatenate([d[0] for d in draws])
+    keys = jnp.concatenate([d[1] for d in draws])
+    n = groups * robots
+    offsets, keys, scenario = shard_robots((offsets, keys, scenario), n)
+    final, stream = run_batch(
         controller,
         reference,
-        variant,
         scenario,
-        summary,
-        pe,
-        he,
-        eff,
-        np.asarray(rollout.pose[:TRACE_ROBOTS, :, :2]),
-        np.asarray(rollout.reference[0, :, :2]),
+        robot,
+        offsets,
+        keys,
+        steps=steps,
+        plant="dynamic",
+        output="stream",
+        batched=(False, "groups", True, False),
+        groups=groups,
+        trace=trace,
+        metric_config=config,
     )
+    per_robot_metrics = {k: np.asarray(v) for k, v in stream.metrics.items()}
+    diverged = np.asarray(final.diverged)
+    curves, traces = np.asarray(stream.mean_curves), np.asarray(stream.traces)
+    out = []
+    for g, (rname, variant, sc) in enumerate(batch):
+        block = slice(g * robots, (g + 1) * robots)
+        summary = metrics.aggregate(
+            {**{k: v[block] for k, v in per_robot_metrics.items()}, "diverged": diverged[block]}
+        )
+        path = np.asarray(_reference_path(members[rname, variant][0], jnp.asarray(time_axis)))
+        out.append(
+            Cell(
+                cname,
+                rname,
+                variant,
+                sc.name,
+                summary,
+                curves[g, :, 0],
+                curves[g, :, 1],
+                curves[g, :, 2],
+                traces[g],
+                path,
+            )
+        )
+    return out
 
 
 # --------------------------------------------------------------------------------------
@@ -256,7 +392,8 @@ def _paper_cells(name: str, table: dict, columns: Sequence[str]) -> list[str]:
 
 def markdown_tables(result: SweepResult) -> str:
     """Tables 4 and 5 (nominal scenario, one per variant) and Table 6 (RMSE by scenario),
-    mean ± 95 % CI over robots, with the paper's numbers beside ours."""
+    mean ± 95 % CI over robots, with the paper's numbers beside ours; then the Lyapunov
+    decrease fraction by scenario (docs/EVALUATION.md, "Lyapunov check")."""
     lines: list[str] = []
     controllers = result.config["controllers"]
     specs = [
@@ -310,6 +447,21 @@ def markdown_tables(result: SweepResult) -> str:
                     else ["—"] * 4
                 )
                 lines.append(f"| {scenario} | " + " | ".join(row + paper) + " |")
+            lines.append("")
+    for rname in result.config["references"]:
+        for variant in result.config["variants"]:
+            lines.append(
+                f"### Lyapunov check (eq. 33-36): fraction of samples outside the bound "
+                f"after which V decreases, {rname}, {variant} variant\n"
+            )
+            lines.append("| Scenario | " + " | ".join(controllers) + " |")
+            lines.append("|---" * (len(controllers) + 1) + "|")
+            for scenario in result.config["scenarios"]:
+                row = [
+                    _fmt(_find(result, c, rname, variant, scenario).metrics["lyapunov_decrease"])
+                    for c in controllers
+                ]
+                lines.append(f"| {scenario} | " + " | ".join(row) + " |")
             lines.append("")
     return "\n".join(lines)
 

@@ -68,6 +68,8 @@ RECORD_BYTES_PER_ROBOT_STEP = 15 * 4 * 2
 #: Copies of the per-robot carry (state and accumulators) a scan step holds at once
 #: (input, output and the step's intermediates), in the estimate.
 CARRY_COPIES = 3
+#: Time steps per iteration of the scan's loop (``lax.scan(unroll=...)``).
+SCAN_UNROLL = 2
 
 #: Evaluation initial conditions (docs/EVALUATION.md): position uniform in a disc of this radius
 #: around the reference's start (m) and heading offset uniform in +- this (rad).
@@ -365,14 +367,14 @@ def run_batch(
         return (new, acc), (curves, traced)
 
     if output == "final":
-        final, _ = jax.lax.scan(final_body, states, jnp.arange(steps), unroll=2)
+        final, _ = jax.lax.scan(final_body, states, jnp.arange(steps), unroll=SCAN_UNROLL)
         return final, None
     if output == "record":
-        final, steps_out = jax.lax.scan(record_body, states, jnp.arange(steps), unroll=2)
+        final, steps_out = jax.lax.scan(record_body, states, jnp.arange(steps), unroll=SCAN_UNROLL)
         return final, _time_major_to_robot_major(steps_out)
     acc0 = jax.vmap(lambda _: metrics_lib.init())(jnp.arange(n))
     (final, acc), (curves, traced) = jax.lax.scan(
-        stream_body, (states, acc0), jnp.arange(steps), unroll=2
+        stream_body, (states, acc0), jnp.arange(steps), unroll=SCAN_UNROLL
     )
     return final, Stream(
         metrics=jax.vmap(metrics_lib.finalize, in_axes=(0, None))(acc, metric_config),
@@ -486,14 +488,14 @@ class Prepared:
     batched: tuple = struct.field(pytree_node=False)
 
 
-def _count(value: Any, name: str) -> int:
+def positive_int(value: Any, name: str) -> int:
     """A positive integer (Python or NumPy), or one sentence."""
     if isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= 1:
         return int(value)
     raise ValueError(f"{name} must be a positive integer, got {value!r}.")
 
 
-def _seconds(value: Any, name: str) -> float:
+def positive_seconds(value: Any, name: str) -> float:
     """A positive finite number of seconds (Python, NumPy or a 0-d array), or one sentence."""
     real = isinstance(value, numbers.Real) and not isinstance(value, bool)
     scalar = getattr(value, "shape", None) == () and jnp.issubdtype(
@@ -556,8 +558,8 @@ def prepare(
     robot = RobotParams() if robot is None else robot
     validate_robot(robot)
     scenario = resolve_scenario(scenario, plant)
-    robots = _count(robots, "robots")
-    duration = _seconds(duration, "duration")
+    robots = positive_int(robots, "robots")
+    duration = positive_seconds(duration, "duration")
     steps = int(round(duration / robot.ts))
     if steps < 1:
         raise ValueError(f"duration {duration} s is shorter than one sample ({robot.ts} s).")

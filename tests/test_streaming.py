@@ -1,0 +1,259 @@
+"""Streaming evaluation: metrics in the scan carry equal the recorded path, mean curves
+and traces equal those of stored trajectories, and sweep results depend neither on how
+cells are batched nor on the device count."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+import jaxtrack as jt
+from jaxtrack import evaluation, metrics
+
+DURATION, ROBOTS, TRANSIENT = 3.0, 4, 1.0
+CONTROLLERS = {
+    "kanayama": jt.controllers.kanayama,
+    "smc": jt.controllers.smc,
+    "lqr": jt.controllers.lqr,
+    "pd": jt.controllers.pd,
+    "nnfz": jt.controllers.nnfz,
+}
+
+
+def assert_metrics_close(got, want):
+    assert set(got) == set(want)
+    np.testing.assert_array_equal(got["diverged"], want["diverged"])
+    for name in metrics.METRICS:
+        a, b = np.asarray(got[name]), np.asarray(want[name])
+        # The time metrics are multiples of Ts: equal; sums agree to float32 rounding.
+        np.testing.assert_allclose(a, b, rtol=2e-6, atol=1e-7, err_msg=name)
+
+
+@pytest.mark.parametrize("plant, scenario", [("dynamic", "combined"), ("kinematic", "noise")])
+@pytest.mark.parametrize("name", list(CONTROLLERS))
+def test_streaming_metrics_equal_summarize_of_the_recorded_rollout(
+    name, plant, scenario, feasible_references
+):
+    kwargs = dict(
+        duration=DURATION,
+        plant=plant,
+        scenario=scenario,
+        robots=ROBOTS,
+        key=5,
+    )
+    controller = CONTROLLERS[name]()
+    reference = feasible_references["figure_eight"]
+    rollout = jt.simulate(controller, reference, **kwargs)
+    recorded = metrics.summarize(rollout, transient=TRANSIENT)
+    streamed = jt.evaluate_metrics(controller, reference, transient=TRANSIENT, **kwargs)
+    assert_metrics_close(streamed, recorded)
+    # Random offsets and noise: the robots differ, so the comparison is not vacuous.
+    assert np.ptp(np.asarray(recorded["rmse"])) > 1e-3
+
+
+def test_mean_curves_and_traces_from_the_scan_equal_those_of_stored_trajectories(
+    feasible_references,
+):
+    """Two cells (circle paper / feasible) in one grouped streaming run against two
+    recorded runs with the same draws; one robot is made to diverge and is left out of its
+    cell's curves from the sample where it does."""
+    robot = jt.RobotParams()
+    steps, trace = 300, 2
+    names = ("circle",)
+    curve = evaluation.SwitchedCurve((jt.references.circle().curve,))
+    refs = [evaluation.reference_variant("circle", v, robot) for v in ("paper", "feasible")]
+    members = [evaluation.as_member(r, 0, curve, names) for r in refs]
+    kanayama = jt.controllers.kanayama()
+    params = jax.tree_util.tree_map(lambda x: jax.numpy.full((2 * ROBOTS,), x), kanayama.params)
+    controller = kanayama.replace(params=params.replace(kx=params.kx.at[1].set(np.nan)))
+    draws = [evaluation.cell_draws(0, "circle", v, "noise", ROBOTS) for v in ("paper", "feasible")]
+    offsets = np.concatenate([d[0] for d in draws])
+    keys = jax.numpy.concatenate([d[1] for d in draws])
+    scenario = jt.rollout.resolve_scenario("noise", "dynamic")
+    final, stream = jt.rollout.run_batch(
+        controller,
+        evaluation._stack(members),
+        scenario,
+        robot,
+        offsets,
+        keys,
+        steps=steps,
+        plant="dynamic",
+        output="stream",
+        batched=(True, "groups", False, False),
+        groups=2,
+        trace=trace,
+        metric_config=metrics.MetricConfig(robot.ts, steps),
+    )
+    assert np.asarray(final.diverged).tolist() == [False, True] + [False] * (2 * ROBOTS - 2)
+    for g, reference in enumerate(refs):
+        block = slice(g * ROBOTS, (g + 1) * ROBOTS)
+        rollout = jt.simulate(
+            controller.replace(
+                params=jax.tree_util.tree_map(lambda x, b=block: x[b], controller.params)
+            ),
+            reference,
+            duration=steps * robot.ts,
+            scenario="noise",
+            robots=ROBOTS,
+            initial_offset=offsets[block],
+            robot_keys=keys[block],
+            batched_controller=True,
+        )
+        pe = np.asarray(rollout.position_error)
+        he = np.abs(np.asarray(rollout.error[..., 2]))
+        effort = np.sum(np.asarray(rollout.command) ** 2, -1)
+        # Not yet diverged after sample k: the state after the step and the command finite.
+        pose = np.asarray(rollout.pose)
+        finite = np.isfinite(effort)
+        finite[:, :-1] &= np.isfinite(pose[:, 1:]).all(-1)
+        finite[:, -1] &= ~np.asarray(rollout.diverged)
+        keep = np.logical_and.accumulate(finite, axis=1)
+        assert not keep[1].any() if g == 0 else keep.all()
+        for i, x in enumerate((pe, he, effort)):
+            want = np.where(keep, x, 0).sum(0) / keep.sum(0)
+            np.testing.assert_allclose(stream.mean_curves[g, :, i], want, rtol=2e-5, atol=1e-7)
+        np.testing.assert_allclose(
+            stream.traces[g], np.asarray(rollout.pose[:trace, :, :2]), rtol=1e-6, atol=1e-6
+        )
+        assert_metrics_close(
+            {
+                k: np.asarray(v)[block]
+                for k, v in {**stream.metrics, "diverged": final.diverged}.items()
+            },
+            metrics.summarize(rollout),
+        )
+
+
+SWEEP = dict(
+    references=("circle", "figure_eight"),
+    variants=("paper", "feasible"),
+    scenarios=("nominal", "noise", "force"),
+    robots=ROBOTS,
+    duration=2.0,
+)
+
+
+def _cells(result):
+    return {
+        (c.controller, c.reference, c.variant, c.scenario): (c.metrics, c.mean_position_error)
+        for c in result.cells
+    }
+
+
+def test_sweep_does_not_depend_on_how_cells_are_batched_and_matches_per_cell_simulate():
+    controllers = {"smc": jt.controllers.smc()}
+    together = _cells(evaluation.sweep(controllers, **SWEEP))
+    # A budget that fits about two cells per compiled batch.
+    per_cell = jt.rollout.memory_estimate(
+        controllers["smc"],
+        jt.references.circle(),
+        jt.rollout.resolve_scenario("combined", "dynamic"),
+        jt.RobotParams(),
+        ROBOTS,
+        200,
+        "stream",
+        trace=evaluation.TRACE_ROBOTS,
+    )
+    assert evaluation.plan_batches(12, per_cell, 2.5 * per_cell / 2**30) == [2] * 6
+    apart = _cells(evaluation.sweep(controllers, max_memory_gb=2.5 * per_cell / 2**30, **SWEEP))
+    assert together.keys() == apart.keys() and len(together) == 12
+    for key, (summary, curve) in together.items():
+        np.testing.assert_allclose(curve, apart[key][1], rtol=2e-6, atol=1e-8)
+        for name in metrics.METRICS:
+            a, b = summary[name]["mean"], apart[key][0][name]["mean"]
+            np.testing.assert_allclose(a, b, rtol=2e-6, err_msg=f"{key} {name}")
+    # One cell the old way: simulate with the cell's key, record, summarize.
+    template = jt.disturbances.union_flags(
+        [jt.disturbances.scenario(s) for s in SWEEP["scenarios"]]
+    )
+    rollout = jt.simulate(
+        controllers["smc"],
+        evaluation.reference_variant("figure_eight", "feasible", jt.RobotParams()),
+        duration=2.0,
+        scenario=jt.disturbances.as_superset(jt.disturbances.scenario("noise"), template),
+        robots=ROBOTS,
+        key=evaluation.cell_key(0, "figure_eight", "feasible", "noise"),
+    )
+    old = metrics.aggregate(metrics.summarize(rollout))
+    new = together["smc", "figure_eight", "feasible", "noise"][0]
+    for name in metrics.METRICS:
+        np.testing.assert_allclose(new[name]["mean"], old[name]["mean"], rtol=2e-6)
+
+
+def test_sweep_results_do_not_depend_on_the_number_of_devices(tmp_path):
+    script = (
+        "import json, sys, jax, jaxtrack as jt\n"
+        "from jaxtrack import evaluation\n"
+        "assert jax.device_count() == int(sys.argv[2])\n"
+        "r = evaluation.sweep(['lqr'], references=['figure_eight'], scenarios=['combined'],"
+        " robots=4, duration=2.0)\n"
+        "json.dump(evaluation.to_json(r)['cells'], open(sys.argv[1], 'w'))\n"
+    )
+    outputs = []
+    for devices in (1, 2):
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
+        out = tmp_path / f"cells{devices}.json"
+        subprocess.run(
+            [sys.executable, "-c", script, str(out), str(devices)], env=env, check=True, timeout=300
+        )
+        outputs.append(json.loads(out.read_text()))
+    one, two = outputs
+    assert len(one) == 2
+    for a, b in zip(one, two, strict=True):
+        for name in metrics.METRICS:
+            x, y = a["metrics"][name]["mean"], b["metrics"][name]["mean"]
+            assert (x is None) == (y is None)
+            if x is not None:
+                np.testing.assert_allclose(x, y, rtol=1e-5, err_msg=name)
+
+
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (
+            lambda: jt.simulate(
+                jt.controllers.smc(), jt.references.circle(), duration=60.0, robots=1_000_000
+            ),
+            r"recording 1000000 robots for 6000 steps needs about \d+ GiB, above the memory "
+            r"budget of 4 GiB; use fewer robots",
+        ),
+        (
+            lambda: evaluation.sweep(["smc"], robots=100_000_000),
+            r"one sweep cell of 100000000 robots for 6000 steps needs about .* above the memory",
+        ),
+        (
+            lambda: evaluation.sweep(["smc"], robots=4, duration=1e7),
+            r"one sweep cell of 4 robots for 1000000000 steps needs about .* above the memory",
+        ),
+        (
+            lambda: jt.evaluate_metrics(
+                jt.controllers.smc(), jt.references.circle(), metrics=["rmse", "iea"]
+            ),
+            r"unknown metric 'iea'; choose from rmse, iae",
+        ),
+        (
+            lambda: jt.simulate(
+                jt.controllers.smc(), jt.references.circle(), robots=2, max_memory_gb=-1.0
+            ),
+            r"max_memory_gb must be a positive number of GiB or None",
+        ),
+    ],
+)
+def test_requests_over_the_memory_budget_and_unknown_metrics_fail_in_one_sentence(call, message):
+    with pytest.raises(ValueError, match=message):
+        call()
+
+
+def test_evaluate_metrics_selects_metrics_and_a_larger_budget_lets_a_run_through(
+    feasible_references,
+):
+    ref = feasible_references["circle"]
+    out = jt.evaluate_metrics(
+        jt.controllers.smc(), ref, duration=1.0, robots=2, metrics=["rmse"], max_memory_gb=None
+    )
+    assert set(out) == {"rmse", "diverged"} and out["rmse"].shape == (2,)

@@ -12,7 +12,7 @@ same trajectory.
 
 The NumPy version runs on one core (NumPy's elementwise kernels are single-threaded);
 ``--devices N`` gives JAX N CPU devices (``--xla_force_host_platform_device_count``)
-and shards the robot axis over them (SPEC §11).
+and shards the robot axis over them (docs/DESIGN.md, "Scale").
 """
 
 from __future__ import annotations

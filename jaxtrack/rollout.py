@@ -658,7 +658,7 @@ def simulate(
     overrides the per-robot keys split from ``key`` (to pair runs across a grid).
 
     Returns a :class:`Rollout` (``record=True``): every step of every robot, 60 bytes per
-    robot-step (120 while it is being built), e.g. 1.4 GiB for 1024 robots x 60 s. A
+    robot-step (120 while it is being built), e.g. 0.69 GiB for 1024 robots x 60 s. A
     request estimated above ``max_memory_gb`` GiB (:data:`MEMORY_BUDGET_GB` by default,
     :func:`memory_estimate`) is refused with one sentence; ``None`` lifts the limit. With
     ``record=False`` only the final per-robot :class:`RobotState` comes back (for

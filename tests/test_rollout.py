@@ -122,41 +122,76 @@ def test_nan_state_is_flagged_and_left_out_of_the_averages(feasible_references):
     "kwargs, message",
     [
         (dict(robots=0), "robots must be a positive integer"),
+        (dict(robots=2.0), "robots must be a positive integer"),
         (dict(duration=-1.0), "duration must be a positive number"),
+        (dict(duration="60"), "duration must be a positive number"),
         (dict(plant="wheeled"), "unknown plant"),
         (dict(scenario="storm"), "unknown scenario 'storm'"),
+        (dict(scenario=3), "scenario must be a name"),
         (dict(scenario="force", plant="kinematic"), "needs plant='dynamic'"),
-        (dict(initial_offset=(0.1, float("nan"), 0.0)), "initial_offset must be finite"),
+        (dict(initial_offset=(0.1, float("nan"), 0.0)), "initial_offset must be finite; it"),
+        (dict(initial_offset=(0.1, 0.2)), r"initial_offset must be \(dx, dy, dtheta\) or"),
+        (dict(initial_offset="left"), r"initial_offset must be \(dx, dy, dtheta\) or"),
+        (dict(key="seed"), "key must be an integer seed or a key from jax.random.key"),
+        (dict(key=2**70), "out of range for a seed"),
+        (dict(controller=None), "controller must be a jaxtrack Controller"),
+        (dict(reference="circle"), "reference must be a Reference .* got the string 'circle'"),
     ],
 )
 def test_bad_simulate_arguments_fail_with_one_sentence(kwargs, message):
+    args = {"controller": jt.controllers.smc(), "reference": jt.references.circle(), **kwargs}
     with pytest.raises(ValueError, match=message):
-        jt.simulate(jt.controllers.smc(), jt.references.circle(), **kwargs)
+        jt.simulate(**args)
 
 
-def test_results_do_not_depend_on_the_number_of_devices(tmp_path):
-    """SPEC §11: the robot axis sharded over 2 CPU devices gives the same rollout."""
-    import os
-    import subprocess
-    import sys
-
-    script = (
-        "import sys, numpy as np, jax, jaxtrack as jt\n"
-        "assert jax.device_count() == int(sys.argv[2])\n"
-        "ref = jt.references.feasible_variant(jt.references.figure_eight())\n"
-        "r = jt.simulate(jt.controllers.smc(), ref, duration=5.0, robots=8, scenario='combined',"
-        " key=jax.random.key(4))\n"
-        "np.save(sys.argv[1], np.asarray(r.pose))\n"
+def test_numpy_counts_and_durations_and_integer_seeds_are_accepted(feasible_references):
+    ref, ctrl = feasible_references["circle"], jt.controllers.smc()
+    plain = jt.simulate(ctrl, ref, duration=1.0, robots=2, key=jax.random.key(3), record=False)
+    numpy = jt.simulate(
+        ctrl, ref, duration=np.float32(1.0), robots=np.int64(2), key=np.int64(3), record=False
     )
-    poses = []
-    for devices in (1, 2):
-        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
-        out = tmp_path / f"pose{devices}.npy"
-        subprocess.run(
-            [sys.executable, "-c", script, str(out), str(devices)], env=env, check=True, timeout=300
-        )
-        poses.append(np.load(out))
-    np.testing.assert_allclose(poses[0], poses[1], rtol=1e-5, atol=1e-5)
+    seed = jt.simulate(ctrl, ref, duration=1, robots=2, key=3, record=False)
+    for other in (numpy, seed):
+        np.testing.assert_array_equal(other.plant.pose, plain.plant.pose)
+
+
+def test_control_step_returns_the_applied_command_and_the_true_error_before_the_step(
+    feasible_references,
+):
+    """The simulation core's contract: one sample of control_step from init_robot, under
+    noise, gives the TRUE pose's error (eq. 5-6) before the step and the limited command."""
+    from jaxtrack.references import sample
+    from jaxtrack.tracking import tracking_error
+
+    ref, ctrl, robot = (
+        feasible_references["figure_eight"],
+        jt.controllers.kanayama(),
+        jt.RobotParams(),
+    )
+    scenario = jt.rollout.resolve_scenario("noise", "kinematic")
+    assert scenario.noise_position.dtype == jnp.float32
+    state = jt.rollout.init_robot(
+        ctrl, ref, scenario, robot, jnp.array([0.2, -0.1, 0.3]), jax.random.key(1), 1.0
+    )
+    sample0 = sample(ref, jnp.float32(0.0))
+    new, u, error = jt.rollout.control_step(ctrl, scenario, robot, "kinematic", state, sample0)
+    np.testing.assert_allclose(error, tracking_error(state.plant.pose, sample0), rtol=1e-6)
+    assert int(new.step) == 1 and u.shape == (2,)
+    # From rest, the rate limit caps the first command at a_max Ts and alpha_max Ts.
+    assert abs(float(u[0])) <= robot.a_max * robot.ts + 1e-7
+    assert abs(float(u[1])) <= robot.alpha_max * robot.ts + 1e-7
+    rollout = jt.simulate(
+        ctrl,
+        ref,
+        duration=0.02,
+        plant="kinematic",
+        scenario="noise",
+        robots=1,
+        initial_offset=jnp.array([[0.2, -0.1, 0.3]]),
+        robot_keys=jax.random.key(1)[None],
+    )
+    np.testing.assert_allclose(rollout.command[0, 0], u, rtol=1e-6)
+    np.testing.assert_allclose(rollout.pose[0, 1], new.plant.pose, rtol=1e-6)
 
 
 def test_observation_is_eq13_scaled_with_clipped_integrals():

@@ -185,16 +185,22 @@ def test_sweep_does_not_depend_on_how_cells_are_batched_and_matches_per_cell_sim
         np.testing.assert_allclose(new[name]["mean"], old[name]["mean"], rtol=2e-6)
 
 
-def test_sweep_results_do_not_depend_on_the_number_of_devices(tmp_path):
+def test_rollout_and_sweep_results_do_not_depend_on_the_number_of_devices(tmp_path):
+    """The robot axis sharded over 2 CPU devices gives the same recorded rollout and the
+    same sweep cells as one device (docs/DESIGN.md, "Scale")."""
     script = (
-        "import json, sys, jax, jaxtrack as jt\n"
+        "import json, sys, numpy as np, jax, jaxtrack as jt\n"
         "from jaxtrack import evaluation\n"
         "assert jax.device_count() == int(sys.argv[2])\n"
+        "ref = jt.references.feasible_variant(jt.references.figure_eight())\n"
+        "r = jt.simulate(jt.controllers.smc(), ref, duration=2.0, robots=8, scenario='combined',"
+        " key=4)\n"
+        "np.save(sys.argv[1] + '.npy', np.asarray(r.pose))\n"
         "r = evaluation.sweep(['lqr'], references=['figure_eight'], scenarios=['combined'],"
         " robots=4, duration=2.0)\n"
         "json.dump(evaluation.to_json(r)['cells'], open(sys.argv[1], 'w'))\n"
     )
-    outputs = []
+    outputs, poses = [], []
     for devices in (1, 2):
         env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
         out = tmp_path / f"cells{devices}.json"
@@ -202,6 +208,8 @@ def test_sweep_results_do_not_depend_on_the_number_of_devices(tmp_path):
             [sys.executable, "-c", script, str(out), str(devices)], env=env, check=True, timeout=300
         )
         outputs.append(json.loads(out.read_text()))
+        poses.append(np.load(str(out) + ".npy"))
+    np.testing.assert_allclose(poses[0], poses[1], rtol=1e-5, atol=1e-5)
     one, two = outputs
     assert len(one) == 2
     for a, b in zip(one, two, strict=True):

@@ -36,6 +36,7 @@ from jaxtrack.references import (
 )
 from jaxtrack.robot import RobotParams
 from jaxtrack.rollout import (
+    CARRY_COPIES,
     MEMORY_BUDGET_GB,
     check_memory,
     memory_estimate,
@@ -53,6 +54,8 @@ REFERENCES: dict[str, Callable[[], Reference]] = {"circle": circle, "figure_eigh
 VARIANTS = ("paper", "feasible")
 #: Robots whose traces are kept per cell for the figures.
 TRACE_ROBOTS = 4
+#: Largest robot state (bytes, all robots of a batch) the sweep puts in one compiled batch.
+BATCH_STATE_BYTES = 4 * 2**20
 
 #: The paper's numbers (Tables 4-6), for the tables printed beside ours.
 PAPER_TABLE4 = {  # circle: RMSE, IAE, effort, max position error, max orientation, convergence
@@ -180,17 +183,20 @@ def as_member(reference: Reference, branch: int, curve: SwitchedCurve, names) ->
     return Reference(params, curve, "+".join(names), None)
 
 
-def plan_batches(cells: int, cell_bytes: int, max_memory_gb: float | None) -> list[int]:
-    """Cells per compiled batch: as many as the memory budget allows, in batches of
-    near-equal size (so at most two batch shapes are compiled)."""
-    if max_memory_gb is None:
-        per_batch = cells
-    else:
-        per_batch = max(1, min(cells, int(max_memory_gb * 2**30 // max(cell_bytes, 1))))
-    count = -(-cells // per_batch)
-    size = -(-cells // count)
-    sizes = [size] * (cells // size)
-    return sizes + ([cells - sum(sizes)] if cells - sum(sizes) else [])
+def plan_batches(
+    cells: int, cell_bytes: int, max_memory_gb: float | None, cell_state_bytes: int = 0
+) -> list[int]:
+    """Cells per compiled batch, all batches the same size (one compile): the largest
+    divisor of ``cells`` whose batch fits the memory budget and keeps the robots' states
+    within :data:`BATCH_STATE_BYTES` (a scan whose carry outgrows the CPU caches runs
+    slower per robot-step: measured for the adapting NNFZ, 2.9 KiB per robot)."""
+    limit = cells
+    if max_memory_gb is not None:
+        limit = min(limit, int(max_memory_gb * 2**30 // max(cell_bytes, 1)))
+    if cell_state_bytes:
+        limit = min(limit, BATCH_STATE_BYTES // cell_state_bytes)
+    size = max(d for d in range(1, cells + 1) if cells % d == 0 and d <= max(limit, 1))
+    return [size] * (cells // size)
 
 
 def sweep(
@@ -255,7 +261,8 @@ def sweep(
             cell_bytes, max_memory_gb, f"one sweep cell of {robots} robots for {steps} steps"
         )
         cell_count = len(references) * len(variants) * len(chosen)
-        plans[cname] = plan_batches(cell_count, cell_bytes, max_memory_gb)
+        state_bytes = cell_bytes // CARRY_COPIES
+        plans[cname] = plan_batches(cell_count, cell_bytes, max_memory_gb, state_bytes)
     cells: list[Cell] = []
     grid = [(r, v, s) for r in references for v in variants for s in chosen]
     for cname, controller in controllers.items():

@@ -160,6 +160,7 @@ def test_sweep_does_not_depend_on_how_cells_are_batched_and_matches_per_cell_sim
         trace=evaluation.TRACE_ROBOTS,
     )
     assert evaluation.plan_batches(12, per_cell, 2.5 * per_cell / 2**30) == [2] * 6
+    assert evaluation.plan_batches(20, 1, None, evaluation.BATCH_STATE_BYTES // 7) == [5] * 4
     apart = _cells(evaluation.sweep(controllers, max_memory_gb=2.5 * per_cell / 2**30, **SWEEP))
     assert together.keys() == apart.keys() and len(together) == 12
     for key, (summary, curve) in together.items():

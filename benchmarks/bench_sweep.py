@@ -13,6 +13,7 @@ tables digit by digit (the new output appends the Lyapunov table, which the old 
     python benchmarks/bench_sweep.py                      # the numbers in docs/PERFORMANCE.md
     python benchmarks/bench_sweep.py --old-tree /tmp/old  # an existing checkout of 6feda7d
     python benchmarks/bench_sweep.py --robots 64 --duration 6 --rounds 1   # a quick look
+    python benchmarks/bench_sweep.py --nnfz-batches 300   # 20 NNFZ cells: 1, 4 or 20 per batch
 
 Without ``--old-tree`` it creates one with ``git worktree add --detach`` at
 ``/tmp/jaxtrack-sweep-old`` (kept for the next run). The machine may be shared with other
@@ -59,7 +60,75 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--duration", type=float, default=60.0)
     parser.add_argument("--devices", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--out", type=Path, default=Path("/tmp/bench_sweep"))
+    parser.add_argument("--nnfz-batches", type=int, default=0, metavar="STEPS")
     return parser.parse_args()
+
+
+def nnfz_batches(args) -> None:
+    """20 cells of 1024 adapting-NNFZ robots for STEPS samples, streamed as 1 batch of 20
+    cells, 5 of 4 or 20 of 1 (one compile each), interleaved rounds: robot-steps/s."""
+    os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={args.devices}"
+    sys.path.insert(0, str(ROOT))
+    import time
+
+    import jax
+    import jax.numpy as jnp
+
+    import jaxtrack as jt
+    from jaxtrack import disturbances as dist
+    from jaxtrack import evaluation as ev
+    from jaxtrack import metrics
+    from jaxtrack import rollout as ro
+
+    controller, robot, robots, steps = (
+        jt.controllers.nnfz(),
+        jt.RobotParams(),
+        1024,
+        args.nnfz_batches,
+    )
+    names = tuple(ev.REFERENCES)
+    curve = ev.SwitchedCurve(tuple(ev.REFERENCES[r]().curve for r in names))
+    member = ev.as_member(ev.reference_variant("circle", "feasible", robot), 0, curve, names)
+    template = dist.union_flags([dist.scenario(s) for s in dist.SCENARIOS])
+    scenario = ro.resolve_scenario(dist.as_superset(dist.scenario("combined"), template), "dynamic")
+    config = metrics.MetricConfig(robot.ts, steps)
+
+    def inputs(groups):
+        n = groups * robots
+        scenarios = jax.tree_util.tree_map(lambda x: jnp.repeat(x[None], n, 0), scenario)
+        offsets = ro.random_offsets(jax.random.key(0), n)
+        keys = jax.random.split(jax.random.key(1), n)
+        return ev._stack([member] * groups), *ro.shard_robots((scenarios, offsets, keys), n)
+
+    def run(groups, calls, args_):
+        for _ in range(calls):
+            out = ro.run_batch(
+                controller,
+                args_[0],
+                args_[1],
+                robot,
+                args_[2],
+                args_[3],
+                steps=steps,
+                plant="dynamic",
+                output="stream",
+                batched=(False, "groups", True, False),
+                groups=groups,
+                trace=4,
+                metric_config=config,
+            )
+            jax.block_until_ready(out)
+
+    plans = {20: 1, 4: 5, 1: 20}
+    prepared = {g: inputs(g) for g in plans}
+    for g in plans:
+        run(g, 1, prepared[g])  # compile
+    for k in range(args.rounds):
+        for g, calls in plans.items():
+            start = time.perf_counter()
+            run(g, calls, prepared[g])
+            rate = 20 * robots * steps / (time.perf_counter() - start)
+            print(f"round {k + 1}: {g} cells per batch x {calls}: {rate:,.0f} robot-steps/s")
 
 
 def old_tree(path: Path | None) -> Path:
@@ -125,6 +194,9 @@ def compare(old: str, new: str) -> str:
 
 def main() -> None:
     args = parse_args()
+    if args.nnfz_batches:
+        nnfz_batches(args)
+        return
     tree = old_tree(args.old_tree)
     args.out.mkdir(parents=True, exist_ok=True)
     robot_steps = CELLS * args.robots * round(args.duration / 0.01)

@@ -1,7 +1,7 @@
 """jaxtrack: learning-augmented trajectory tracking of wheeled robots in JAX.
 
-The public API: :func:`simulate`, :func:`check_feasibility`, :class:`RobotParams`, the
-``references``, ``controllers``, ``disturbances`` and ``metrics`` modules.
+The public API: :func:`simulate`, :func:`evaluate_metrics`, :func:`check_feasibility`,
+:class:`RobotParams`, the ``references``, ``controllers``, ``disturbances`` and ``metrics`` modules.
 
 They are loaded on first use (PEP 562), so ``import jaxtrack.rl`` (the TD3 engine, which
 needs none of them) does not pay for the tracking stack; ``import jaxtrack as jt;
@@ -19,7 +19,7 @@ if _typing.TYPE_CHECKING:  # for type checkers and IDEs; at run time these load 
     from jaxtrack import controllers, disturbances, metrics, references
     from jaxtrack.references import check_feasibility
     from jaxtrack.robot import RobotParams
-    from jaxtrack.rollout import Rollout, simulate
+    from jaxtrack.rollout import Rollout, evaluate_metrics, simulate
 
 # public name -> (module, attribute in it, or None for the module itself)
 _LAZY: dict[str, tuple[str, str | None]] = {
@@ -28,6 +28,7 @@ _LAZY: dict[str, tuple[str, str | None]] = {
     "check_feasibility": ("jaxtrack.references", "check_feasibility"),
     "controllers": ("jaxtrack.controllers", None),
     "disturbances": ("jaxtrack.disturbances", None),
+    "evaluate_metrics": ("jaxtrack.rollout", "evaluate_metrics"),
     "metrics": ("jaxtrack.metrics", None),
     "references": ("jaxtrack.references", None),
     "simulate": ("jaxtrack.rollout", "simulate"),
@@ -39,6 +40,7 @@ __all__ = [  # the keys of _LAZY, written out for tools that read __all__ static
     "check_feasibility",
     "controllers",
     "disturbances",
+    "evaluate_metrics",
     "metrics",
     "references",
     "simulate",

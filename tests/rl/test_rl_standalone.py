@@ -63,6 +63,7 @@ def test_lazy_package_keeps_its_public_names() -> None:
         "check_feasibility",
         "controllers",
         "disturbances",
+        "evaluate_metrics",
         "metrics",
         "references",
         "simulate",

@@ -119,14 +119,16 @@ def control_step(
     plant: str,
     state: RobotState,
     ref: ReferenceSample,
-) -> tuple[RobotState, Array]:
-    """Advance one robot by one control sample; returns the new state and the applied
-    command. ``ref`` is the reference sampled at this step's time.
+) -> tuple[RobotState, Array, Array]:
+    """Advance one robot by one control sample; returns the new state, the applied
+    command ``u`` (2,) and the robot-frame error (eq. 6, (3,)) of the TRUE pose before the
+    step against ``ref``, the reference sampled at this step's time.
 
     A non-finite pose, velocity or command sets ``diverged`` for good. The robot's own
     values may then turn NaN, but the other robots are untouched (separate lanes of the
     ``vmap``) and metrics and mean curves leave flagged robots out."""
     t = state.step.astype(jnp.float32) * robot.ts
+    true_error = tracking_error(state.plant.pose, ref)
     measured = dist.measure(scenario, state.disturbance, state.plant.pose, state.step)
     u_raw, ctrl_state = controller.apply(
         state.controller, Measurement(pose=measured, velocity=state.plant.velocity), ref
@@ -151,7 +153,7 @@ def control_step(
         step=state.step + 1,
         diverged=state.diverged | ~finite,
     )
-    return new, u
+    return new, u, true_error
 
 
 def init_robot(
@@ -219,12 +221,11 @@ def run_batch(
         return control_step(c, s, r, plant, state, ref)
 
     step_all = jax.vmap(step_one, in_axes=(c_ax, s_ax, p_ax, 0, ref_ax))
-    error_all = jax.vmap(tracking_error, in_axes=(0, ref_ax))
 
     def body(states, k):
         ref = sample_at(reference, k.astype(jnp.float32) * robot.ts)
         pose, velocity = states.plant.pose, states.plant.velocity
-        new, u = step_all(controller, scenario, robot, states, ref)
+        new, u, error = step_all(controller, scenario, robot, states, ref)
         if not record:
             return new, None
         n = pose.shape[0]
@@ -235,7 +236,7 @@ def run_batch(
             reference=ref_pose,
             reference_velocity=ref_vel,
             command=u,
-            error=error_all(pose, ref),
+            error=error,
             velocity=velocity,
         )
 

@@ -4,19 +4,27 @@
 from jaxtrack.controllers.anfis import nnfz
 from jaxtrack.controllers.base import Controller
 from jaxtrack.controllers.fusion import fuse, fusion_weights
+from jaxtrack.controllers.hybrid import hybrid_fixed
 from jaxtrack.controllers.kanayama import kanayama
 from jaxtrack.controllers.lqr import lqr
 from jaxtrack.controllers.pd import pd
 from jaxtrack.controllers.smc import smc
 
 #: Controllers that ``evaluate.py`` can build by name, with their documented defaults.
-REGISTRY = {"kanayama": kanayama, "smc": smc, "lqr": lqr, "nnfz": nnfz}
+REGISTRY = {
+    "kanayama": kanayama,
+    "smc": smc,
+    "lqr": lqr,
+    "nnfz": nnfz,
+    "hybrid-fixed": hybrid_fixed,
+}
 
 __all__ = [
     "Controller",
     "REGISTRY",
     "fuse",
     "fusion_weights",
+    "hybrid_fixed",
     "kanayama",
     "lqr",
     "nnfz",

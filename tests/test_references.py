@@ -1,5 +1,6 @@
 """References: autodiff derivatives against closed forms, custom curves, feasibility."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -114,3 +115,138 @@ def test_random_smooth_family_is_vmappable_and_never_stops():
 def test_bad_reference_parameters_fail_with_one_sentence(bad):
     with pytest.raises(ValueError, match="must be a positive finite number"):
         R.circle(**bad)
+
+
+# --------------------------------------------------------------------------------------
+# The training distribution
+# --------------------------------------------------------------------------------------
+
+DRAWS = 768
+LIMITS = np.array([0.26, 1.82, 0.5, 2.0])  # v_max, w_max, a_max, alpha_max (RobotParams)
+_draw = jax.jit(jax.vmap(R.training_reference))
+
+
+def _dense_peaks(ref, samples=4096):
+    """Peak v, |w|, |dv|, |dw|, min v and peak curvature |w|/v over one full period
+    (every family's derivatives repeat after 2 pi / time_scale), sampled 4 x as densely
+    as the library's own bound."""
+    times = jnp.linspace(0.0, 2 * jnp.pi / ref.time_scale, samples)
+    s = jax.vmap(R.sample, in_axes=(None, 0))(ref, times)
+    return jnp.stack(
+        [
+            jnp.max(s.v),
+            jnp.max(jnp.abs(s.w)),
+            jnp.max(jnp.abs(s.dv)),
+            jnp.max(jnp.abs(s.dw)),
+            jnp.min(s.v),
+            jnp.max(jnp.abs(s.w) / s.v),
+        ]
+    )
+
+
+@pytest.fixture(scope="module")
+def training_draws():
+    refs = _draw(jax.random.split(jax.random.key(11), DRAWS))
+    peaks = np.asarray(jax.jit(jax.vmap(_dense_peaks))(refs), np.float64)
+    return refs, peaks, np.asarray(refs.params["family"])
+
+
+def _one(refs, i):
+    return jax.tree_util.tree_map(lambda x: x[i], refs)
+
+
+def test_training_reference_is_jittable_vmappable_and_deterministic(training_draws):
+    refs, _, _ = training_draws
+    key = jax.random.split(jax.random.key(11), DRAWS)[5]
+    eager = R.training_reference(key)
+    jax.tree_util.tree_map(lambda x: chex.assert_shape(x, (DRAWS,) + x.shape[1:]), refs.params)
+    chex.assert_trees_all_close(jax.jit(R.training_reference)(key), eager, rtol=1e-6)
+    chex.assert_trees_all_close(_one(refs, 5), eager, rtol=1e-6)
+    chex.assert_trees_all_equal(R.training_reference(key), eager)
+    other = R.training_reference(jax.random.key(12))
+    assert float(other.params["size"]) != float(eager.params["size"])
+
+
+def test_training_family_proportions(training_draws):
+    _, _, family = training_draws
+    counts = np.bincount(family, minlength=len(R.TRAINING_FAMILIES))
+    expected = DRAWS * np.asarray(R.TRAINING_PROPORTIONS)
+    sigma = np.sqrt(expected * (1 - np.asarray(R.TRAINING_PROPORTIONS)))
+    assert np.all(np.abs(counts - expected) < 4 * sigma), (counts, expected)
+
+
+def test_every_training_draw_is_within_the_feasible_margin(training_draws):
+    refs, peaks, _ = training_draws
+    ratios = peaks[:, :4] / LIMITS
+    assert ratios.max() <= R.FEASIBLE_MARGIN + 1e-5, ratios.max(axis=0)
+    assert peaks[:, 4].min() > 0.0  # never stops: theta_d is defined everywhere
+    for i in range(8):
+        report = jt.check_feasibility(_one(refs, i))
+        assert report.feasible
+        worst = max(report.ratio_v, report.ratio_w, report.ratio_dv, report.ratio_dw)
+        assert worst <= R.FEASIBLE_MARGIN + 1e-5, report.describe()
+
+
+def test_training_speeds_and_turn_rates_cover_the_evaluation(training_draws, feasible_references):
+    _, peaks, _ = training_draws
+    evaluation = {name: jt.check_feasibility(ref) for name, ref in feasible_references.items()}
+    fastest = max(e.peak_v for e in evaluation.values())  # 0.234 m/s
+    # Draws at the largest feasible time scale reach the evaluation's peak speed (to the
+    # peak bound's slack); the rest spread down to 0.3 x of it.
+    assert peaks[:, 0].max() >= fastest * (1 - 2 * R.PEAK_SLACK)
+    assert np.mean(peaks[:, 0] >= fastest * (1 - 2 * R.PEAK_SLACK)) > 0.25
+    assert peaks[:, 0].min() < 0.35 * fastest
+    # Turn rates and curvatures beyond the feasible figure-eight's (0.262 rad/s, 0.5 1/m).
+    assert np.mean(peaks[:, 1] > evaluation["figure_eight"].peak_w) > 0.3
+    curvature = peaks[:, 5]
+    for low, high in ((0.0, 0.25), (0.25, 0.5), (0.5, 1.0), (1.0, 2.0)):
+        assert np.mean((curvature >= low) & (curvature < high)) > 0.05, (low, high)
+
+
+def test_training_never_draws_the_evaluation_curves(training_draws):
+    refs, _, family = training_draws
+    radius = np.asarray(refs.params["size"])[family == R.TRAINING_FAMILIES.index("circle")]
+    aspect = np.asarray(refs.params["aspect"])[family == R.TRAINING_FAMILIES.index("figure_eight")]
+    for values, (low, high) in (
+        (radius, R.EXCLUDED_CIRCLE_RADIUS),
+        (aspect, R.EXCLUDED_FIGURE_EIGHT_ASPECT),
+    ):
+        assert not np.any((values > low) & (values < high))
+        assert np.any(values < low) and np.any(values > high)  # the band is a real gap
+
+
+@pytest.mark.parametrize("name", ["circle", "figure_eight", "lemniscate", "line"])
+def test_training_families_are_the_named_curves(training_draws, name):
+    """A draw equals the named constructor with the drawn size and time scale, started
+    at the drawn phase: same speed, and turn rate up to the mirror's sign."""
+    refs, _, family = training_draws
+    i = int(np.flatnonzero(family == R.TRAINING_FAMILIES.index(name))[0])
+    p = {k: float(v[i]) for k, v in refs.params.items() if v.ndim == 1}
+    k, size = p["time_scale"], p["size"]
+    named = {
+        "circle": lambda: R.circle(size, 1.0, time_scale=k),
+        "figure_eight": lambda: R.figure_eight(size, p["aspect"] * size, 1.0, time_scale=k),
+        "lemniscate": lambda: R.lemniscate(size, 1.0, time_scale=k),
+        "line": lambda: R.line(size, time_scale=k),
+    }[name]()
+    shift = 0.0 if name == "line" else p["phase"] / k
+    times = jnp.asarray(TIMES, jnp.float32)
+    drawn, expected = _sample(_one(refs, i), times), _sample(named, times + shift)
+    np.testing.assert_allclose(drawn.v, expected.v, rtol=2e-4, atol=1e-6)
+    np.testing.assert_allclose(drawn.w, p["mirror"] * expected.w, rtol=2e-4, atol=1e-5)
+
+
+def test_a_batch_of_training_references_runs_in_simulate(training_draws):
+    refs, _, _ = training_draws
+    batch = jax.tree_util.tree_map(lambda x: x[:4], refs)
+    rollout = jt.simulate(
+        jt.controllers.kanayama(),
+        batch,
+        duration=0.5,
+        plant="kinematic",
+        robots=4,
+        batched_reference=True,
+    )
+    chex.assert_shape(rollout.reference, (4, 50, 3))
+    first = np.asarray(jax.vmap(R.sample, in_axes=(0, None))(batch, 0.0).pose).T
+    np.testing.assert_allclose(rollout.reference[:, 0], first, rtol=1e-6, atol=1e-6)

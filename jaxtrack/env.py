@@ -34,7 +34,7 @@ from jaxtrack import disturbances as dist
 from jaxtrack.controllers.policy import decision_observation, held_controller
 from jaxtrack.controllers.structures import Structure
 from jaxtrack.controllers.structures import structure as make_structure
-from jaxtrack.references import Reference, random_smooth, sample
+from jaxtrack.references import Reference, sample, training_reference
 from jaxtrack.robot import RobotParams
 from jaxtrack.rollout import RobotState, control_step, init_robot, random_offsets
 from jaxtrack.tracking import Measurement, ObservationScales, error_rates
@@ -246,11 +246,6 @@ def scenario_table() -> dist.Scenario:
     return jax.tree_util.tree_map(lambda *xs: jnp.asarray(xs, jnp.float32), *supersets)
 
 
-def training_reference(key: Array) -> Reference:
-    """A random training reference (never an evaluation reference)."""
-    return random_smooth(key)
-
-
 class TrackingEnv:
     """The tracking environment for one robot (module docstring); ``structure`` is a
     :class:`jaxtrack.controllers.structures.Structure` or its name."""
@@ -295,7 +290,7 @@ class TrackingEnv:
         dtheta)``, scenario and the robot key of ``rollout.init_robot`` (its disturbance
         draws), so the same episode can be re-run with ``rollout.simulate``."""
         k_ref, k_offset, k_scenario, k_robot = jax.random.split(key, 4)
-        reference = training_reference(k_ref)
+        reference = training_reference(k_ref, self.robot)
         offset = random_offsets(
             k_offset, 1, radius=self.config.offset_radius, heading=self.config.heading_offset
         )[0]

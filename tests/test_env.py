@@ -82,8 +82,7 @@ def test_interval_reward_is_eq_15_to_17():
 def test_step_reward_is_eq_15_to_17_on_its_transition(env):
     state = jax.jit(env.reset)(jax.random.key(3))
     action = jnp.linspace(-0.5, 0.5, env.action_size)
-    _, record = jax.jit(env.run_interval)(state, action)
-    nxt = jax.jit(env.step)(state, action)
+    (_, record), nxt = jax.jit(lambda s, a: (env.run_interval(s, a), env.step(s, a)))(state, action)
     record = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), record)
     expected = numpy_reward(
         CONFIG, **vars(record), previous=np.asarray(state.command, np.float64), ts=0.01
@@ -111,14 +110,19 @@ def test_protocol_and_time_limit(env):
 
 
 def test_divergence_terminates_with_the_penalty():
-    config = dataclasses.replace(CONFIG, max_position_error=0.05, divergence_penalty=7.0)
+    config = dataclasses.replace(CONFIG, max_position_error=0.15, divergence_penalty=7.0)
     env = TrackingEnv(config, "td3")
     state = env.reset(jax.random.key(1))
-    # Full speed backwards leaves any reference: terminated, not truncated, reward -7.
-    for _ in range(3):
-        state = env.step(state, jnp.array([-1.0, 0.0]))
+    step = jax.jit(env.step)
+    # Full speed backwards leaves the reference (1 s of reversing against a forward
+    # reference opens more than 0.15 m): terminated, not truncated, reward -7.
+    for _ in range(config.episode_decisions):
+        state = step(state, jnp.array([-1.0, 0.0]))
+        if float(state.terminated):
+            break
     assert float(state.terminated) == 1.0 and float(state.truncated) == 0.0
     assert float(state.reward) == -7.0
+    assert float(state.info["position_error"]) > 0.15
     assert bool(jnp.all(jnp.isfinite(state.obs)))
 
 

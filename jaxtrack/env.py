@@ -42,7 +42,17 @@ from jaxtrack.tracking import Measurement, ObservationScales, error_rates
 Array = jax.Array
 
 #: The info entries of every :class:`EnvState` (reward terms before weighting).
-TERMS = ("error", "rate", "error_integral", "command", "smoothness", "safety", "efficiency")
+TERMS = (
+    "position",
+    "heading",
+    "error",
+    "rate",
+    "error_integral",
+    "command",
+    "smoothness",
+    "safety",
+    "efficiency",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,15 +70,17 @@ class EnvConfig:
     """Initial heading offset: uniform in +- this (rad)."""
     scenario_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0)
     """Relative frequency of nominal, force, params, noise, combined episodes."""
-    error_weight: float = 100.0
+    heading_weight: float = 0.125
+    """c in |e|^2 = e1^2 + e2^2 + c e3^2 (m^2/rad^2), the norm of eq. 15."""
+    error_weight: float = 125.0
     """a1 of eq. 15, on the interval mean of |e|^2 (1/m^2)."""
-    rate_weight: float = 1.0
+    rate_weight: float = 2.0
     """a2, on the interval mean of |de|^2 (s^2/m^2)."""
     integral_weight: float = 0.0
     """a3, on the integral of |e|^2 over the interval (1/(m^2 s))."""
     command_weight: float = 0.0
     """a4, on the interval mean of |u|^2."""
-    smoothness_weight: float = 0.001
+    smoothness_weight: float = 0.05
     """a5, on the interval mean of |du/dt|^2 of the applied command."""
     safety_weight: float = 0.0
     """a6, on the interval mean of R_safety (eq. 16)."""
@@ -80,10 +92,11 @@ class EnvConfig:
     """v_safe (m/s), w_safe (rad/s) of eq. 16."""
     efficiency_gamma: float = 1.0
     """g1 of eq. 17: R_efficiency = -g1 int (v^2 + w^2) dt over the interval."""
-    max_position_error: float = 1.5
+    max_position_error: float = 1.0
     """A position error beyond this (m) ends the episode as diverged."""
-    divergence_penalty: float = 100.0
-    """Reward of the transition in which the robot diverged (negated)."""
+    divergence_penalty: float | None = None
+    """Reward of the transition in which the robot diverged (negated); ``None``: the
+    discounted cost of staying at the threshold for ever, ``a1 d_max^2 / (1 - 0.99)``."""
     error_scale: tuple[float, float, float] = (0.3, 0.3, 0.5)
     """Observation scales of e (m, m, rad), see tracking.ObservationScales."""
     rate_scale: tuple[float, float, float] = (0.3, 0.3, 1.0)
@@ -108,7 +121,7 @@ class EnvConfig:
             "safety_weight",
             "efficiency_weight",
             "efficiency_gamma",
-            "divergence_penalty",
+            "heading_weight",
         )
         for name in positive + non_negative:
             value = getattr(self, name)
@@ -129,6 +142,13 @@ class EnvConfig:
                 raise ValueError(
                     f"{name} must be {size} finite numbers >= 0, got {getattr(self, name)!r}."
                 )
+        penalty = self.divergence_penalty
+        if penalty is not None and not (
+            isinstance(penalty, int | float) and math.isfinite(penalty) and penalty >= 0
+        ):
+            raise ValueError(
+                f"divergence_penalty must be None or a finite number >= 0, got {penalty!r}."
+            )
         if sum(self.scenario_weights) <= 0:
             raise ValueError("scenario_weights must not all be zero.")
         if min(self.error_scale + self.rate_scale) <= 0:
@@ -138,6 +158,13 @@ class EnvConfig:
                 f"episode_seconds ({self.episode_seconds}) is shorter than one decision "
                 f"interval ({self.decision_seconds} s)."
             )
+
+    @property
+    def penalty(self) -> float:
+        """The divergence penalty in force (see ``divergence_penalty``)."""
+        if self.divergence_penalty is not None:
+            return float(self.divergence_penalty)
+        return self.error_weight * self.max_position_error**2 / (1 - 0.99)
 
     @property
     def decision_seconds(self) -> float:
@@ -207,9 +234,12 @@ def interval_reward(
     + a6 <R_safety> + a7 R_efficiency``, with ``<.>`` the mean over the samples,
     ``du/dt = (u_k - u_{k-1})/Ts`` (``u_{-1}`` = ``previous_command``),
     ``R_safety = exp(-b1 (|v| - v_safe)^2) exp(-b2 (|w| - w_safe)^2)`` and
-    ``R_efficiency = -g1 sum (v^2 + w^2) Ts`` on the true body velocities.
+    ``R_efficiency = -g1 sum (v^2 + w^2) Ts`` on the true body velocities, and
+    ``|e|^2 = e1^2 + e2^2 + c e3^2`` (``c`` = ``heading_weight``).
     Returns the reward and the unweighted terms (:data:`TERMS`)."""
-    e2 = jnp.sum(record.error**2, axis=-1)
+    p2 = record.error[:, 0] ** 2 + record.error[:, 1] ** 2
+    h2 = record.error[:, 2] ** 2
+    e2 = p2 + config.heading_weight * h2
     commands = jnp.concatenate([previous_command[None], record.command], axis=0)
     du = (commands[1:] - commands[:-1]) / ts
     v, w = jnp.abs(record.velocity[:, 0]), jnp.abs(record.velocity[:, 1])
@@ -217,6 +247,8 @@ def interval_reward(
     v_safe, w_safe = config.safe_velocity
     safety = jnp.exp(-b1 * (v - v_safe) ** 2) * jnp.exp(-b2 * (w - w_safe) ** 2)
     terms = {
+        "position": jnp.mean(p2),
+        "heading": jnp.mean(h2),
         "error": jnp.mean(e2),
         "rate": jnp.mean(jnp.sum(record.rate**2, axis=-1)),
         "error_integral": jnp.sum(e2) * ts,
@@ -356,7 +388,7 @@ class TrackingEnv:
         decision = state.decision + 1
         terminated = diverged.astype(jnp.float32)
         truncated = ((decision >= self.episode_decisions) & ~diverged).astype(jnp.float32)
-        reward = jnp.where(diverged, -self.config.divergence_penalty, reward)
+        reward = jnp.where(diverged, -self.config.penalty, reward)
         clean = lambda x: jnp.where(jnp.isfinite(x), x, 0.0)  # noqa: E731
         return state.replace(
             obs=self._observe(state.reference, state.scenario, rs),
@@ -368,3 +400,74 @@ class TrackingEnv:
             command=clean(record.command[-1]),
             decision=decision,
         )
+
+
+def measure_terms(
+    config: EnvConfig, structure: Structure | str = "hybrid", episodes: int = 256, seed: int = 0
+) -> dict[str, float]:
+    """Mean per-step value of every unweighted reward term (:data:`TERMS`), of the
+    reward and of the terminations, over ``episodes`` whole episodes of the ZERO action
+    (for ``hybrid``: ``hybrid-fixed``), each from its own reset key."""
+    env = TrackingEnv(config, structure)
+    action = jnp.zeros((env.action_size,), jnp.float32)
+
+    def episode(key: Array) -> dict[str, Array]:
+        def body(state: EnvState, _: Any) -> tuple[EnvState, dict[str, Array]]:
+            state = env.step(state, action)
+            return state, {**state.info, "reward": state.reward, "terminated": state.terminated}
+
+        _, out = jax.lax.scan(body, env.reset(key), None, length=env.episode_decisions)
+        return out
+
+    keys = jax.random.split(jax.random.key(seed), episodes)
+    out = jax.jit(jax.vmap(episode))(keys)
+    return {k: float(jnp.mean(v)) for k, v in out.items()}
+
+
+def main() -> None:
+    """``python -m jaxtrack.env``: the reward terms of the zero action (docs/HYBRID.md)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--structure", default="hybrid")
+    parser.add_argument("--episodes", type=int, default=256)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    config = EnvConfig()
+    means = measure_terms(config, args.structure, args.episodes, args.seed)
+    weights = {
+        "position": -config.error_weight,
+        "heading": -config.error_weight * config.heading_weight,
+        "error": -config.error_weight,
+        "rate": -config.rate_weight,
+        "error_integral": -config.integral_weight,
+        "command": -config.command_weight,
+        "smoothness": -config.smoothness_weight,
+        "safety": config.safety_weight,
+        "efficiency": config.efficiency_weight,
+    }
+    print(
+        f"zero action of {args.structure!r}, {args.episodes} episodes of "
+        f"{config.episode_seconds} s (seed {args.seed}), per decision interval:\n"
+    )
+    print("| term | mean (unweighted) | weight | mean weighted |")
+    print("|---|---:|---:|---:|")
+    for name in TERMS:
+        if name in ("position", "heading"):
+            print(
+                f"| ({name} part of error) | {means[name]:.4g} | {weights[name]:g} "
+                f"| {weights[name] * means[name]:.4g} |"
+            )
+            continue
+        print(
+            f"| {name} | {means[name]:.4g} | {weights[name]:g} "
+            f"| {weights[name] * means[name]:.4g} |"
+        )
+    print(
+        f"\nmean reward {means['reward']:.4g}, mean position error "
+        f"{means['position_error']:.4g} m, terminations per step {means['terminated']:.3g}"
+    )
+
+
+if __name__ == "__main__":
+    main()

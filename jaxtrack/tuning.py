@@ -22,6 +22,7 @@ import numpy as np
 from jaxtrack import metrics
 from jaxtrack.controllers import kanayama, lqr, smc
 from jaxtrack.controllers.base import Controller
+from jaxtrack.controllers.hybrid import hybrid_fixed
 from jaxtrack.references import random_smooth
 from jaxtrack.rollout import random_offsets, simulate
 
@@ -46,8 +47,15 @@ GRIDS = {
         ],
         "r": [(1.0, a) for a in (0.0625, 0.25, 1.0)],
     },
+    # lam, eta stay at the tuned SMC's (each new pair re-trains the NNFZ offline).
+    "hybrid-fixed": {
+        "kp": [
+            (a, b, c) for a in (4.0, 8.0, 16.0) for b in (4.0, 8.0, 16.0) for c in (2.0, 4.0, 8.0)
+        ],
+        "logits": [(0.0, 0.0, 0.0), (0.0, 2.0, 0.0), (0.0, 0.0, 2.0), (0.0, 0.0, 4.0)],
+    },
 }
-BUILDERS = {"kanayama": kanayama, "smc": smc, "lqr": lqr}
+BUILDERS = {"kanayama": kanayama, "smc": smc, "lqr": lqr, "hybrid-fixed": hybrid_fixed}
 
 
 @dataclass

@@ -25,7 +25,7 @@ def env():
 
 def numpy_reward(config, error, rate, command, previous, velocity, ts):
     """Eq. 15-17 written out in NumPy (float64), the documented interval form."""
-    e2 = (error**2).sum(-1)
+    e2 = error[:, 0] ** 2 + error[:, 1] ** 2 + config.heading_weight * error[:, 2] ** 2
     du = np.diff(np.concatenate([previous[None], command]), axis=0) / ts
     v, w = np.abs(velocity[:, 0]), np.abs(velocity[:, 1])
     b1, b2 = config.safety_beta
@@ -55,6 +55,7 @@ def test_interval_reward_is_eq_15_to_17():
     previous = rng.normal(0, 0.2, 2)
     # Every weight on and distinct, so a swapped or dropped term shows.
     config = EnvConfig(
+        heading_weight=0.2,
         error_weight=3.0,
         rate_weight=0.7,
         integral_weight=5.0,
@@ -74,8 +75,8 @@ def test_interval_reward_is_eq_15_to_17():
     )
     expected = numpy_reward(config, **record, previous=previous, ts=0.01)
     np.testing.assert_allclose(float(reward), expected, rtol=1e-5)
-    assert float(terms["error_integral"]) == pytest.approx(
-        (record["error"] ** 2).sum() * 0.01, rel=1e-5
+    assert float(terms["position"]) == pytest.approx(
+        (record["error"][:, :2] ** 2).sum(-1).mean(), rel=1e-5
     )
 
 
@@ -135,6 +136,7 @@ def test_divergence_terminates_with_the_penalty():
         ({"scenario_weights": (0.0,) * 5}, "scenario_weights must not all be zero"),
         ({"scenario_weights": (1.0, 1.0)}, "scenario_weights must be 5 finite numbers"),
         ({"episode_seconds": 0.01}, "shorter than one decision interval"),
+        ({"divergence_penalty": -1.0}, "divergence_penalty must be None or a finite number"),
     ],
 )
 def test_bad_config_is_one_sentence(change, message):
@@ -178,3 +180,28 @@ def test_env_and_policy_controller_give_the_same_trajectory(env):
     )
     n = CONFIG.decision_interval
     np.testing.assert_allclose(np.asarray(rollout.pose[0, ::n]), np.stack(poses), atol=1e-5)
+
+
+def test_short_training_raises_the_return():
+    """A few seconds of TD3 on the ``td3`` structure (direct (v, w)) beat its initial
+    random actor on the same evaluation episodes (fixed seeds)."""
+    config = dataclasses.replace(CONFIG, scenario_weights=(1.0, 0.0, 0.0, 0.0, 0.0))
+    env = TrackingEnv(config, "td3")
+    td3 = jt.rl.TD3Config(
+        num_envs=16,
+        total_steps=16 * 400,
+        learning_starts=16 * 20,
+        batch_size=64,
+        buffer_size=16 * 400,
+        hidden_sizes=(32, 32),
+        steps_per_chunk=400,
+        updates_per_step=2,
+    )
+    trainer = jt.rl.make_train(td3, env)
+    key = jax.random.key(0)
+    initial = trainer.init(key).actor_params
+    final = trainer(key).actor_params
+    eval_key = jax.random.key(123)
+    before = jt.rl.evaluate(env, initial, eval_key, episodes=16, max_steps=20)
+    after = jt.rl.evaluate(env, final, eval_key, episodes=16, max_steps=20)
+    assert after > before + 0.25 * abs(before), (before, after)

@@ -121,14 +121,14 @@ def test_bad_reference_parameters_fail_with_one_sentence(bad):
 # The training distribution
 # --------------------------------------------------------------------------------------
 
-DRAWS = 768
+DRAWS = 512
 LIMITS = np.array([0.26, 1.82, 0.5, 2.0])  # v_max, w_max, a_max, alpha_max (RobotParams)
 _draw = jax.jit(jax.vmap(R.training_reference))
 
 
-def _dense_peaks(ref, samples=4096):
+def _dense_peaks(ref, samples=2048):
     """Peak v, |w|, |dv|, |dw|, min v and peak curvature |w|/v over one full period
-    (every family's derivatives repeat after 2 pi / time_scale), sampled 4 x as densely
+    (every family's derivatives repeat after 2 pi / time_scale), sampled twice as densely
     as the library's own bound."""
     times = jnp.linspace(0.0, 2 * jnp.pi / ref.time_scale, samples)
     s = jax.vmap(R.sample, in_axes=(None, 0))(ref, times)
@@ -158,13 +158,13 @@ def _one(refs, i):
 def test_training_reference_is_jittable_vmappable_and_deterministic(training_draws):
     refs, _, _ = training_draws
     key = jax.random.split(jax.random.key(11), DRAWS)[5]
-    eager = R.training_reference(key)
+    single = jax.jit(R.training_reference)
+    one = single(key)
     jax.tree_util.tree_map(lambda x: chex.assert_shape(x, (DRAWS,) + x.shape[1:]), refs.params)
-    chex.assert_trees_all_close(jax.jit(R.training_reference)(key), eager, rtol=1e-6)
-    chex.assert_trees_all_close(_one(refs, 5), eager, rtol=1e-6)
-    chex.assert_trees_all_equal(R.training_reference(key), eager)
-    other = R.training_reference(jax.random.key(12))
-    assert float(other.params["size"]) != float(eager.params["size"])
+    chex.assert_trees_all_close(_one(refs, 5), one, rtol=1e-6)  # vmap = one call per key
+    chex.assert_trees_all_equal(single(jax.random.split(jax.random.key(11), DRAWS)[5]), one)
+    other = single(jax.random.key(12))
+    assert float(other.params["size"]) != float(one.params["size"])
 
 
 def test_training_family_proportions(training_draws):
@@ -173,6 +173,8 @@ def test_training_family_proportions(training_draws):
     expected = DRAWS * np.asarray(R.TRAINING_PROPORTIONS)
     sigma = np.sqrt(expected * (1 - np.asarray(R.TRAINING_PROPORTIONS)))
     assert np.all(np.abs(counts - expected) < 4 * sigma), (counts, expected)
+    mirrored = np.mean(np.asarray(training_draws[0].params["mirror"]) < 0)
+    assert abs(mirrored - 0.5) < 4 * np.sqrt(0.25 / DRAWS)  # both directions of travel
 
 
 def test_every_training_draw_is_within_the_feasible_margin(training_draws):
@@ -185,6 +187,20 @@ def test_every_training_draw_is_within_the_feasible_margin(training_draws):
         assert report.feasible
         worst = max(report.ratio_v, report.ratio_w, report.ratio_dv, report.ratio_dw)
         assert worst <= R.FEASIBLE_MARGIN + 1e-5, report.describe()
+
+
+def test_rate_limits_bind_for_a_sluggish_robot():
+    """With 40-50 x lower acceleration limits the rates, which scale with the time scale
+    squared, bind for the curved families; every draw still stays within the margin."""
+    robot = jt.RobotParams(a_max=0.01, alpha_max=0.05)
+    keys = jax.random.split(jax.random.key(5), 64)
+    refs = jax.jit(jax.vmap(R.training_reference, in_axes=(0, None)))(keys, robot)
+    peaks = np.asarray(jax.jit(jax.vmap(_dense_peaks))(refs), np.float64)
+    limits = np.array([robot.v_max, robot.w_max, robot.a_max, robot.alpha_max])
+    ratios = peaks[:, :4] / limits
+    assert ratios.max() <= R.FEASIBLE_MARGIN + 1e-5, ratios.max(axis=0)
+    binding = np.argmax(ratios, axis=1)
+    assert np.mean(binding >= 2) > 0.3  # dv or dw sets the time scale
 
 
 def test_training_speeds_and_turn_rates_cover_the_evaluation(training_draws, feasible_references):

@@ -1,65 +1,126 @@
-"""Vectorised gain search for the fixed-gain baselines (SPEC §10: tuned fairly).
+"""Vectorised gain search for the fixed-gain baselines (docs/TUNING.md), and a check of
+the tuned gains on the evaluation cells.
 
-Every grid point of a controller's gains is simulated on the same robots at once (one
-``vmap`` over gain points x robots), on the TRAINING references (the random smooth
-family, never the evaluation circle or figure-eight), under the ``nominal`` and
-``noise`` scenarios on the dynamic plant; the score is the mean RMSE over both. The
-defaults of :mod:`jaxtrack.controllers` come from this search:
+``search``: every point of a controller's gain grid is simulated on the same robots at
+once (one ``vmap`` over gain points x robots, in chunks of fixed shape), each robot on
+its own TRAINING reference (:func:`jaxtrack.references.training_reference`, never an
+evaluation curve) with its own initial offset and disturbance draws, the same for every
+point (paired), on the dynamic plant; the score is the mean RMSE over robots and
+scenarios. The defaults of :mod:`jaxtrack.controllers` come from it.
 
-    python -m jaxtrack.tuning            # prints the table in docs/TUNING.md
+``check``: the controllers on the evaluation's feasible cells with the evaluation's own
+cell keys (:func:`jaxtrack.evaluation.cell_key`), so the numbers are those of
+``evaluate.py`` with the same seed and robots, plus the count of robots that lose the
+reference (steady-state RMSE above ``threshold``, docs/EVALUATION.md).
+
+    python -m jaxtrack.tuning search          # the table in docs/TUNING.md
+    python -m jaxtrack.tuning check --robots 1024
 """
 
 from __future__ import annotations
 
 import itertools
+import math
+import sys
 import time
+import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Annotated
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tyro
 
+from jaxtrack import disturbances as dist
 from jaxtrack import metrics
-from jaxtrack.controllers import kanayama, lqr, smc
+from jaxtrack.controllers import REGISTRY, kanayama, lqr, smc
 from jaxtrack.controllers.base import Controller
-from jaxtrack.references import random_smooth
+from jaxtrack.evaluation import cell_key, reference_variant, validate_names
+from jaxtrack.references import Reference, training_reference
+from jaxtrack.robot import RobotParams
 from jaxtrack.rollout import random_offsets, simulate
 
-#: Gain grids searched per controller: ``{argument: candidate values}``.
-GRIDS = {
+#: Gain grids per controller: ``{argument: one tuple of candidates per component}``; the
+#: grid is the product over every component, and a component with one candidate is fixed.
+#: SMC: ``phi1`` only acts through ``eta1`` (the v-channel switching term), which the
+#: first search found to make no difference up to 0.05 m/s, so it is fixed.
+#: LQR: only the ratios of the weights matter, so ``r1 = 1``.
+GRIDS: dict[str, dict[str, tuple[tuple[float, ...], ...]]] = {
     "kanayama": {
-        "kx": [2.0, 4.0, 8.0],
-        "ky": [16.0, 32.0, 64.0, 128.0],
-        "ktheta": [3.0, 5.0, 8.0, 12.0],
+        "kx": ((1.0, 2.0, 4.0),),
+        "ky": ((16.0, 32.0, 64.0, 128.0, 256.0),),
+        "ktheta": ((4.0, 8.0, 16.0, 32.0),),
     },
     "smc": {
-        "lam": [(a, b) for a in (1.0, 2.0, 4.0) for b in (0.5, 1.0, 2.0)],
-        "eta": [(a, b) for a in (0.0, 0.02, 0.05) for b in (0.5, 1.0, 2.0)],
-        "phi": [(a, b) for a in (0.2, 0.5) for b in (0.05, 0.1, 0.2)],
+        "lam": ((1.0, 2.0, 4.0), (0.5, 1.0, 2.0)),
+        "eta": ((0.0, 0.02, 0.05), (1.0, 2.0, 4.0)),
+        "phi": ((0.2,), (0.1, 0.2, 0.4)),
     },
     "lqr": {
-        "q": [
-            (a, b, c)
-            for a in (8.0, 16.0, 32.0)
-            for b in (8.0, 16.0, 32.0, 64.0)
-            for c in (0.0625, 0.25, 1.0)
-        ],
-        "r": [(1.0, a) for a in (0.0625, 0.25, 1.0)],
+        "q": ((4.0, 8.0, 16.0), (2.0, 4.0, 8.0, 16.0), (0.0078125, 0.015625, 0.03125, 0.0625)),
+        "r": ((1.0,), (0.03125, 0.0625, 0.125)),
     },
 }
+#: Grid edges that are physical limits, not search limits: ``(controller, argument,
+#: component, "low" | "high")``. ``eta1 = 0`` is the smallest switching gain.
+PHYSICAL_EDGES = {("smc", "eta", 0, "low")}
 BUILDERS = {"kanayama": kanayama, "smc": smc, "lqr": lqr}
+#: Robots simulated per compiled call of the search (padded to this shape).
+CHUNK = 2048
+#: Steady-state RMSE above which a robot counts as having lost the reference (m).
+LOST_THRESHOLD = 0.05
 
 
 @dataclass
 class SearchResult:
-    """Scores of every grid point and the best one."""
+    """A two-stage search: every grid point screened on ``screen_robots`` draws, the
+    best ``finalists`` (and the shipped defaults) scored again on ``robots_per_point``
+    fresh draws. ``scores``, ``steady`` and ``lost`` are final-stage values per
+    ``finalists`` entry; ``default_score``/``default_lost`` those of the shipped
+    defaults on the same draws."""
 
     name: str
     points: list[dict]
+    screen_scores: np.ndarray
+    finalists: np.ndarray
     scores: np.ndarray
+    steady: np.ndarray
+    lost: np.ndarray
+    default_score: float
+    default_lost: int
     best: dict
     best_score: float
     seconds: float
+
+
+def grid_points(name: str) -> list[dict]:
+    """Every gain point of ``GRIDS[name]``: ``{argument: value or tuple}``."""
+    grid = GRIDS[name]
+    slots = [(arg, i) for arg, comps in grid.items() for i in range(len(comps))]
+    points = []
+    for values in itertools.product(*(grid[arg][i] for arg, i in slots)):
+        point: dict[str, list[float]] = {}
+        for (arg, _), value in zip(slots, values, strict=True):
+            point.setdefault(arg, []).append(value)
+        points.append({a: v[0] if len(grid[a]) == 1 else tuple(v) for a, v in point.items()})
+    return points
+
+
+def grid_edges(name: str, best: dict) -> list[str]:
+    """The searched components of ``best`` that sit on an edge of their grid and are not
+    :data:`PHYSICAL_EDGES`, as ``"arg[i]=value (low|high)"``."""
+    edges = []
+    for arg, comps in GRIDS[name].items():
+        values = np.atleast_1d(best[arg])
+        for i, candidates in enumerate(comps):
+            if len(candidates) == 1:
+                continue
+            for side, edge in (("low", min(candidates)), ("high", max(candidates))):
+                if values[i] == edge and (name, arg, i, side) not in PHYSICAL_EDGES:
+                    edges.append(f"{arg}[{i}]={edge:g} ({side})")
+    return edges
 
 
 def stack_controllers(controllers: list[Controller], repeat: int) -> Controller:
@@ -71,73 +132,402 @@ def stack_controllers(controllers: list[Controller], repeat: int) -> Controller:
     return controllers[0].replace(params=params)
 
 
-def training_references(key: jax.Array, count: int):
-    """``count`` random smooth training references (batched pytree)."""
-    return jax.vmap(random_smooth)(jax.random.split(key, count))
+def training_references(key: jax.Array, count: int) -> Reference:
+    """``count`` draws of :func:`~jaxtrack.references.training_reference` (one batched
+    pytree)."""
+    return _draw_references(jax.random.split(key, count))
+
+
+_draw_references = jax.jit(jax.vmap(training_reference))
+
+
+def _tag(key: jax.Array, what: str) -> jax.Array:
+    """Search keys by name: disjoint from the evaluation's cell keys by construction of
+    their tags (``tuning/...`` here, ``REFERENCE/VARIANT/SCENARIO`` there)."""
+    return jax.random.fold_in(key, zlib.crc32(f"tuning/{what}".encode()))
+
+
+def _validate_search(
+    names: Sequence[str], robots_per_point: int, duration: float, scenarios: Sequence[str]
+) -> None:
+    validate_names("controllers", names, tuple(GRIDS))
+    validate_names("scenarios", scenarios, dist.SCENARIOS)
+    if not isinstance(robots_per_point, int) or robots_per_point < 1:
+        raise ValueError(f"robots per point must be a positive integer, got {robots_per_point}.")
+    if not (math.isfinite(duration) and duration > metrics.TRANSIENT):
+        raise ValueError(
+            f"duration must be a number of seconds above the {metrics.TRANSIENT:g} s transient "
+            f"that the steady-state RMSE leaves out, got {duration}."
+        )
+
+
+def _take(tree, index: np.ndarray):
+    """Rows ``index`` of every leaf of ``tree``."""
+    return jax.tree_util.tree_map(lambda x: x[index], tree)
+
+
+def score(
+    controllers: list[Controller],
+    robots: int,
+    duration: float,
+    scenarios: Sequence[str],
+    key: jax.Array,
+    chunk: int = CHUNK,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-robot RMSE and steady-state RMSE, ``(scenarios, controllers, robots)``, of
+    every controller (one gain point each) on the same ``robots`` training draws from
+    ``key`` (references, offsets, disturbances: paired). Diverged robots get infinity."""
+    n_points = len(controllers)
+    refs = training_references(_tag(key, "references"), robots)
+    offsets = random_offsets(_tag(key, "offsets"), robots)
+    robot_keys = jax.random.split(_tag(key, "robots"), robots)
+    total = n_points * robots
+    chunk = min(chunk, total)
+    padded = -(-total // chunk) * chunk
+    # Flat robot i is gain point i // robots on draw i % robots; the padding repeats the last.
+    flat = np.minimum(np.arange(padded), total - 1)
+    point_of, draw_of = flat // robots, flat % robots
+    params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[c.params for c in controllers])
+    template = dist.union_flags([dist.scenario(s) for s in scenarios])
+    rmse = np.zeros((len(scenarios), padded))
+    steady = np.zeros((len(scenarios), padded))
+    for si, scenario in enumerate(scenarios):
+        for lo in range(0, padded, chunk):
+            pick_point, pick_draw = point_of[lo : lo + chunk], draw_of[lo : lo + chunk]
+            rollout = simulate(
+                controllers[0].replace(params=_take(params, pick_point)),
+                _take(refs, pick_draw),
+                duration=duration,
+                scenario=dist.as_superset(dist.scenario(scenario), template),
+                robots=chunk,
+                initial_offset=offsets[pick_draw],
+                robot_keys=robot_keys[pick_draw],
+                batched_controller=True,
+                batched_reference=True,
+            )
+            summary = metrics.summarize(rollout)
+            diverged = np.asarray(summary["diverged"])
+            rmse[si, lo : lo + chunk] = np.where(diverged, np.inf, summary["rmse"])
+            steady[si, lo : lo + chunk] = np.where(diverged, np.inf, summary["steady_rmse"])
+    shape = (len(scenarios), n_points, robots)
+    return rmse[:, :total].reshape(shape), steady[:, :total].reshape(shape)
 
 
 def search(
     name: str,
-    robots_per_point: int = 16,
+    robots_per_point: int = 128,
     duration: float = 30.0,
-    scenarios: tuple[str, ...] = ("nominal", "noise"),
+    scenarios: Sequence[str] = ("nominal", "noise"),
     seed: int = 0,
+    screen_robots: int = 24,
+    finalists: int = 6,
+    chunk: int = CHUNK,
 ) -> SearchResult:
-    """Grid search of ``GRIDS[name]``; every point sees the same references, offsets and
-    noise draws (paired)."""
-    grid = GRIDS[name]
-    points = [dict(zip(grid, values, strict=True)) for values in itertools.product(*grid.values())]
-    controllers = [BUILDERS[name](**p) for p in points]
-    n = len(points) * robots_per_point
-    key = jax.random.key(seed)
-    controller = stack_controllers(controllers, robots_per_point)
-    tile = lambda x: jnp.tile(x, (len(points),) + (1,) * (x.ndim - 1))  # noqa: E731
-    offsets = tile(random_offsets(jax.random.fold_in(key, 2), robots_per_point))
-    robot_keys = tile(jax.random.split(jax.random.fold_in(key, 3), robots_per_point))
-    refs = jax.tree_util.tree_map(tile, training_references(key, robots_per_point))
+    """Two-stage grid search of ``GRIDS[name]`` (see :class:`SearchResult`); the score
+    of a point is its mean RMSE over robots and scenarios."""
+    _validate_search([name], robots_per_point, duration, scenarios)
+    if not isinstance(screen_robots, int) or screen_robots < 1:
+        raise ValueError(f"screen robots must be a positive integer, got {screen_robots}.")
+    if not isinstance(finalists, int) or finalists < 1:
+        raise ValueError(f"finalists must be a positive integer, got {finalists}.")
     start = time.perf_counter()
-    scores = np.zeros(len(points))
-    for scenario in scenarios:
-        rollout = simulate(
-            controller,
-            refs,
-            duration=duration,
-            scenario=scenario,
-            robots=n,
-            initial_offset=offsets,
-            robot_keys=robot_keys,
-            batched_controller=True,
-            batched_reference=True,
-        )
-        rmse = np.array(metrics.summarize(rollout)["rmse"]).reshape(len(points), -1)
-        rmse[np.asarray(rollout.diverged).reshape(len(points), -1)] = np.inf
-        scores += rmse.mean(axis=1) / len(scenarios)
-    best = int(np.argmin(scores))
+    points = grid_points(name)
+    controllers = [BUILDERS[name](**p) for p in points]
+    key = jax.random.key(seed)
+    rmse, _ = score(controllers, screen_robots, duration, scenarios, _tag(key, "screen"), chunk)
+    screen_scores = rmse.mean(axis=(0, 2))
+    chosen = np.argsort(screen_scores, kind="stable")[:finalists]
+    final = [controllers[i] for i in chosen] + [BUILDERS[name]()]
+    rmse, steady = score(final, robots_per_point, duration, scenarios, _tag(key, "final"), chunk)
+    scores, lost = rmse.mean(axis=(0, 2)), (~(steady <= LOST_THRESHOLD)).sum(axis=(0, 2))
+    best = int(np.argmin(scores[:-1]))
     return SearchResult(
-        name, points, scores, points[best], float(scores[best]), time.perf_counter() - start
+        name=name,
+        points=points,
+        screen_scores=screen_scores,
+        finalists=chosen,
+        scores=scores[:-1],
+        steady=steady.mean(axis=(0, 2))[:-1],
+        lost=lost[:-1],
+        default_score=float(scores[-1]),
+        default_lost=int(lost[-1]),
+        best=points[chosen[best]],
+        best_score=float(scores[best]),
+        seconds=time.perf_counter() - start,
     )
 
 
-def main() -> None:
-    print("| controller | grid points | best gains | mean RMSE (m) | search time (s) |")
-    print("|---|---|---|---|---|")
-    for name in GRIDS:
-        result = search(name)
-        default = BUILDERS[name]()
-        default_point = [
-            i
-            for i, c in enumerate(result.points)
-            if all(
-                np.allclose(np.asarray(getattr(default.params, k)), np.asarray(v))
-                for k, v in c.items()
-            )
-        ]
-        note = f" (defaults: {result.scores[default_point[0]]:.4f})" if default_point else ""
-        print(
-            f"| {name} | {len(result.points)} | {result.best} | {result.best_score:.4f}{note} "
-            f"| {result.seconds:.1f} |"
+def _fmt_point(point: dict) -> str:
+    return ", ".join(
+        f"{k}={v:g}" if np.ndim(v) == 0 else f"{k}=({', '.join(f'{x:g}' for x in v)})"
+        for k, v in point.items()
+    )
+
+
+def describe_training(key: jax.Array, count: int) -> str:
+    """Peaks of ``count`` training draws of the search: families and speed ranges."""
+    from jaxtrack.references import TRAINING_FAMILIES, sample
+
+    refs = training_references(_tag(key, "references"), count)
+
+    def peaks(ref):
+        times = jnp.linspace(0.0, 2 * jnp.pi / ref.time_scale, 512)
+        s = jax.vmap(sample, in_axes=(None, 0))(ref, times)
+        return jnp.stack([jnp.max(s.v), jnp.max(jnp.abs(s.w)), jnp.max(jnp.abs(s.w) / s.v)])
+
+    p = np.asarray(jax.jit(jax.vmap(peaks))(refs))
+    counts = np.bincount(np.asarray(refs.params["family"]), minlength=len(TRAINING_FAMILIES))
+    families = ", ".join(f"{f} {c}" for f, c in zip(TRAINING_FAMILIES, counts, strict=True))
+    return (
+        f"{count} training references ({families}): peak speed {p[:, 0].min():.3f}-"
+        f"{p[:, 0].max():.3f} m/s (median {np.median(p[:, 0]):.3f}), peak |w| "
+        f"{p[:, 1].min():.3f}-{p[:, 1].max():.3f} rad/s, peak curvature "
+        f"{p[:, 2].min():.2f}-{p[:, 2].max():.2f} 1/m"
+    )
+
+
+def search_table(results: list[SearchResult]) -> str:
+    """The Markdown table of docs/TUNING.md (final-stage values)."""
+    lines = [
+        "| controller | grid points | best gains | mean RMSE (m) | steady RMSE (m) "
+        "| lost robots | shipped defaults: RMSE, lost | best on a grid edge | time (s) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        b = int(np.argmin(r.scores))
+        edges = ", ".join(grid_edges(r.name, r.best)) or "none"
+        lines.append(
+            f"| {r.name} | {len(r.points)} | {_fmt_point(r.best)} | {r.best_score:.4f} "
+            f"| {r.steady[b]:.4f} | {r.lost[b]} | {r.default_score:.4f}, {r.default_lost} "
+            f"| {edges} | {r.seconds:.0f} |"
         )
+    return "\n".join(lines)
+
+
+def finalist_table(results: list[SearchResult]) -> str:
+    """Every finalist: screening and final score (how flat the optimum is)."""
+    lines = [
+        "| controller | gains | screening RMSE (m) | final RMSE (m) | lost robots |",
+        "|---|---|---|---|---|",
+    ]
+    for r in results:
+        for j in np.argsort(r.scores, kind="stable"):
+            i = r.finalists[j]
+            lines.append(
+                f"| {r.name} | {_fmt_point(r.points[i])} | {r.screen_scores[i]:.4f} "
+                f"| {r.scores[j]:.4f} | {r.lost[j]} |"
+            )
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------
+# Check on the evaluation cells
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class CheckRow:
+    """One controller on one feasible evaluation cell: per-robot arrays."""
+
+    controller: str
+    reference: str
+    scenario: str
+    rmse: np.ndarray
+    steady: np.ndarray
+    diverged: np.ndarray
+
+    def lost(self, threshold: float = LOST_THRESHOLD) -> int:
+        """Robots that diverged or whose steady-state RMSE exceeds ``threshold``."""
+        return int(np.sum(self.diverged | ~(self.steady <= threshold)))
+
+
+def check(
+    controllers: Sequence[str] = ("kanayama", "smc", "lqr"),
+    robots: int = 1024,
+    duration: float = 60.0,
+    seed: int = 0,
+    scenarios: Sequence[str] = ("nominal", "noise"),
+    references: Sequence[str] = ("circle", "figure_eight"),
+    robot: RobotParams | None = None,
+) -> list[CheckRow]:
+    """The registry's default ``controllers`` on the feasible evaluation cells, with
+    ``evaluation.sweep``'s keys and scenario handling (the same draws as ``evaluate.py
+    --seed SEED --robots ROBOTS --scenarios SCENARIOS``)."""
+    validate_names("controllers", controllers, tuple(REGISTRY))
+    validate_names("scenarios", scenarios, dist.SCENARIOS)
+    if not isinstance(robots, int) or robots < 1:
+        raise ValueError(f"robots must be a positive integer, got {robots}.")
+    if not (math.isfinite(duration) and duration > metrics.TRANSIENT):
+        raise ValueError(
+            f"duration must be a number of seconds above the {metrics.TRANSIENT:g} s transient "
+            f"that the steady-state RMSE leaves out, got {duration}."
+        )
+    robot = RobotParams() if robot is None else robot
+    chosen = [dist.scenario(s) for s in scenarios]
+    template = dist.union_flags(chosen)
+    rows = []
+    for name in controllers:
+        controller = REGISTRY[name]()
+        for rname in references:
+            reference = reference_variant(rname, "feasible", robot)
+            for sc in chosen:
+                rollout = simulate(
+                    controller,
+                    reference,
+                    duration=duration,
+                    plant="dynamic",
+                    scenario=dist.as_superset(sc, template),
+                    robots=robots,
+                    key=cell_key(seed, rname, "feasible", sc.name),
+                    robot=robot,
+                )
+                s = metrics.summarize(rollout)
+                rows.append(
+                    CheckRow(
+                        name,
+                        rname,
+                        sc.name,
+                        np.asarray(s["rmse"]),
+                        np.asarray(s["steady_rmse"]),
+                        np.asarray(s["diverged"]),
+                    )
+                )
+    return rows
+
+
+def check_table(rows: list[CheckRow], threshold: float = LOST_THRESHOLD) -> str:
+    """Per cell and controller: mean RMSE, mean and max steady-state RMSE, lost robots,
+    and the ratio of the mean RMSE to the best other controller's in that cell."""
+    lines = [
+        "| reference | scenario | controller | RMSE (m) | steady RMSE (m) | max steady (m) "
+        f"| lost (> {threshold * 1000:g} mm) | RMSE / best other |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    cells: dict[tuple[str, str], list[CheckRow]] = {}
+    for row in rows:
+        cells.setdefault((row.reference, row.scenario), []).append(row)
+    for (rname, scenario), group in cells.items():
+        means = {r.controller: float(np.mean(r.rmse[~r.diverged])) for r in group}
+        for r in group:
+            others = [m for c, m in means.items() if c != r.controller]
+            ratio = f"{means[r.controller] / min(others):.3f}" if others else "-"
+            ok = ~r.diverged
+            lines.append(
+                f"| {rname} | {scenario} | {r.controller} | {means[r.controller]:.4f} "
+                f"| {np.mean(r.steady[ok]):.4f} | {np.max(r.steady[ok]):.4f} "
+                f"| {r.lost(threshold)} of {r.rmse.size} | {ratio} |"
+            )
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class SearchConfig:
+    """Grid search of the fixed-gain baselines on the training references."""
+
+    controllers: tuple[str, ...] = ("kanayama", "smc", "lqr")
+    """Controllers to tune (keys of jaxtrack.tuning.GRIDS)."""
+    robots_per_point: int = 128
+    """Robots per finalist in the final stage, each on its own training reference, offset
+    and noise draw."""
+    screen_robots: int = 24
+    """Robots per grid point in the screening stage (other draws than the final's)."""
+    finalists: int = 6
+    """Best screened points scored again in the final stage."""
+    duration: float = 30.0
+    """Episode length in seconds (above the 10 s transient of the steady-state RMSE)."""
+    seed: int = 0
+    """Root seed of the references, offsets and disturbance draws."""
+    scenarios: tuple[str, ...] = ("nominal", "noise")
+    """Disturbance scenarios the score averages over."""
+
+
+@dataclass
+class CheckConfig:
+    """The default gains on the feasible evaluation cells, with the evaluation's keys."""
+
+    controllers: tuple[str, ...] = ("kanayama", "smc", "lqr")
+    """Controllers to check (registry names)."""
+    robots: int = 1024
+    """Robots per cell."""
+    duration: float = 60.0
+    """Episode length in seconds (the evaluation's)."""
+    seed: int = 0
+    """The evaluation's root seed."""
+    scenarios: tuple[str, ...] = ("nominal", "noise")
+    """Disturbance scenarios."""
+    threshold: float = LOST_THRESHOLD
+    """Steady-state RMSE (m) above which a robot counts as lost."""
+
+
+def _split(values: Sequence[str]) -> list[str]:
+    return [v for value in values for v in value.split(",") if v]
+
+
+def run_search(config: SearchConfig) -> str:
+    """Run the search of ``config`` and return its report (Markdown)."""
+    names = _split(config.controllers)
+    scenarios = _split(config.scenarios)
+    _validate_search(names, config.robots_per_point, config.duration, scenarios)
+    start = time.perf_counter()
+    results = [
+        search(
+            n,
+            config.robots_per_point,
+            config.duration,
+            scenarios,
+            config.seed,
+            config.screen_robots,
+            config.finalists,
+        )
+        for n in names
+    ]
+    key = _tag(jax.random.key(config.seed), "final")
+    parts = [
+        "Final stage: " + describe_training(key, config.robots_per_point),
+        search_table(results),
+        finalist_table(results),
+        f"total wall time {time.perf_counter() - start:.0f} s",
+    ]
+    return "\n\n".join(parts)
+
+
+def run_check(config: CheckConfig) -> str:
+    """Run the check of ``config`` and return its table (Markdown)."""
+    if not (math.isfinite(config.threshold) and config.threshold > 0):
+        raise ValueError(f"threshold must be a positive number of metres, got {config.threshold}.")
+    rows = check(
+        _split(config.controllers),
+        config.robots,
+        config.duration,
+        config.seed,
+        _split(config.scenarios),
+    )
+    return check_table(rows, config.threshold)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m jaxtrack.tuning {search,check} [options]``."""
+    config = tyro.cli(
+        Annotated[SearchConfig, tyro.conf.subcommand("search")]
+        | Annotated[CheckConfig, tyro.conf.subcommand("check")],
+        args=argv,
+        default=SearchConfig(),
+        prog="python -m jaxtrack.tuning",
+        description=__doc__.split("\n\n")[0],
+    )
+    try:
+        text = run_search(config) if isinstance(config, SearchConfig) else run_check(config)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print(text)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

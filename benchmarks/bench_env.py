@@ -22,6 +22,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxtrack import references
 from jaxtrack.controllers import smc
@@ -83,15 +84,19 @@ def latency(config: EnvConfig, calls: int) -> dict[str, list[float]]:
     actor = Actor(hidden_sizes=(256, 256), action_size=env.action_size)
     params = actor.init(jax.random.key(0), jnp.zeros((env.observation_size,)))
     controller = policy_controller(env.structure, actor.apply, params, config)
-    ref_fn = references.feasible_variant(references.circle())
+    circle = references.feasible_variant(references.circle())
+    # The reference samples and measurements come in as host (NumPy) data, as from a
+    # robot's sensors; computing them is not part of the cycle.
+    times_s = jnp.arange(calls + 10, dtype=jnp.float32) * config.robot_params().ts
+    refs = jax.device_get(jax.jit(jax.vmap(references.sample, (None, 0)))(circle, times_s))
     apply = jax.jit(controller.apply)
     state = controller.init(jax.random.key(0))
-    measurement = Measurement(pose=jnp.array([2.0, 0.05, 1.6]), velocity=jnp.array([0.2, 0.1]))
+    pose, velocity = np.array([2.0, 0.05, 1.6], np.float32), np.array([0.2, 0.1], np.float32)
     times: dict[str, list[float]] = {"decision": [], "held": []}
     for k in range(calls + 10):
-        ref = references.sample(ref_fn, jnp.float32(k * 0.01))
+        ref = jax.tree_util.tree_map(lambda x, k=k: x[k], refs)
         t0 = time.perf_counter()
-        u, state = apply(state, measurement, ref)
+        u, state = apply(state, Measurement(pose=pose, velocity=velocity), ref)
         jax.block_until_ready(u)
         if k >= 10:  # the first calls compile
             kind = "decision" if k % config.decision_interval == 0 else "held"

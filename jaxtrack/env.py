@@ -64,6 +64,12 @@ class EnvConfig:
     """Control samples per agent decision (10 x Ts = 0.1 s)."""
     episode_seconds: float = 30.0
     """Episode length (s); the end is a truncation."""
+    reference_pool: int = 4096
+    """Training references drawn once, at construction, from ``reference_seed``; each
+    episode picks one from its reset key. 0: a fresh ``training_reference`` draw at every
+    reset (a draw costs about as much as 16 environment steps; docs/HYBRID.md, "Speed")."""
+    reference_seed: int = 0
+    """Seed of the reference pool."""
     offset_radius: float = 0.4
     """Initial position offset: uniform in a disc of this radius (m) around the start."""
     heading_offset: float = 0.4
@@ -109,6 +115,10 @@ class EnvConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+        for name in ("reference_pool", "reference_seed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name} must be an integer >= 0, got {value!r}.")
         positive = ("episode_seconds", "max_position_error", "integral_clip")
         non_negative = (
             "offset_radius",
@@ -300,6 +310,13 @@ class TrackingEnv:
         weights = np.asarray(self.config.scenario_weights, np.float64)
         self.scenario_probabilities = jnp.asarray(weights / weights.sum(), jnp.float32)
         self.episode_decisions = self.config.episode_decisions
+        self.reference_pool = None
+        if self.config.reference_pool:
+            keys = jax.random.split(
+                jax.random.key(self.config.reference_seed), self.config.reference_pool
+            )
+            draw = jax.jit(jax.vmap(lambda k: training_reference(k, self.robot)))
+            self.reference_pool = draw(keys)
 
     # -- helpers ----------------------------------------------------------------------
     def _reference_at(self, reference: Reference, robot_state: RobotState):
@@ -322,7 +339,11 @@ class TrackingEnv:
         dtheta)``, scenario and the robot key of ``rollout.init_robot`` (its disturbance
         draws), so the same episode can be re-run with ``rollout.simulate``."""
         k_ref, k_offset, k_scenario, k_robot = jax.random.split(key, 4)
-        reference = training_reference(k_ref, self.robot)
+        if self.reference_pool is None:
+            reference = training_reference(k_ref, self.robot)
+        else:
+            index = jax.random.randint(k_ref, (), 0, self.config.reference_pool)
+            reference = jax.tree_util.tree_map(lambda x: x[index], self.reference_pool)
         offset = random_offsets(
             k_offset, 1, radius=self.config.offset_radius, heading=self.config.heading_offset
         )[0]

@@ -15,7 +15,9 @@ from jaxtrack.rl import check_environment
 from jaxtrack.rl.networks import Actor
 
 #: Every component of every scenario on, short episodes: small, fixed shapes.
-CONFIG = EnvConfig(episode_seconds=1.0, scenario_weights=(0.0, 0.0, 0.0, 0.0, 1.0))
+CONFIG = EnvConfig(
+    episode_seconds=1.0, scenario_weights=(0.0, 0.0, 0.0, 0.0, 1.0), reference_pool=64
+)
 
 
 @pytest.fixture(scope="module")
@@ -137,11 +139,35 @@ def test_divergence_terminates_with_the_penalty():
         ({"scenario_weights": (1.0, 1.0)}, "scenario_weights must be 5 finite numbers"),
         ({"episode_seconds": 0.01}, "shorter than one decision interval"),
         ({"divergence_penalty": -1.0}, "divergence_penalty must be None or a finite number"),
+        ({"reference_pool": -1}, "reference_pool must be an integer >= 0"),
     ],
 )
 def test_bad_config_is_one_sentence(change, message):
     with pytest.raises(ValueError, match=message):
         EnvConfig(**change)
+
+
+def test_config_round_trips_through_json():
+    import json
+
+    config = dataclasses.replace(CONFIG, divergence_penalty=3.0)
+    assert EnvConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
+    assert EnvConfig().penalty == pytest.approx(125.0 * 1.0**2 / 0.01)
+
+
+def test_episodes_draw_from_the_pool_or_afresh(env):
+    """Each reset key picks a pool reference (different keys, different references);
+    with ``reference_pool=0`` each reset draws ``training_reference`` itself."""
+    picks = [env.episode_draws(jax.random.key(i))[0].params["size"] for i in range(8)]
+    assert len({float(p) for p in picks}) > 4
+    pool = {float(x) for x in np.asarray(env.reference_pool.params["size"])}
+    assert {float(p) for p in picks} <= pool
+    fresh = TrackingEnv(dataclasses.replace(CONFIG, reference_pool=0), "td3")
+    key = jax.random.key(2)
+    reference = fresh.episode_draws(key)[0]
+    k_ref = jax.random.split(key, 4)[0]
+    expected = jt.references.training_reference(k_ref, fresh.robot)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, reference.params, expected.params)
 
 
 def test_unknown_structure():

@@ -76,11 +76,11 @@ class EnvConfig:
     """Initial heading offset: uniform in +- this (rad)."""
     scenario_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0)
     """Relative frequency of nominal, force, params, noise, combined episodes."""
-    heading_weight: float = 0.125
+    heading_weight: float = 0.1
     """c in |e|^2 = e1^2 + e2^2 + c e3^2 (m^2/rad^2), the norm of eq. 15."""
-    error_weight: float = 125.0
+    error_weight: float = 120.0
     """a1 of eq. 15, on the interval mean of |e|^2 (1/m^2)."""
-    rate_weight: float = 2.0
+    rate_weight: float = 1.5
     """a2, on the interval mean of |de|^2 (s^2/m^2)."""
     integral_weight: float = 0.0
     """a3, on the integral of |e|^2 over the interval (1/(m^2 s))."""

@@ -152,7 +152,10 @@ def test_config_round_trips_through_json():
 
     config = dataclasses.replace(CONFIG, divergence_penalty=3.0)
     assert EnvConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
-    assert EnvConfig().penalty == pytest.approx(125.0 * 1.0**2 / 0.01)
+    default = EnvConfig()
+    assert default.penalty == pytest.approx(
+        default.error_weight * default.max_position_error**2 / 0.01
+    )
 
 
 def test_episodes_draw_from_the_pool_or_afresh(env):
@@ -210,8 +213,7 @@ def test_env_and_policy_controller_give_the_same_trajectory(env):
 
 def test_short_training_raises_the_return():
     """6400 transitions of TD3 on the ``td3`` structure (direct (v, w)) beat its initial
-    random actor by over 10 % on the same evaluation episodes (fixed seeds; measured
-    -127.9 before, -109.8 after)."""
+    random actor by over 10 % on the same evaluation episodes (fixed seeds)."""
     config = dataclasses.replace(CONFIG, scenario_weights=(1.0, 0.0, 0.0, 0.0, 0.0))
     env = TrackingEnv(config, "td3")
     td3 = jt.rl.TD3Config(

@@ -99,11 +99,11 @@ def hybrid_command(
 #: Centre gains of ``hybrid-fixed`` (the zero action of the learned ``hybrid`` structure):
 #: the best point of ``python -m jaxtrack.tuning hybrid-fixed`` (docs/HYBRID.md).
 DEFAULT_GAINS = {
-    "kp": (8.0, 8.0, 4.0),
+    "kp": (4.0, 32.0, 8.0),
     "kd": (0.0, 0.0, 0.0),
     "lam": (2.0, 1.0),
     "eta": (0.0, 2.0),
-    "logits": (0.0, 0.0, 2.0),
+    "logits": (0.0, 2.0, 0.0),
 }
 #: Boundary layer of the hybrid's SMC, the tuned ``smc()`` default (docs/TUNING.md).
 DEFAULT_PHI = (0.2, 0.2)

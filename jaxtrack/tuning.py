@@ -66,8 +66,8 @@ GRIDS: dict[str, dict[str, tuple[tuple[float, ...], ...]]] = {
     # hybrid-fixed: the PD gains and the fusion logits; lam, eta stay the tuned SMC's
     # (each new pair re-trains the NNFZ offline) and only logit differences matter.
     "hybrid-fixed": {
-        "kp": ((2.0, 4.0, 8.0), (8.0, 16.0, 32.0), (4.0, 8.0, 16.0)),
-        "logits": ((0.0,), (0.0, 2.0, 4.0), (0.0, 2.0, 4.0)),
+        "kp": ((2.0, 4.0, 8.0), (16.0, 32.0, 64.0), (4.0, 8.0, 16.0)),
+        "logits": ((0.0,), (0.0, 2.0), (0.0, 2.0)),
     },
 }
 #: Grid edges that are physical limits, not search limits: ``(controller, argument,

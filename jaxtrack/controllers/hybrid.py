@@ -97,7 +97,8 @@ def hybrid_command(
 
 
 #: Centre gains of ``hybrid-fixed`` (the zero action of the learned ``hybrid`` structure):
-#: the best point of ``python -m jaxtrack.tuning hybrid-fixed`` (docs/HYBRID.md).
+#: the best point of ``python -m jaxtrack.tuning search --controllers hybrid-fixed``
+#: (docs/HYBRID.md, "hybrid-fixed: the zero action, tuned").
 DEFAULT_GAINS = {
     "kp": (4.0, 32.0, 8.0),
     "kd": (0.0, 0.0, 0.0),

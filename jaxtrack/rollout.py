@@ -1,4 +1,5 @@
-"""Closed-loop simulation: ``lax.scan`` over time, ``vmap`` over robots (SPEC §1, §11).
+"""Closed-loop simulation: ``lax.scan`` over time, ``vmap`` over robots (docs/DESIGN.md,
+"Conventions" and "Scale").
 
 One control sample at time ``t_k = k Ts``:
 
@@ -10,7 +11,8 @@ One control sample at time ``t_k = k Ts``:
 5. the plant advances one sample (kinematic, or dynamic under the scenario's load).
 
 A robot whose state becomes NaN or infinite is flagged in ``Rollout.diverged``; the
-metrics and mean curves leave it out, so it cannot poison the averages (SPEC §12).
+metrics and mean curves leave it out, so it cannot poison the averages (docs/DESIGN.md,
+"Bad input and NaN handling").
 """
 
 from __future__ import annotations
@@ -46,8 +48,9 @@ Array = jax.Array
 
 PLANTS = ("kinematic", "dynamic")
 
-#: Evaluation initial conditions (SPEC §9): position uniform in a disc of this radius
-#: around the reference's start (m) and heading offset uniform in +- this (rad).
+#: Evaluation initial conditions (docs/DESIGN.md, "Metrics"): position uniform in a disc
+#: of this radius around the reference's start (m) and heading offset uniform in +- this
+#: (rad).
 OFFSET_RADIUS = 0.3
 HEADING_OFFSET = 0.3
 
@@ -89,7 +92,7 @@ class Rollout(Step):
 
     @property
     def position_error(self) -> Array:
-        """``e_p = |(x_d - x, y_d - y)|`` per robot and step (SPEC §9)."""
+        """``e_p = |(x_d - x, y_d - y)|`` per robot and step (docs/DESIGN.md, "Metrics")."""
         return jnp.linalg.norm(self.reference[..., :2] - self.pose[..., :2], axis=-1)
 
 
@@ -104,7 +107,8 @@ def initial_pose(reference: Reference, offset: Array) -> Array:
 def random_offsets(
     key: Array, robots: int, radius: float = OFFSET_RADIUS, heading: float = HEADING_OFFSET
 ) -> Array:
-    """SPEC §9 initial offsets: uniform in a disc of ``radius`` and in ``+-heading``."""
+    """The evaluation's initial offsets (docs/DESIGN.md, "Metrics"): uniform in a disc of
+    ``radius`` and in ``+-heading``."""
     k_r, k_a, k_h = jax.random.split(key, 3)
     r = radius * jnp.sqrt(jax.random.uniform(k_r, (robots,)))
     angle = jax.random.uniform(k_a, (robots,), minval=-jnp.pi, maxval=jnp.pi)
@@ -245,7 +249,8 @@ def run_batch(
 
 
 def shard_robots(tree: Any, robots: int) -> Any:
-    """Place the leading (robot) axis of every leaf across all local devices (SPEC §11).
+    """Place the leading (robot) axis of every leaf across all local devices
+    (docs/DESIGN.md, "Scale").
 
     With one device, or a robot count the devices do not divide, the tree is returned
     as it is. The rollout is data-parallel over robots, so ``jit`` partitions it without
@@ -285,7 +290,7 @@ def simulate(
 
     ``initial_offset`` is the start pose minus the reference's start pose in the world
     frame: ``(dx, dy, dtheta)`` for every robot, an array ``(robots, 3)``, or ``None`` for
-    SPEC §9's random draws (disc of 0.3 m, +-0.3 rad) from ``key``. Each robot draws its
+    the evaluation's random draws (disc of 0.3 m, +-0.3 rad) from ``key``. Each robot draws its
     own disturbances from ``key``; the same key gives the same draws whatever the
     controller (paired comparisons) and bitwise-identical results.
 

@@ -6,6 +6,7 @@ from jaxtrack.controllers import registry
 from jaxtrack.controllers.anfis import nnfz
 from jaxtrack.controllers.base import Controller
 from jaxtrack.controllers.fusion import fuse, fusion_weights
+from jaxtrack.controllers.hybrid import hybrid_fixed
 from jaxtrack.controllers.kanayama import kanayama
 from jaxtrack.controllers.lqr import lqr
 from jaxtrack.controllers.pd import pd
@@ -20,6 +21,7 @@ __all__ = [
     "REGISTRY",
     "fuse",
     "fusion_weights",
+    "hybrid_fixed",
     "kanayama",
     "lqr",
     "nnfz",

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 from jaxtrack.controllers.anfis import nnfz
 from jaxtrack.controllers.base import Controller
+from jaxtrack.controllers.hybrid import hybrid_fixed
 from jaxtrack.controllers.kanayama import kanayama
 from jaxtrack.controllers.lqr import lqr
 from jaxtrack.controllers.pd import pd
@@ -39,6 +40,9 @@ ENTRIES: dict[str, Entry] = {
     "lqr": Entry(lqr, None, "discrete LQR scheduled on (v_d, w_d)"),
     "nnfz": Entry(nnfz, "NNFZ", "the ANFIS, pre-trained on the SMC, adapting online (eq. 18-24)"),
     "pd": Entry(pd, None, "the TD3 layer's PD law u_TD3 at fixed gains (eq. 14)"),
+    "hybrid-fixed": Entry(
+        hybrid_fixed, None, "the hybrid's zero action: PD, NNFZ and SMC fused at fixed weights"
+    ),
     "td3": Entry(None, "TD3", "a trained run: the agent commands (v, w) directly"),
     "lqr-rl": Entry(None, "LQR+RL", "a trained run: the scheduled LQR plus a learned residual"),
     "hybrid": Entry(None, "Hybrid", "a trained run: the TD3-NNFZ-SMC hierarchy (eq. 31-32)"),

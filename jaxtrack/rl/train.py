@@ -15,7 +15,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -200,6 +200,8 @@ class Trainer:
         resume: bool = False,
         progress: bool = True,
         callback: Callable[[TrainState, dict[str, float]], bool | None] | None = None,
+        extra_metrics: Callable[[TrainState, dict[str, float]], dict[str, float]] | None = None,
+        extra_fields: Sequence[str] = (),
     ) -> TrainState:
         """Run all ``config.num_chunks`` chunks and return the final :class:`TrainState`.
 
@@ -209,9 +211,13 @@ class Trainer:
         bit for bit) or starts afresh if there is none; without it an existing run in
         ``run_dir`` is an error. ``callback(state, row)`` runs after every chunk; if it
         returns True, training stops early (``state`` is valid only during the call: its
-        buffers are donated to the next chunk).
+        buffers are donated to the next chunk). ``extra_metrics(state, row)`` runs before
+        the row is written and returns more columns for it (names in ``extra_fields``,
+        appended to ``metrics.csv``'s columns; a chunk may leave them out, e.g. a validation
+        every few chunks) and for the progress bar.
         """
         cfg = self.config
+        fields = METRIC_FIELDS + tuple(extra_fields)
         state = self.init(key)
         start_chunk = 0
         wall_offset = 0.0
@@ -236,7 +242,7 @@ class Trainer:
                     raise ValueError(
                         f"checkpoint step {start_chunk} holds chunk {int(state.chunk)}."
                     )
-            wall_offset = _rewrite_metrics(metrics_path, start_chunk)
+            wall_offset = _rewrite_metrics(metrics_path, start_chunk, fields)
             (run / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
 
         bar = tqdm(
@@ -264,8 +270,10 @@ class Trainer:
                     "actor_loss": float(m.actor_loss),
                     "mean_q": float(m.mean_q),
                 }
+                extra = extra_metrics(state, row) if extra_metrics is not None else {}
+                row.update(extra)
                 if metrics_path is not None:
-                    _append_metrics(metrics_path, row)
+                    _append_metrics(metrics_path, row, fields)
                 last = chunk + 1 == cfg.num_chunks
                 if ckpt is not None and ((chunk + 1) % cfg.checkpoint_every == 0 or last):
                     ckpt.save(chunk + 1, state)
@@ -274,6 +282,7 @@ class Trainer:
                 bar.set_postfix(
                     steps_per_s=f"{row['env_steps_per_s']:.0f}",
                     ret="n/a" if math.isnan(ret) else f"{ret:.1f}",
+                    **{k: f"{v:.4g}" for k, v in extra.items()},
                 )
                 if callback is not None and callback(state, row):
                     break
@@ -288,7 +297,7 @@ class Trainer:
         return self.train(key, progress=False)
 
 
-def _rewrite_metrics(path: Path, keep_chunks: int) -> float:
+def _rewrite_metrics(path: Path, keep_chunks: int, fields: Sequence[str] = METRIC_FIELDS) -> float:
     """Keep the rows of the first ``keep_chunks`` chunks; return the last kept wall time."""
     rows: list[dict[str, str]] = []
     if path.exists():
@@ -296,16 +305,18 @@ def _rewrite_metrics(path: Path, keep_chunks: int) -> float:
             rows = [r for r in csv.DictReader(f) if int(r["chunk"]) <= keep_chunks]
     tmp = path.with_suffix(".csv.tmp")
     with open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=METRIC_FIELDS)
+        writer = csv.DictWriter(f, fieldnames=fields, restval="", extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
     os.replace(tmp, path)
     return float(rows[-1]["wall_s"]) if rows else 0.0
 
 
-def _append_metrics(path: Path, row: dict[str, float]) -> None:
+def _append_metrics(
+    path: Path, row: dict[str, float], fields: Sequence[str] = METRIC_FIELDS
+) -> None:
     with open(path, "a", newline="") as f:
-        csv.DictWriter(f, fieldnames=METRIC_FIELDS).writerow(row)
+        csv.DictWriter(f, fieldnames=fields, restval="").writerow(row)
 
 
 def make_train(config: TD3Config, env: Any) -> Trainer:

@@ -30,7 +30,8 @@ class EvaluateConfig:
     """Command-line options of ``evaluate.py``. Lists take space- or comma-separated names."""
 
     controllers: tuple[str, ...] = ("kanayama", "smc", "lqr", "nnfz")
-    """Controllers to evaluate (registry names; see jaxtrack.controllers.REGISTRY)."""
+    """Controllers to evaluate: registry names (jaxtrack.controllers.REGISTRY) or run
+    directories of train.py (e.g. runs/hybrid-seed0)."""
     references: tuple[str, ...] = ("circle", "figure_eight")
     """Evaluation references: circle (eq. 41), figure_eight (eq. 42)."""
     variants: tuple[str, ...] = ("paper", "feasible")
@@ -108,11 +109,21 @@ def write_atomic(path: Path, text: str) -> None:
     os.replace(f.name, path)
 
 
+def is_run(name: str) -> bool:
+    """A controller name that is an existing directory is a training run (train.py)."""
+    return Path(name).is_dir()
+
+
 def build_controllers(names: list[str], gains: dict[str, dict]):
-    from jaxtrack.controllers import REGISTRY
+    from jaxtrack.controllers import REGISTRY, policy
 
     built = {}
     for name in names:
+        if is_run(name):
+            if name in gains:
+                raise ValueError(f"{name} is a trained run; its gains cannot be overridden.")
+            built[name] = policy(name)
+            continue
         try:
             built[name] = REGISTRY[name](**gains.get(name, {}))
         except TypeError as error:
@@ -128,7 +139,9 @@ def run(config: EvaluateConfig) -> int:
     controllers = split_names(config.controllers)
     references, variants = split_names(config.references), split_names(config.variants)
     scenarios = split_names(config.scenarios)
-    evaluation.validate_names("controllers", controllers, tuple(REGISTRY))
+    named = [c for c in controllers if not is_run(c)]  # the rest are run directories
+    if named or not controllers:
+        evaluation.validate_names("controllers", named, tuple(REGISTRY))
     evaluation.validate_names("references", references, tuple(evaluation.REFERENCES))
     evaluation.validate_names("variants", variants, evaluation.VARIANTS)
     evaluation.validate_names("scenarios", scenarios, SCENARIOS)

@@ -9,6 +9,14 @@ from jaxtrack.controllers.lqr import lqr
 from jaxtrack.controllers.pd import pd
 from jaxtrack.controllers.smc import smc
 
+
+def policy(run_dir):
+    """A run of train.py as a :class:`Controller` (:func:`jaxtrack.training.policy`)."""
+    from jaxtrack.training import policy as load
+
+    return load(run_dir)
+
+
 #: Controllers that ``evaluate.py`` can build by name, with their documented defaults.
 REGISTRY = {"kanayama": kanayama, "smc": smc, "lqr": lqr, "nnfz": nnfz}
 
@@ -21,5 +29,6 @@ __all__ = [
     "lqr",
     "nnfz",
     "pd",
+    "policy",
     "smc",
 ]

@@ -1,0 +1,736 @@
+"""Training runs of the learned controllers: ``train(config)`` behind ``train.py``.
+
+One run trains one policy structure (``hybrid``, ``td3`` or ``lqr-rl``, docs/HYBRID.md)
+with the TD3 engine of :mod:`jaxtrack.rl` on the tracking environment of
+:mod:`jaxtrack.env` and writes, into its run directory (docs/RL.md for the engine's
+files)::
+
+    train_config.json   the resolved TrainConfig (what --resume and load_run check)
+    config.json         the engine's TD3Config
+    metrics.csv         one row per chunk (the engine's columns) plus the validation
+                        RMSE on fixed TRAINING references every few chunks
+    checkpoints/        the engine's orbax checkpoints (exact resume)
+    learning_curve.png  return and validation RMSE against environment steps
+    summary.json        final metrics, timings and the paired comparison with baselines
+
+The validation references are draws of :func:`jaxtrack.references.training_reference`
+from a fixed key, never the evaluation circle or figure-eight. The final comparison
+runs the trained policy and the tuned baselines on the evaluation cells of
+``evaluate.py`` (feasible circle and figure-eight, nominal and noise) with the same
+paired draws (:func:`jaxtrack.evaluation.cell_key`) and reports per-robot RMSE ratios.
+
+A finished (or interrupted) run is a controller: :func:`load_run` returns its config and
+actor parameters from the newest valid checkpoint and :func:`policy` the
+:class:`~jaxtrack.controllers.base.Controller`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+import zlib
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxtrack.env import EnvConfig, TrackingEnv
+from jaxtrack.rl import CorruptCheckpointError, TD3Config, Trainer, make_train
+from jaxtrack.rl.checkpoint import Checkpointer
+
+#: Files of a run directory written by :func:`train` (``train_config.json`` marks a run).
+RUN_FILE = "train_config.json"
+SUMMARY_FILE = "summary.json"
+CURVE_FILE = "learning_curve.png"
+#: Columns added to the engine's metrics.csv: mean and per-scenario validation RMSE (m).
+VALIDATION_FIELDS = ("val_rmse", "val_rmse_nominal", "val_rmse_noise")
+#: Scenarios of the validation rollouts (each on every validation reference).
+VALIDATION_SCENARIOS = ("nominal", "noise")
+#: Root of the validation draws: fixed, independent of the training seed, so runs of
+#: different seeds are validated on the same references and offsets.
+VALIDATION_KEY_TAG = "jaxtrack.training/validation"
+#: Cells of the final comparison: (reference, scenario), feasible variant (evaluate.py).
+COMPARISON_REFERENCES = ("circle", "figure_eight")
+COMPARISON_SCENARIOS = ("nominal", "noise")
+#: Fields of TrainConfig that say how to run, not what is trained: they may differ
+#: between a run and its --resume.
+RUNTIME_FIELDS = ("out", "resume", "overwrite", "progress", "final_evaluation")
+
+#: TD3 defaults for this project's 2-core CPU (docs/HYBRID.md, "Training"): a run of
+#: ``python train.py --num-envs 512`` finishes in at most 10 minutes wall, compilation
+#: and the final comparison included. ``num_envs`` and ``total_steps`` are placeholders:
+#: TrainConfig's own fields replace them.
+DEFAULT_TD3 = TD3Config(
+    num_envs=1,
+    total_steps=10**12,
+    batch_size=256,
+    buffer_size=200_000,
+    learning_starts=20_480,
+    hidden_sizes=(64, 64),
+    updates_per_step=4,
+    steps_per_chunk=20,
+    checkpoint_every=5,
+    keep_checkpoints=2,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything one training run needs (``train.py``'s options).
+
+    Validate with :func:`check_config` (``train`` does): construction never raises, so
+    that the command line reports bad values as one ``error:`` sentence.
+    """
+
+    controller: str = "hybrid"
+    """Policy structure to train: hybrid, td3 or lqr-rl (docs/HYBRID.md)."""
+    seed: int = 0
+    """Root seed of the run (networks, exploration, episode draws)."""
+    num_envs: int = 512
+    """Robots (environments) simulated in parallel, each an independent episode."""
+    total_steps: int = 1_024_000
+    """Environment steps (decision intervals, transitions) of the run, rounded up to
+    whole chunks of num_envs x td3.steps_per_chunk."""
+    out: Path | None = None
+    """Run directory (default: runs/<controller>-seed<seed>)."""
+    resume: bool = False
+    """Continue the run in --out from its newest valid checkpoint."""
+    overwrite: bool = False
+    """Replace the run in --out (only a training run, and only after validation)."""
+    validate_every: int = 5
+    """Validation RMSE every this many chunks (and after the last chunk)."""
+    validation_references: int = 16
+    """Fixed training-distribution references of the validation (one robot each)."""
+    validation_duration: float = 20.0
+    """Length of each validation rollout (s)."""
+    eval_robots: int = 256
+    """Robots per cell of the final comparison with the baselines."""
+    eval_duration: float = 60.0
+    """Episode length of the final comparison (s), as evaluate.py."""
+    eval_seed: int = 0
+    """Seed of the final comparison's paired draws (evaluate.py's --seed)."""
+    baselines: tuple[str, ...] = ("kanayama", "smc", "lqr", "nnfz", "hybrid-fixed")
+    """Registry controllers to compare with in the final comparison."""
+    final_evaluation: bool = True
+    """Run the final comparison with the baselines after training."""
+    progress: bool = True
+    """Show a progress bar."""
+    td3: TD3Config = DEFAULT_TD3
+    """TD3 hyper-parameters (docs/RL.md); num_envs and total_steps come from above."""
+    env: EnvConfig = EnvConfig()
+    """The tracking environment: decision interval, episode, reward weights,
+    randomisation (docs/HYBRID.md)."""
+
+    @property
+    def run_dir(self) -> Path:
+        """``out``, or ``runs/<controller>-seed<seed>``."""
+        return (
+            self.out
+            if self.out is not None
+            else Path("runs") / f"{self.controller}-seed{self.seed}"
+        )
+
+    def td3_config(self) -> TD3Config:
+        """The engine's config: ``td3`` with this config's ``num_envs`` and ``total_steps``."""
+        return dataclasses.replace(self.td3, num_envs=self.num_envs, total_steps=self.total_steps)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable dict (``train_config.json``)."""
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["out"] = None if self.out is None else str(self.out)
+        d["baselines"] = list(self.baselines)
+        d["td3"] = self.td3.to_dict()
+        d["env"] = self.env.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        """Inverse of :meth:`to_dict`."""
+        d = dict(d)
+        d["out"] = None if d.get("out") is None else Path(d["out"])
+        d["baselines"] = tuple(d["baselines"])
+        d["td3"] = TD3Config.from_dict(d["td3"])
+        d["env"] = EnvConfig.from_dict(d["env"])
+        return cls(**d)
+
+
+@dataclasses.dataclass
+class RunResult:
+    """What :func:`train` returns."""
+
+    run_dir: Path
+    """The run directory."""
+    config: TrainConfig
+    """The resolved configuration."""
+    actor_params: Any
+    """Parameters of the trained actor."""
+    summary: dict
+    """The content of summary.json."""
+
+    @property
+    def summary_path(self) -> Path:
+        return self.run_dir / SUMMARY_FILE
+
+
+@dataclasses.dataclass
+class LoadedRun:
+    """A run read back by :func:`load_run`."""
+
+    run_dir: Path
+    config: TrainConfig
+    actor_params: Any
+    step: int
+    """Chunks completed at the checkpoint that was loaded."""
+
+
+# --------------------------------------------------------------------------------------
+# Validation of the configuration and of the run directory
+# --------------------------------------------------------------------------------------
+
+
+def structures() -> tuple[str, ...]:
+    """Names of the policy structures (docs/HYBRID.md)."""
+    from jaxtrack.controllers.structures import STRUCTURES
+
+    return tuple(STRUCTURES)
+
+
+def _positive_int(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+
+
+def check_config(config: TrainConfig) -> TD3Config:
+    """Raise ``ValueError`` (one sentence) for a bad config; return the engine's config."""
+    if not isinstance(config, TrainConfig):
+        raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}.")
+    names = structures()
+    if config.controller not in names:
+        raise ValueError(
+            f"unknown controller {config.controller!r}; choose from {', '.join(names)}."
+        )
+    _positive_int("--num-envs", config.num_envs)
+    _positive_int("--total-steps", config.total_steps)
+    _positive_int("--validate-every", config.validate_every)
+    _positive_int("--validation-references", config.validation_references)
+    _positive_int("--eval-robots", config.eval_robots)
+    for name in ("validation_duration", "eval_duration"):
+        value = getattr(config, name)
+        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            flag = "--" + name.replace("_", "-")
+            raise ValueError(f"{flag} must be a positive number of seconds, got {value!r}.")
+    if config.resume and config.overwrite:
+        raise ValueError("--resume and --overwrite exclude each other; choose one.")
+    from jaxtrack.controllers import REGISTRY
+
+    for name in config.baselines:
+        if name not in REGISTRY:
+            raise ValueError(f"unknown baseline {name!r}; choose from {', '.join(REGISTRY)}.")
+    return config.td3_config()
+
+
+def _stored_config(run: Path) -> TrainConfig:
+    path = run / RUN_FILE
+    try:
+        return TrainConfig.from_dict(json.loads(path.read_text()))
+    except (OSError, ValueError, TypeError, KeyError) as e:
+        raise ValueError(f"{path} is not a readable training configuration ({e}).") from None
+
+
+def _config_diff(stored: TrainConfig, current: TrainConfig) -> list[str]:
+    a, b = stored.to_dict(), current.to_dict()
+    return [f"{k}: {a[k]!r} vs {b[k]!r}" for k in a if k not in RUNTIME_FIELDS and a[k] != b.get(k)]
+
+
+def _is_empty(path: Path) -> bool:
+    return not path.exists() or (path.is_dir() and not any(path.iterdir()))
+
+
+def check_run_dir(config: TrainConfig) -> Path:
+    """Check ``config.run_dir`` against resume/overwrite before any work (one sentence).
+
+    * a new or empty directory: a fresh run (``--resume`` is refused there);
+    * a run (it has train_config.json): continued with ``--resume`` (same configuration
+      only), replaced with ``--overwrite``, refused otherwise;
+    * anything else (a file, a directory of other files): refused, even with
+      ``--overwrite``, so that nothing a user wrote is deleted.
+    """
+    run = config.run_dir
+    if run.exists() and not run.is_dir():
+        raise ValueError(f"--out {run} is a file, not a run directory; choose a directory.")
+    is_run = (run / RUN_FILE).is_file()
+    if config.resume:
+        if _is_empty(run):
+            state = "missing" if not run.exists() else "empty"
+            raise ValueError(f"--resume needs an existing run, but {run} is {state}.")
+        if not is_run:
+            raise ValueError(f"--resume: {run} holds no training run (no {RUN_FILE}).")
+        diff = _config_diff(_stored_config(run), config)
+        if diff:
+            raise ValueError(
+                f"{run} holds a run with a different configuration ({'; '.join(diff)}); "
+                "resume it with the same options or choose another --out."
+            )
+        return run
+    if _is_empty(run):
+        return run
+    if not is_run:
+        raise ValueError(
+            f"{run} is not empty and holds no training run; choose a new or empty --out "
+            "(--overwrite replaces only training runs)."
+        )
+    if not config.overwrite:
+        raise ValueError(
+            f"{run} already holds a training run; pass --resume to continue it or "
+            "--overwrite to replace it."
+        )
+    return run
+
+
+# --------------------------------------------------------------------------------------
+# The environment and the policy controller of a structure
+# --------------------------------------------------------------------------------------
+
+
+def make_env(config: TrainConfig) -> TrackingEnv:
+    """The tracking environment of ``config.controller`` (jaxtrack.env)."""
+    return TrackingEnv(config.env, config.controller)
+
+
+def policy_from_params(config: TrainConfig, actor_params: Any) -> Any:
+    """The :class:`Controller` that runs ``actor_params`` as ``config.controller``."""
+    from jaxtrack.controllers.policy import policy_controller
+    from jaxtrack.rl.networks import actor_from_params
+
+    env = make_env(config)
+    actor = actor_from_params(actor_params, env.action_size)
+    return policy_controller(env.structure, actor.apply, actor_params, env.config)
+
+
+# --------------------------------------------------------------------------------------
+# Checkpoints
+# --------------------------------------------------------------------------------------
+
+
+def _template(trainer: Trainer, seed: int) -> Any:
+    return jax.eval_shape(trainer.init, jax.random.key_data(jax.random.key(seed)))
+
+
+def check_checkpoint_shapes(run: Path, trainer: Trainer, seed: int, controller: str) -> int:
+    """The newest checkpoint step; ``ValueError`` if there is none or its arrays do not fit
+    ``trainer`` (a checkpoint of another structure or robot configuration)."""
+    ckpt = Checkpointer(run, trainer.config)
+    try:
+        steps = ckpt.steps()
+        if not steps:
+            raise ValueError(
+                f"{run} holds no checkpoint (the run stopped before its first one); start "
+                "it again with --overwrite."
+            )
+        step = steps[-1]
+        try:
+            meta = ckpt.manager.item_metadata(step)["state"]
+        except Exception:  # unreadable: the engine's restore sets it aside and says so
+            return step
+        if meta is None:
+            return step
+        leaves = jax.tree_util.tree_leaves(_template(trainer, seed))
+        stored = {k: tuple(v.shape) for k, v in dict(meta).items() if hasattr(v, "shape")}
+        if len(stored) != len(leaves) or any(
+            stored.get(f"leaf_{i:05d}") != tuple(x.shape) for i, x in enumerate(leaves)
+        ):
+            raise ValueError(
+                f"checkpoint {ckpt.step_dir(step)} does not fit a {controller!r} run with "
+                "this configuration (it was written by another structure, network or robot "
+                "configuration); use the run directory it came from."
+            )
+        return step
+    finally:
+        ckpt.close()
+
+
+def load_run(run_dir: str | os.PathLike, *, controller: str | None = None) -> LoadedRun:
+    """Config and actor parameters of a run, from its newest valid checkpoint.
+
+    ``controller``, if given, must be the run's structure. Raises ``ValueError`` (one
+    sentence) if ``run_dir`` is not a run or its checkpoint is missing, corrupt or
+    written by another structure or configuration. A corrupt newest step is set aside
+    by the engine (with a warning) and the previous one used (docs/RL.md).
+    """
+    run = Path(run_dir)
+    if not run.is_dir():
+        raise ValueError(f"{run} is not a run directory (it does not exist).")
+    if not (run / RUN_FILE).is_file():
+        raise ValueError(f"{run} is not a training run (it has no {RUN_FILE}).")
+    config = _stored_config(run)
+    if controller is not None and controller != config.controller:
+        raise ValueError(f"{run} holds a {config.controller!r} run, not a {controller!r} one.")
+    check_config(dataclasses.replace(config, resume=False, overwrite=False))
+    trainer = make_train(config.td3_config(), make_env(config))
+    check_checkpoint_shapes(run, trainer, config.seed, config.controller)
+    ckpt = Checkpointer(run, trainer.config)
+    try:
+        restored = ckpt.restore_latest(_template(trainer, config.seed))
+    except CorruptCheckpointError as e:
+        raise ValueError(f"{run}: {e}") from None
+    finally:
+        ckpt.close()
+    if restored is None:
+        raise ValueError(f"{run} holds no valid checkpoint.")
+    step, state = restored
+    return LoadedRun(run, config, jax.tree_util.tree_map(jnp.asarray, state.actor_params), step)
+
+
+def policy(run_dir: str | os.PathLike) -> Any:
+    """The trained policy of a run as a :class:`~jaxtrack.controllers.base.Controller`."""
+    loaded = load_run(run_dir)
+    controller = policy_from_params(loaded.config, loaded.actor_params)
+    return controller
+
+
+# --------------------------------------------------------------------------------------
+# Validation RMSE and the final comparison
+# --------------------------------------------------------------------------------------
+
+
+def validation_set(count: int, robot: Any = None) -> tuple[Any, jax.Array, jax.Array]:
+    """``count`` fixed training references (batched), offsets and robot keys."""
+    from jaxtrack.references import training_reference
+    from jaxtrack.rollout import random_offsets
+
+    root = jax.random.fold_in(jax.random.key(0), zlib.crc32(VALIDATION_KEY_TAG.encode()))
+    k_ref, k_off, k_rob = jax.random.split(root, 3)
+    refs = jax.vmap(lambda k: training_reference(k, robot))(jax.random.split(k_ref, count))
+    return refs, random_offsets(k_off, count), jax.random.split(k_rob, count)
+
+
+def make_validator(config: TrainConfig) -> Callable[[Any], dict[str, float]]:
+    """``validate(actor_params) -> {val_rmse, val_rmse_<scenario>}`` (m), mean over the
+    fixed validation references, on the dynamic plant (docs/HYBRID.md, "Training")."""
+    from jaxtrack import disturbances as dist
+    from jaxtrack import metrics
+    from jaxtrack.rollout import simulate
+
+    refs, offsets, keys = validation_set(config.validation_references)
+    chosen = [dist.scenario(s) for s in VALIDATION_SCENARIOS]
+    template = dist.union_flags(chosen)
+    n = config.validation_references
+
+    def validate(actor_params: Any) -> dict[str, float]:
+        controller = policy_from_params(config, actor_params)
+        out: dict[str, float] = {}
+        for sc in chosen:
+            rollout = simulate(
+                controller,
+                refs,
+                duration=config.validation_duration,
+                plant="dynamic",
+                scenario=dist.as_superset(sc, template),
+                initial_offset=offsets,
+                robots=n,
+                batched_reference=True,
+                robot_keys=keys,
+            )
+            per_robot = metrics.summarize(rollout)
+            rmse = np.asarray(per_robot["rmse"], np.float64)
+            # a diverged robot counts as a failure, never as a good score
+            rmse = np.where(np.asarray(per_robot["diverged"]), np.inf, rmse)
+            out[f"val_rmse_{sc.name}"] = float(np.mean(rmse))
+        out["val_rmse"] = float(np.mean([out[f"val_rmse_{s}"] for s in VALIDATION_SCENARIOS]))
+        return out
+
+    return validate
+
+
+def _per_robot_rmse(
+    controller: Any, reference: str, scenario: str, robots: int, duration: float, seed: int
+) -> np.ndarray:
+    from jaxtrack import disturbances as dist
+    from jaxtrack import metrics
+    from jaxtrack.evaluation import cell_key, reference_variant
+    from jaxtrack.robot import RobotParams
+    from jaxtrack.rollout import simulate
+
+    template = dist.union_flags([dist.scenario(s) for s in dist.SCENARIOS])
+    rollout = simulate(
+        controller,
+        reference_variant(reference, "feasible", RobotParams()),
+        duration=duration,
+        plant="dynamic",
+        scenario=dist.as_superset(dist.scenario(scenario), template),
+        robots=robots,
+        key=cell_key(seed, reference, "feasible", scenario),
+    )
+    per_robot = metrics.summarize(rollout)
+    rmse = np.asarray(per_robot["rmse"], np.float64)
+    return np.where(np.asarray(per_robot["diverged"]), np.nan, rmse)
+
+
+def compare(
+    trained: Any,
+    baselines: Sequence[str],
+    robots: int = 256,
+    duration: float = 60.0,
+    seed: int = 0,
+    name: str = "trained",
+) -> list[dict]:
+    """Per cell: RMSE of ``trained`` and of each baseline, and the paired per-robot ratio
+    RMSE(trained) / RMSE(baseline) (mean and 95 % CI over robots), on the feasible
+    circle and figure-eight, nominal and noise, with evaluate.py's draws."""
+    from jaxtrack import metrics
+    from jaxtrack.controllers import REGISTRY
+
+    rows = []
+    built = {b: REGISTRY[b]() for b in baselines}
+    for reference in COMPARISON_REFERENCES:
+        for scenario in COMPARISON_SCENARIOS:
+            ours = _per_robot_rmse(trained, reference, scenario, robots, duration, seed)
+            row: dict[str, Any] = {
+                "reference": reference,
+                "scenario": scenario,
+                "rmse": {name: _mean_ci(ours)},
+                "ratio": {},
+            }
+            for b, controller in built.items():
+                theirs = _per_robot_rmse(controller, reference, scenario, robots, duration, seed)
+                row["rmse"][b] = _mean_ci(theirs)
+                row["ratio"][b] = _mean_ci(ours / theirs)
+            means = {b: row["rmse"][b]["mean"] for b in built}
+            row["best_baseline"] = min(means, key=means.get) if means else None
+            rows.append(row)
+    del metrics
+    return rows
+
+
+def _mean_ci(values: np.ndarray) -> dict[str, float]:
+    from jaxtrack.metrics import mean_ci
+
+    mean, half, n = mean_ci(values)
+    return {"mean": mean, "ci95": half, "n": n, "robots": int(np.size(values))}
+
+
+def comparison_table(rows: list[dict], name: str) -> str:
+    """The comparison as Markdown: RMSE (mm) per controller, ratios with 95 % CI."""
+    if not rows:
+        return ""
+    baselines = list(rows[0]["ratio"])
+    head = ["cell", f"{name} RMSE (mm)"] + [f"{b} RMSE (mm)" for b in baselines]
+    head += [f"{name}/{b} ratio [95 % CI]" for b in baselines]
+    lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+
+    def mm(e: dict) -> str:
+        return "n/a" if not math.isfinite(e["mean"]) else f"{1000 * e['mean']:.2f}"
+
+    def ratio(e: dict) -> str:
+        if not math.isfinite(e["mean"]):
+            return "n/a"
+        half = e["ci95"] if math.isfinite(e["ci95"]) else 0.0
+        return f"{e['mean']:.3f} [{e['mean'] - half:.3f}, {e['mean'] + half:.3f}]"
+
+    for r in rows:
+        cells = [f"{r['reference']} feasible / {r['scenario']}", mm(r["rmse"][name])]
+        cells += [mm(r["rmse"][b]) for b in baselines]
+        cells += [ratio(r["ratio"][b]) for b in baselines]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------
+# Files
+# --------------------------------------------------------------------------------------
+
+
+def write_json_atomic(path: Path, payload: Any) -> None:
+    """Write JSON via a temporary file and a rename (a crash never leaves half a file)."""
+    with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
+        json.dump(payload, f, indent=2, default=_json_default)
+        f.write("\n")
+    os.replace(f.name, path)
+
+
+def _json_default(x: Any) -> Any:
+    if isinstance(x, Path):
+        return str(x)
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(f"{type(x).__name__} is not JSON serialisable")
+
+
+def _clean(x: Any) -> Any:
+    """NaN and infinities as null (strict JSON)."""
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_clean(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def read_metrics(run: Path) -> list[dict[str, float]]:
+    """metrics.csv as floats (blank cells as NaN)."""
+    import csv
+
+    path = run / "metrics.csv"
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return [
+            {k: float(v) if v not in ("", None) else math.nan for k, v in r.items()}
+            for r in csv.DictReader(f)
+        ]
+
+
+def plot_learning_curve(rows: list[dict[str, float]], path: Path, title: str) -> Path:
+    """Mean episode return and validation RMSE against environment steps (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = np.array([r["env_steps"] for r in rows])
+    ret = np.array([r["mean_episode_return"] for r in rows])
+    val = np.array([r.get("val_rmse", math.nan) for r in rows])
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    ok = np.isfinite(ret)
+    ax1.plot(steps[ok], ret[ok], "-", lw=1.2)
+    ax1.set_ylabel("mean episode return (reward units)")
+    ax1.grid(alpha=0.3)
+    ax1.set_title(title)
+    for field, label in (("val_rmse_nominal", "nominal"), ("val_rmse_noise", "noise")):
+        v = np.array([r.get(field, math.nan) for r in rows])
+        ok = np.isfinite(v)
+        if ok.any():
+            ax2.plot(steps[ok], 1000 * v[ok], "o-", ms=3, label=label)
+    ok = np.isfinite(val)
+    if ok.any():
+        ax2.plot(steps[ok], 1000 * val[ok], "k.-", lw=1.5, label="mean")
+        ax2.legend()
+    ax2.set_ylabel("validation RMSE (mm)")
+    ax2.set_xlabel("environment steps (decision intervals)")
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+# --------------------------------------------------------------------------------------
+# train
+# --------------------------------------------------------------------------------------
+
+
+def train(config: TrainConfig, *, log: Callable[[str], None] = print) -> RunResult:
+    """Train ``config.controller``, write the run directory, compare with the baselines.
+
+    Everything is validated before anything is written: a bad option, an occupied
+    ``--out`` without ``--resume``/``--overwrite``, or a checkpoint that does not fit
+    raises ``ValueError`` (one sentence) and leaves the directory as it was.
+    """
+    td3 = check_config(config)
+    run = check_run_dir(config)
+    env = make_env(config)
+    trainer = make_train(td3, env)
+    if config.resume:
+        check_checkpoint_shapes(run, trainer, config.seed, config.controller)
+    validate = make_validator(config)
+    if config.overwrite and not _is_empty(run):
+        trash = run.with_name(f".{run.name}.replaced-{os.getpid()}")
+        os.replace(run, trash)
+        shutil.rmtree(trash)
+    run.mkdir(parents=True, exist_ok=True)
+    if not config.resume:
+        write_json_atomic(run / RUN_FILE, config.to_dict())
+
+    timings = {"validation_s": 0.0, "chunks_s": [], "validations": 0}
+    last_chunk = td3.num_chunks
+
+    def extra(state: Any, row: dict[str, float]) -> dict[str, float]:
+        timings["chunks_s"].append(row["wall_s"])
+        chunk = int(row["chunk"])
+        if chunk % config.validate_every and chunk != last_chunk:
+            return {}
+        t0 = time.perf_counter()
+        out = validate(jax.tree_util.tree_map(jnp.copy, state.actor_params))
+        timings["validation_s"] += time.perf_counter() - t0
+        timings["validations"] += 1
+        return out
+
+    started = time.perf_counter()
+    state = trainer.train(
+        jax.random.key(config.seed),
+        run_dir=run,
+        resume=config.resume,
+        progress=config.progress,
+        extra_metrics=extra,
+        extra_fields=VALIDATION_FIELDS,
+    )
+    train_wall = time.perf_counter() - started
+    actor_params = jax.tree_util.tree_map(jnp.asarray, state.actor_params)
+    rows = read_metrics(run)
+    plot_learning_curve(
+        rows, run / CURVE_FILE, f"{config.controller}, seed {config.seed}, {config.num_envs} envs"
+    )
+    summary: dict[str, Any] = {
+        "schema": "jaxtrack.train/1",
+        "run_dir": str(run),
+        "controller": config.controller,
+        "seed": config.seed,
+        "env_steps": int(state.env_steps),
+        "updates": int(state.agent.critic_updates),
+        "chunks": int(state.chunk),
+        "final": rows[-1] if rows else {},
+        "timings": _timings(rows, timings, train_wall),
+    }
+    from jaxtrack.controllers import REGISTRY
+
+    baselines = [b for b in config.baselines if b in REGISTRY]
+    if config.final_evaluation:
+        t0 = time.perf_counter()
+        trained = policy_from_params(config, actor_params)
+        comparison = compare(
+            trained,
+            baselines,
+            config.eval_robots,
+            config.eval_duration,
+            config.eval_seed,
+            name=config.controller,
+        )
+        summary["timings"]["final_evaluation_s"] = time.perf_counter() - t0
+        summary["comparison"] = comparison
+        table = comparison_table(comparison, config.controller)
+        log(
+            f"\n{config.controller} against the tuned baselines: feasible references, "
+            f"{config.eval_robots} robots x {config.eval_duration:g} s per cell, paired draws "
+            f"(seed {config.eval_seed}); ratio = per-robot RMSE ratio, mean [95 % CI]:\n"
+        )
+        log(table)
+    write_json_atomic(run / SUMMARY_FILE, _clean(summary))
+    log(f"\nrun: {run}\nsummary: {run / SUMMARY_FILE}\nlearning curve: {run / CURVE_FILE}")
+    return RunResult(run, config, actor_params, summary)
+
+
+def _timings(rows: list[dict[str, float]], timings: dict, train_wall: float) -> dict[str, float]:
+    """Wall time split: first chunk (includes compilation), the other chunks, validation."""
+    walls = [r["wall_s"] for r in rows]
+    per_chunk = np.diff([0.0, *walls]) if walls else np.array([])
+    out = {
+        "train_call_s": train_wall,
+        "validation_s": timings["validation_s"],
+        "validations": timings["validations"],
+    }
+    if per_chunk.size:
+        steady = float(np.median(per_chunk[1:])) if per_chunk.size > 1 else math.nan
+        out["first_chunk_s"] = float(per_chunk[0])
+        out["median_chunk_s"] = steady
+    return out

@@ -193,7 +193,8 @@ def run(config: EvaluateConfig) -> int:
 
 
 def use_all_cores() -> None:
-    """One XLA CPU device per core, so the robot axis is sharded over all cores (SPEC §11).
+    """One XLA CPU device per core, so the robot axis is sharded over all cores
+    (docs/DESIGN.md, "Scale").
     Must run before jax is imported; an ``XLA_FLAGS`` set by the user wins."""
     if "jax" not in sys.modules and "XLA_FLAGS" not in os.environ:
         cores = os.cpu_count() or 1

@@ -18,8 +18,8 @@ import sys
 import tyro
 from tyro.constructors import ConstructorRegistry, StructConstructorSpec, StructTypeInfo
 
-from jaxtrack.rl import TD3Config
-from jaxtrack.training import DEFAULT_TD3, TrainConfig, train
+from jaxtrack.rl import CorruptCheckpointError, TD3Config
+from jaxtrack.training import DEFAULT_TD3, TrainConfig, prepare, run_plan
 
 #: TD3 fields that TrainConfig sets itself (--num-envs, --total-steps).
 _OWN_FIELDS = ("num_envs", "total_steps")
@@ -58,8 +58,13 @@ def main(argv: list[str] | None = None) -> int:
         config = tyro.cli(
             TrainConfig, args=argv, description=__doc__.split("\n\n")[0], registry=_registry()
         )
-        train(config)
+        plan = prepare(config)
     except (ValueError, OptionError, OSError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    try:
+        run_plan(plan)
+    except CorruptCheckpointError as error:  # every checkpoint of the run is damaged
         print(f"error: {error}", file=sys.stderr)
         return 2
     return 0

@@ -60,11 +60,21 @@ VALIDATION_KEY_TAG = "jaxtrack.training/validation"
 #: Cells of the final comparison: (reference, scenario), feasible variant (evaluate.py).
 COMPARISON_REFERENCES = ("circle", "figure_eight")
 COMPARISON_SCENARIOS = ("nominal", "noise")
-#: Fields of TrainConfig that say how to run, not what is trained: they may differ
-#: between a run and its --resume.
-RUNTIME_FIELDS = ("out", "resume", "overwrite", "progress", "final_evaluation")
+#: Fields of TrainConfig that say how to run and evaluate, not what is trained: they
+#: may differ between a run and its --resume.
+RUNTIME_FIELDS = (
+    "out",
+    "resume",
+    "overwrite",
+    "progress",
+    "final_evaluation",
+    "eval_robots",
+    "eval_duration",
+    "eval_seed",
+    "baselines",
+)
 
-#: TD3 defaults for this project's 2-core CPU (docs/HYBRID.md, "Training"): a run of
+#: TD3 defaults for this project's 2-core CPU: a run of
 #: ``python train.py --num-envs 512`` finishes in at most 10 minutes wall, compilation
 #: and the final comparison included. ``num_envs`` and ``total_steps`` are placeholders:
 #: TrainConfig's own fields replace them.
@@ -231,7 +241,7 @@ def check_config(config: TrainConfig) -> TD3Config:
         raise ValueError("--resume and --overwrite exclude each other; choose one.")
     from jaxtrack.controllers import REGISTRY
 
-    for name in config.baselines:
+    for name in config.baselines if config.final_evaluation else ():
         if name not in REGISTRY:
             raise ValueError(f"unknown baseline {name!r}; choose from {', '.join(REGISTRY)}.")
     return config.td3_config()
@@ -326,35 +336,38 @@ def _template(trainer: Trainer, seed: int) -> Any:
 
 def check_checkpoint_shapes(run: Path, trainer: Trainer, seed: int, controller: str) -> int:
     """The newest checkpoint step; ``ValueError`` if there is none or its arrays do not fit
-    ``trainer`` (a checkpoint of another structure or robot configuration)."""
+    ``trainer`` (a checkpoint of another structure, network or robot configuration).
+
+    Reads only the step's metadata, so a mismatch leaves the checkpoint where it is (the
+    engine's restore would set it aside as corrupt)."""
+    import orbax.checkpoint as ocp
+
     ckpt = Checkpointer(run, trainer.config)
     try:
         steps = ckpt.steps()
-        if not steps:
-            raise ValueError(
-                f"{run} holds no checkpoint (the run stopped before its first one); start "
-                "it again with --overwrite."
-            )
-        step = steps[-1]
-        try:
-            meta = ckpt.manager.item_metadata(step)["state"]
-        except Exception:  # unreadable: the engine's restore sets it aside and says so
-            return step
-        if meta is None:
-            return step
-        leaves = jax.tree_util.tree_leaves(_template(trainer, seed))
-        stored = {k: tuple(v.shape) for k, v in dict(meta).items() if hasattr(v, "shape")}
-        if len(stored) != len(leaves) or any(
-            stored.get(f"leaf_{i:05d}") != tuple(x.shape) for i, x in enumerate(leaves)
-        ):
-            raise ValueError(
-                f"checkpoint {ckpt.step_dir(step)} does not fit a {controller!r} run with "
-                "this configuration (it was written by another structure, network or robot "
-                "configuration); use the run directory it came from."
-            )
-        return step
     finally:
         ckpt.close()
+    if not steps:
+        raise ValueError(
+            f"{run} holds no checkpoint (the run stopped before its first one); start it "
+            "again with --overwrite."
+        )
+    step_dir = ckpt.step_dir(steps[-1])
+    try:
+        meta = ocp.StandardCheckpointer().metadata(step_dir / "state").item_metadata
+        stored = {k: tuple(v.shape) for k, v in dict(meta).items()}
+    except Exception:  # unreadable: the engine's restore sets it aside and says so
+        return steps[-1]
+    leaves = jax.tree_util.tree_leaves(_template(trainer, seed))
+    # zero-size leaves are not stored (jaxtrack.rl.checkpoint)
+    wanted = {f"leaf_{i:05d}": tuple(x.shape) for i, x in enumerate(leaves) if math.prod(x.shape)}
+    if stored != wanted:
+        raise ValueError(
+            f"checkpoint {step_dir} does not fit a {controller!r} run with this "
+            "configuration (it was written by another structure, network or robot "
+            "configuration); use the run directory it came from."
+        )
+    return steps[-1]
 
 
 def load_run(run_dir: str | os.PathLike, *, controller: str | None = None) -> LoadedRun:
@@ -414,7 +427,7 @@ def validation_set(count: int, robot: Any = None) -> tuple[Any, jax.Array, jax.A
 
 def make_validator(config: TrainConfig) -> Callable[[Any], dict[str, float]]:
     """``validate(actor_params) -> {val_rmse, val_rmse_<scenario>}`` (m), mean over the
-    fixed validation references, on the dynamic plant (docs/HYBRID.md, "Training")."""
+    fixed validation references, on the dynamic plant."""
     from jaxtrack import disturbances as dist
     from jaxtrack import metrics
     from jaxtrack.rollout import simulate
@@ -630,20 +643,43 @@ def plot_learning_curve(rows: list[dict[str, float]], path: Path, title: str) ->
 # --------------------------------------------------------------------------------------
 
 
-def train(config: TrainConfig, *, log: Callable[[str], None] = print) -> RunResult:
-    """Train ``config.controller``, write the run directory, compare with the baselines.
+@dataclasses.dataclass
+class Plan:
+    """A validated run, ready to start (:func:`prepare`); nothing has been written yet."""
 
-    Everything is validated before anything is written: a bad option, an occupied
-    ``--out`` without ``--resume``/``--overwrite``, or a checkpoint that does not fit
-    raises ``ValueError`` (one sentence) and leaves the directory as it was.
+    config: TrainConfig
+    run_dir: Path
+    trainer: Trainer
+    validate: Callable[[Any], dict[str, float]]
+
+
+def prepare(config: TrainConfig) -> Plan:
+    """Every check of :func:`train` before anything is written or deleted.
+
+    Raises ``ValueError`` (one sentence) for a bad option, an occupied ``--out`` without
+    ``--resume``/``--overwrite``, a ``--resume`` with nothing to resume, or a checkpoint
+    that does not fit the run's structure.
     """
     td3 = check_config(config)
     run = check_run_dir(config)
-    env = make_env(config)
-    trainer = make_train(td3, env)
+    trainer = make_train(td3, make_env(config))
     if config.resume:
         check_checkpoint_shapes(run, trainer, config.seed, config.controller)
-    validate = make_validator(config)
+    return Plan(config, run, trainer, make_validator(config))
+
+
+def train(config: TrainConfig, *, log: Callable[[str], None] = print) -> RunResult:
+    """Train ``config.controller``, write the run directory, compare with the baselines.
+
+    Everything is checked first (:func:`prepare`); ``--overwrite`` deletes the old run
+    only after that. ``log`` prints the comparison table and where the run is.
+    """
+    return run_plan(prepare(config), log=log)
+
+
+def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult:
+    """Run a :class:`Plan` (see :func:`train`)."""
+    config, run, trainer = plan.config, plan.run_dir, plan.trainer
     if config.overwrite and not _is_empty(run):
         trash = run.with_name(f".{run.name}.replaced-{os.getpid()}")
         os.replace(run, trash)
@@ -652,16 +688,15 @@ def train(config: TrainConfig, *, log: Callable[[str], None] = print) -> RunResu
     if not config.resume:
         write_json_atomic(run / RUN_FILE, config.to_dict())
 
-    timings = {"validation_s": 0.0, "chunks_s": [], "validations": 0}
-    last_chunk = td3.num_chunks
+    timings = {"validation_s": 0.0, "validations": 0}
+    last_chunk = trainer.config.num_chunks
 
     def extra(state: Any, row: dict[str, float]) -> dict[str, float]:
-        timings["chunks_s"].append(row["wall_s"])
         chunk = int(row["chunk"])
         if chunk % config.validate_every and chunk != last_chunk:
             return {}
         t0 = time.perf_counter()
-        out = validate(jax.tree_util.tree_map(jnp.copy, state.actor_params))
+        out = plan.validate(jax.tree_util.tree_map(jnp.copy, state.actor_params))
         timings["validation_s"] += time.perf_counter() - t0
         timings["validations"] += 1
         return out
@@ -690,17 +725,14 @@ def train(config: TrainConfig, *, log: Callable[[str], None] = print) -> RunResu
         "updates": int(state.agent.critic_updates),
         "chunks": int(state.chunk),
         "final": rows[-1] if rows else {},
-        "timings": _timings(rows, timings, train_wall),
+        "timings": {"train_call_s": train_wall, **timings, **chunk_timings(rows)},
     }
-    from jaxtrack.controllers import REGISTRY
-
-    baselines = [b for b in config.baselines if b in REGISTRY]
     if config.final_evaluation:
         t0 = time.perf_counter()
         trained = policy_from_params(config, actor_params)
         comparison = compare(
             trained,
-            baselines,
+            config.baselines,
             config.eval_robots,
             config.eval_duration,
             config.eval_seed,
@@ -708,29 +740,33 @@ def train(config: TrainConfig, *, log: Callable[[str], None] = print) -> RunResu
         )
         summary["timings"]["final_evaluation_s"] = time.perf_counter() - t0
         summary["comparison"] = comparison
-        table = comparison_table(comparison, config.controller)
         log(
             f"\n{config.controller} against the tuned baselines: feasible references, "
             f"{config.eval_robots} robots x {config.eval_duration:g} s per cell, paired draws "
             f"(seed {config.eval_seed}); ratio = per-robot RMSE ratio, mean [95 % CI]:\n"
         )
-        log(table)
+        log(comparison_table(comparison, config.controller))
     write_json_atomic(run / SUMMARY_FILE, _clean(summary))
     log(f"\nrun: {run}\nsummary: {run / SUMMARY_FILE}\nlearning curve: {run / CURVE_FILE}")
     return RunResult(run, config, actor_params, summary)
 
 
-def _timings(rows: list[dict[str, float]], timings: dict, train_wall: float) -> dict[str, float]:
-    """Wall time split: first chunk (includes compilation), the other chunks, validation."""
-    walls = [r["wall_s"] for r in rows]
-    per_chunk = np.diff([0.0, *walls]) if walls else np.array([])
-    out = {
-        "train_call_s": train_wall,
-        "validation_s": timings["validation_s"],
-        "validations": timings["validations"],
-    }
-    if per_chunk.size:
-        steady = float(np.median(per_chunk[1:])) if per_chunk.size > 1 else math.nan
-        out["first_chunk_s"] = float(per_chunk[0])
-        out["median_chunk_s"] = steady
+def chunk_timings(rows: list[dict[str, float]]) -> dict[str, float]:
+    """From metrics.csv: the first chunk's wall time (it includes the compilation), the
+    median of the others, and environment steps and updates per second of the chunks
+    after the first (validation excluded)."""
+    if not rows:
+        return {}
+    walls = np.diff([0.0, *[r["wall_s"] for r in rows]])
+    out = {"first_chunk_s": float(walls[0])}
+    if len(rows) > 1:
+        rates = np.array([r["env_steps_per_s"] for r in rows[1:]])
+        steps = rows[-1]["env_steps"] - rows[0]["env_steps"]
+        updates = rows[-1]["updates"] - rows[0]["updates"]
+        chunk_s = float(np.sum(steps / len(rates) / rates))
+        out.update(
+            median_chunk_s=float(np.median(walls[1:])),
+            env_steps_per_s=steps / chunk_s,
+            updates_per_s=updates / chunk_s,
+        )
     return out

@@ -1,4 +1,5 @@
-"""Controllers behind one interface (SPEC §6): ``init(params, key) -> state`` and
+"""Controllers behind one interface (docs/DESIGN.md, "Controllers"):
+``init(params, key) -> state`` and
 ``apply(params, state, measurement, reference_sample) -> (u, state)``."""
 
 from jaxtrack.controllers.anfis import nnfz

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 import time
@@ -99,7 +100,9 @@ class Checkpointer:
     def save(self, step: int, state: Any) -> None:
         """Write ``state`` as checkpoint ``step`` (blocking), then its manifest."""
         leaves = jax.tree_util.tree_leaves(state)
-        items = {f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves)}
+        # orbax cannot store zero-size arrays (e.g. a zero-latency delay line): they are
+        # left out and rebuilt from the template's shape on restore
+        items = {f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves) if np.size(x)}
         saved = self.manager.save(
             step,
             args=ocp.args.Composite(
@@ -173,7 +176,11 @@ class Checkpointer:
         if not steps:
             return None
         leaves, treedef = jax.tree_util.tree_flatten(template)
-        abstract = {f"leaf_{i:05d}": np.zeros(x.shape, x.dtype) for i, x in enumerate(leaves)}
+        abstract = {
+            f"leaf_{i:05d}": np.zeros(x.shape, x.dtype)
+            for i, x in enumerate(leaves)
+            if math.prod(x.shape)
+        }
         for k, step in enumerate(reversed(steps)):
             remaining = len(steps) - k - 1
             fallback = (
@@ -203,6 +210,9 @@ class Checkpointer:
                 )["state"]
                 out = []
                 for i, ref in enumerate(leaves):
+                    if not math.prod(ref.shape):
+                        out.append(np.zeros(ref.shape, ref.dtype))
+                        continue
                     arr = np.asarray(restored[f"leaf_{i:05d}"])
                     if arr.shape != tuple(ref.shape) or arr.dtype != ref.dtype:
                         raise CorruptCheckpointError(

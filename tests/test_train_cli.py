@@ -1,0 +1,321 @@
+"""train.py: a tiny run end to end, exact resume after kill -9, bad input, loading runs.
+
+The runs are subprocesses of ``train.py`` on a tiny ``td3``-structure config (its
+environment compiles fastest); they share a persistent JAX compilation cache, so only
+the first one pays for most of the compilation.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+import train  # noqa: E402
+from jaxtrack import training  # noqa: E402
+
+CHUNKS = 12
+TINY = [
+    "--controller",
+    "td3",
+    "--num-envs",
+    "4",
+    "--total-steps",
+    str(CHUNKS * 10 * 4),
+    "--td3.learning-starts",
+    "40",
+    "--td3.batch-size",
+    "16",
+    "--td3.buffer-size",
+    "1000",
+    "--td3.hidden-sizes",
+    "16",
+    "16",
+    "--td3.steps-per-chunk",
+    "10",
+    "--td3.checkpoint-every",
+    "1",
+    "--td3.keep-checkpoints",
+    "2",
+    "--validate-every",
+    "6",
+    "--validation-references",
+    "2",
+    "--validation-duration",
+    "1",
+    "--env.episode-seconds",
+    "2",
+    "--no-progress",
+]
+FINAL = ["--eval-robots", "2", "--eval-duration", "1", "--baselines", "smc"]
+
+
+@pytest.fixture(scope="module")
+def env_vars(tmp_path_factory) -> dict[str, str]:
+    cache = tmp_path_factory.mktemp("jax_cache")
+    return {
+        **os.environ,
+        "PYTHONPATH": str(ROOT),
+        "JAX_COMPILATION_CACHE_DIR": str(cache),
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+    }
+
+
+def run_train(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory, env_vars) -> tuple[Path, str]:
+    """One uninterrupted tiny run with the final comparison (against smc)."""
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    proc = run_train([*TINY, *FINAL, "--out", str(out)], env_vars)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out, proc.stdout
+
+
+def rows_of(run: Path) -> list[dict[str, str]]:
+    with open(run / "metrics.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_tiny_run_writes_the_run_directory(tiny_run):
+    run, stdout = tiny_run
+    config = training.TrainConfig.from_dict(json.loads((run / "train_config.json").read_text()))
+    assert (config.controller, config.num_envs, config.td3.hidden_sizes) == ("td3", 4, (16, 16))
+    assert config.env.episode_seconds == 2.0
+    rows = rows_of(run)
+    assert [int(r["chunk"]) for r in rows] == list(range(1, CHUNKS + 1))
+    assert set(training.VALIDATION_FIELDS) <= set(rows[0])
+    validated = [int(r["chunk"]) for r in rows if r["val_rmse"]]
+    assert validated == [6, 12]  # every --validate-every chunks and after the last
+    for r in rows:
+        if r["val_rmse"]:
+            parts = [float(r[f"val_rmse_{s}"]) for s in training.VALIDATION_SCENARIOS]
+            assert float(r["val_rmse"]) == pytest.approx(np.mean(parts), rel=1e-6)
+            assert all(0 < p < 10 for p in parts)
+    png = (run / "learning_curve.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["env_steps"] == CHUNKS * 10 * 4 == int(rows[-1]["env_steps"])
+    assert summary["updates"] == int(rows[-1]["updates"]) > 0
+    cells = {(c["reference"], c["scenario"]) for c in summary["comparison"]}
+    assert cells == {(r, s) for r in ("circle", "figure_eight") for s in ("nominal", "noise")}
+    for cell in summary["comparison"]:
+        assert set(cell["rmse"]) == {"td3", "smc"} and set(cell["ratio"]) == {"smc"}
+        assert cell["ratio"]["smc"]["n"] == 2
+    assert "td3/smc ratio [95 % CI]" in stdout
+    assert f"run: {run}" in stdout and f"summary: {run / 'summary.json'}" in stdout
+
+
+def test_load_run_gives_the_final_actor_and_evaluate_py_runs_it(tiny_run, tmp_path, capsys):
+    run, _ = tiny_run
+    loaded = training.load_run(run)
+    assert loaded.step == CHUNKS and loaded.config.controller == "td3"
+    controller = training.policy(run)
+    assert controller.name.startswith("policy")
+    import evaluate
+
+    out = tmp_path / "sweep.json"
+    args = [str(run), "smc", "--references", "circle", "--variants", "feasible"]
+    args += ["--robots", "2", "--duration", "1", "--json", str(out)]
+    assert evaluate.main(args) == 0, capsys.readouterr().err
+    cells = json.loads(out.read_text())["cells"]
+    assert {c["controller"] for c in cells} == {str(run), "smc"}
+    # evaluate.py's draws are the final comparison's: the same RMSE for the loaded run
+    summary = json.loads((run / "summary.json").read_text())
+    for scenario in ("nominal", "noise"):
+        ours = next(
+            c
+            for c in summary["comparison"]
+            if (c["reference"], c["scenario"]) == ("circle", scenario)
+        )
+        theirs = next(c for c in cells if c["controller"] == str(run) and c["scenario"] == scenario)
+        assert theirs["metrics"]["rmse"]["mean"] == pytest.approx(
+            ours["rmse"]["td3"]["mean"], rel=1e-4
+        )
+
+
+@pytest.mark.slow
+def test_resume_after_kill_9_ends_with_the_uninterrupted_parameters(tiny_run, tmp_path, env_vars):
+    reference, _ = tiny_run
+    out = tmp_path / "killed"
+    args = [*TINY, "--no-final-evaluation", "--out", str(out)]
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "train.py"), *args],
+        cwd=ROOT,
+        env=env_vars,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 900
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            if (out / "metrics.csv").exists() and len(rows_of(out)) >= 3:
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    done = len(rows_of(out))
+    assert 3 <= done < CHUNKS
+    resumed = run_train([*args, "--resume"], env_vars)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    a, b = training.load_run(reference), training.load_run(out)
+    assert a.step == b.step == CHUNKS
+    chex.assert_trees_all_equal(a.actor_params, b.actor_params)
+    keep = ("env_steps", "updates", "critic_loss", "actor_loss", "mean_q", "val_rmse")
+    assert [{k: r[k] for k in keep} for r in rows_of(out)] == [
+        {k: r[k] for k in keep} for r in rows_of(reference)
+    ]
+
+
+# --------------------------------------------------------------------------------------
+# Bad input: one sentence, exit code 2, nothing a user wrote is touched
+# --------------------------------------------------------------------------------------
+
+
+def fingerprint(path: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(path.rglob("*"))
+        if p.is_file()
+    }
+
+
+def fails(argv: list[str], message: str, capsys) -> None:
+    assert train.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err, "no error message"
+    assert err[-1].startswith("error: ") and message in err[-1], err
+    assert not any("Traceback" in line for line in err)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--controller", "pid"], "unknown controller 'pid'; choose from hybrid, td3, lqr-rl."),
+        (["--num-envs", "0"], "--num-envs must be a positive integer, got 0."),
+        (["--total-steps", "-5"], "--total-steps must be a positive integer, got -5."),
+        (["--td3.batch-size", "0"], "td3 option: batch_size must be a positive integer, got 0."),
+        (["--resume", "--overwrite"], "--resume and --overwrite exclude each other"),
+        (["--baselines", "pid"], "unknown baseline 'pid'; choose from"),
+    ],
+)
+def test_bad_options_are_one_sentence(argv, message, capsys, tmp_path):
+    fails([*argv, "--out", str(tmp_path / "new")], message, capsys)
+    assert not (tmp_path / "new").exists()
+
+
+def test_resume_needs_a_run(tmp_path, capsys):
+    fails(["--resume", "--out", str(tmp_path / "nothing")], "is missing", capsys)
+    (tmp_path / "empty").mkdir()
+    fails(["--resume", "--out", str(tmp_path / "empty")], "is empty", capsys)
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    fails(["--resume", "--out", str(tmp_path / "other")], "holds no training run", capsys)
+
+
+def test_an_occupied_out_is_never_overwritten_by_mistake(tiny_run, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run[0], run)
+    before = fingerprint(run)
+    fails([*TINY, "--out", str(run)], "already holds a training run; pass --resume", capsys)
+    fails([*TINY, "--seed", "1", "--out", str(run), "--resume"], "seed: 0 vs 1", capsys)
+    fails([*TINY, "--num-envs", "0", "--out", str(run), "--overwrite"], "--num-envs", capsys)
+    assert fingerprint(run) == before
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("years of work")
+    fails([*TINY, "--out", str(mine), "--overwrite"], "holds no training run", capsys)
+    assert (mine / "thesis.tex").read_text() == "years of work"
+
+
+def test_missing_corrupt_or_foreign_checkpoints_are_refused(tiny_run, tmp_path, capsys):
+    import evaluate
+
+    tiny = tiny_run[0]
+    missing = tmp_path / "missing"
+    shutil.copytree(tiny, missing)
+    shutil.rmtree(missing / "checkpoints")
+    fails([*TINY, "--out", str(missing), "--resume"], "holds no checkpoint", capsys)
+    with pytest.raises(ValueError, match="holds no checkpoint"):
+        training.load_run(missing)
+
+    foreign = tmp_path / "foreign"
+    shutil.copytree(tiny, foreign)
+    stored = json.loads((foreign / "train_config.json").read_text())
+    stored["controller"] = "hybrid"  # the checkpoint holds a td3-structure actor
+    (foreign / "train_config.json").write_text(json.dumps(stored))
+    before = fingerprint(foreign)
+    hybrid_args = [a if a != "td3" else "hybrid" for a in TINY]
+    fails([*hybrid_args, "--out", str(foreign), "--resume"], "does not fit a 'hybrid' run", capsys)
+    assert evaluate.main([str(foreign), "--robots", "2", "--duration", "1"]) == 2
+    assert "does not fit a 'hybrid' run" in capsys.readouterr().err
+    assert fingerprint(foreign) == before  # nothing was set aside or rewritten
+
+    corrupt = tmp_path / "corrupt"
+    shutil.copytree(tiny, corrupt)
+    for step in (corrupt / "checkpoints").iterdir():
+        for f in (step / "state").rglob("*"):
+            if f.is_file() and f.stat().st_size > 100:
+                data = bytearray(f.read_bytes())
+                data[len(data) // 2] ^= 0xFF
+                f.write_bytes(bytes(data))
+    with pytest.warns(RuntimeWarning, match="truncated or corrupt"):
+        with pytest.raises(ValueError, match="no valid checkpoint is left"):
+            training.load_run(corrupt)
+
+
+def test_help_lists_each_option_once():
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), "--help"],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0
+    assert proc.stdout.count("--num-envs") == 1 and proc.stdout.count("--total-steps") == 1
+    assert "--td3.num-envs" not in proc.stdout and "--td3.batch-size" in proc.stdout
+
+
+def test_checkpoints_keep_zero_size_leaves(tmp_path):
+    """A zero-latency actuator has an empty delay line: orbax cannot store such an array."""
+    from jaxtrack.rl import Checkpointer, TD3Config
+
+    config = TD3Config(num_envs=1, total_steps=100, learning_starts=10, batch_size=8)
+    state = {"a": jnp.arange(3.0), "empty": jnp.zeros((2, 0, 2)), "n": jnp.int32(7)}
+    ckpt = Checkpointer(tmp_path, config)
+    ckpt.save(1, state)
+    step, restored = ckpt.restore_latest(jax.eval_shape(lambda: state))
+    ckpt.close()
+    assert step == 1
+    chex.assert_trees_all_equal(jax.tree_util.tree_map(jnp.asarray, restored), state)

@@ -90,7 +90,10 @@ class BatchedAutoReset:
         done = (terminated > 0) | (truncated > 0)
         keys = jax.vmap(jax.random.split)(state.key)  # [n, 2, 2]
         new_key, reset_key = keys[:, 0], keys[:, 1]
-        fresh = jax.vmap(self.env.reset)(reset_key)
+        # Resetting every environment on every step would cost a full reset per step
+        # (more than the step itself for the tracking env); skip it when nothing ended.
+        # Exact either way: where no episode ended, ``pick`` below keeps ``nxt``.
+        fresh = jax.lax.cond(jnp.any(done), jax.vmap(self.env.reset), lambda _: nxt, reset_key)
 
         def pick(a: jax.Array, b: jax.Array) -> jax.Array:
             mask = done.reshape(done.shape + (1,) * (a.ndim - 1))

@@ -82,12 +82,12 @@ DEFAULT_TD3 = TD3Config(
     num_envs=1,
     total_steps=10**12,
     batch_size=256,
-    buffer_size=200_000,
-    learning_starts=20_480,
+    buffer_size=250_000,
+    learning_starts=10_240,
     hidden_sizes=(64, 64),
-    updates_per_step=4,
+    updates_per_step=8,
     steps_per_chunk=20,
-    checkpoint_every=5,
+    checkpoint_every=20,
     keep_checkpoints=2,
 )
 
@@ -106,7 +106,7 @@ class TrainConfig:
     """Root seed of the run (networks, exploration, episode draws)."""
     num_envs: int = 512
     """Robots (environments) simulated in parallel, each an independent episode."""
-    total_steps: int = 1_024_000
+    total_steps: int = 2_048_000
     """Environment steps (decision intervals, transitions) of the run, rounded up to
     whole chunks of num_envs x td3.steps_per_chunk."""
     out: Path | None = None
@@ -115,7 +115,7 @@ class TrainConfig:
     """Continue the run in --out from its newest valid checkpoint."""
     overwrite: bool = False
     """Replace the run in --out (only a training run, and only after validation)."""
-    validate_every: int = 5
+    validate_every: int = 10
     """Validation RMSE every this many chunks (and after the last chunk)."""
     validation_references: int = 16
     """Fixed training-distribution references of the validation (one robot each)."""
@@ -315,14 +315,25 @@ def make_env(config: TrainConfig) -> TrackingEnv:
     return TrackingEnv(config.env, config.controller)
 
 
-def policy_from_params(config: TrainConfig, actor_params: Any) -> Any:
-    """The :class:`Controller` that runs ``actor_params`` as ``config.controller``."""
+def policy_builder(config: TrainConfig) -> Callable[[Any], Any]:
+    """``build(actor_params) -> Controller`` for ``config.controller``. Every controller
+    it builds shares the same static parts (environment settings, actor module), so the
+    rollouts of successive parameters reuse one compilation."""
     from jaxtrack.controllers.policy import policy_controller
-    from jaxtrack.rl.networks import actor_from_params
+    from jaxtrack.rl.networks import Actor
 
     env = make_env(config)
-    actor = actor_from_params(actor_params, env.action_size)
-    return policy_controller(env.structure, actor.apply, actor_params, env.config)
+    actor = Actor(hidden_sizes=config.td3.hidden_sizes, action_size=env.action_size)
+
+    def build(actor_params: Any) -> Any:
+        return policy_controller(env.structure, actor.apply, actor_params, env.config)
+
+    return build
+
+
+def policy_from_params(config: TrainConfig, actor_params: Any) -> Any:
+    """The :class:`Controller` that runs ``actor_params`` as ``config.controller``."""
+    return policy_builder(config)(actor_params)
 
 
 # --------------------------------------------------------------------------------------
@@ -432,13 +443,14 @@ def make_validator(config: TrainConfig) -> Callable[[Any], dict[str, float]]:
     from jaxtrack import metrics
     from jaxtrack.rollout import simulate
 
-    refs, offsets, keys = validation_set(config.validation_references)
+    build = policy_builder(config)
+    refs, offsets, keys = validation_set(config.validation_references, config.env.robot_params())
     chosen = [dist.scenario(s) for s in VALIDATION_SCENARIOS]
     template = dist.union_flags(chosen)
     n = config.validation_references
 
     def validate(actor_params: Any) -> dict[str, float]:
-        controller = policy_from_params(config, actor_params)
+        controller = build(actor_params)
         out: dict[str, float] = {}
         for sc in chosen:
             rollout = simulate(
@@ -449,6 +461,7 @@ def make_validator(config: TrainConfig) -> Callable[[Any], dict[str, float]]:
                 scenario=dist.as_superset(sc, template),
                 initial_offset=offsets,
                 robots=n,
+                robot=config.env.robot_params(),
                 batched_reference=True,
                 robot_keys=keys,
             )

@@ -66,8 +66,8 @@ FINAL = ["--eval-robots", "2", "--eval-duration", "1", "--baselines", "smc"]
 
 
 @pytest.fixture(scope="module")
-def env_vars(tmp_path_factory) -> dict[str, str]:
-    cache = tmp_path_factory.mktemp("jax_cache")
+def env_vars() -> dict[str, str]:
+    cache = ROOT / ".jax_cache"  # as tests/conftest.py
     return {
         **os.environ,
         "PYTHONPATH": str(ROOT),

@@ -135,12 +135,14 @@ def test_load_run_gives_the_final_actor_and_evaluate_py_runs_it(tiny_run, tmp_pa
     run, _ = tiny_run
     loaded = training.load_run(run)
     assert loaded.step == CHUNKS and loaded.config.controller == "td3"
-    controller = training.policy(run)
+    from jaxtrack.controllers import trained
+
+    controller = trained(run)
     assert controller.name.startswith("policy")
     import evaluate
 
     out = tmp_path / "sweep.json"
-    args = [str(run), "smc", "--references", "circle", "--variants", "feasible"]
+    args = ["--controllers", str(run), "smc", "--references", "circle", "--variants", "feasible"]
     args += ["--robots", "2", "--duration", "1", "--json", str(out)]
     assert evaluate.main(args) == 0, capsys.readouterr().err
     cells = json.loads(out.read_text())["cells"]
@@ -276,7 +278,7 @@ def test_missing_corrupt_or_foreign_checkpoints_are_refused(tiny_run, tmp_path, 
     before = fingerprint(foreign)
     hybrid_args = [a if a != "td3" else "hybrid" for a in TINY]
     fails([*hybrid_args, "--out", str(foreign), "--resume"], "does not fit a 'hybrid' run", capsys)
-    assert evaluate.main([str(foreign), "--robots", "2", "--duration", "1"]) == 2
+    assert evaluate.main(["--controllers", str(foreign), "--robots", "2", "--duration", "1"]) == 2
     assert "does not fit a 'hybrid' run" in capsys.readouterr().err
     assert fingerprint(foreign) == before  # nothing was set aside or rewritten
 
@@ -311,7 +313,9 @@ def test_checkpoints_keep_zero_size_leaves(tmp_path):
     """A zero-latency actuator has an empty delay line: orbax cannot store such an array."""
     from jaxtrack.rl import Checkpointer, TD3Config
 
-    config = TD3Config(num_envs=1, total_steps=100, learning_starts=10, batch_size=8)
+    config = TD3Config(
+        num_envs=1, total_steps=100, learning_starts=10, batch_size=8, steps_per_chunk=10
+    )
     state = {"a": jnp.arange(3.0), "empty": jnp.zeros((2, 0, 2)), "n": jnp.int32(7)}
     ckpt = Checkpointer(tmp_path, config)
     ckpt.save(1, state)

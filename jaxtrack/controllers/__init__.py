@@ -12,7 +12,7 @@ from jaxtrack.controllers.pd import pd
 from jaxtrack.controllers.smc import smc
 
 
-def policy(run_dir):
+def trained(run_dir):
     """A run of train.py as a :class:`Controller` (:func:`jaxtrack.training.policy`)."""
     from jaxtrack.training import policy as load
 
@@ -38,6 +38,6 @@ __all__ = [
     "lqr",
     "nnfz",
     "pd",
-    "policy",
+    "trained",
     "smc",
 ]

@@ -110,8 +110,11 @@ def write_atomic(path: Path, text: str) -> None:
 
 
 def is_run(name: str) -> bool:
-    """A controller name that is an existing directory is a training run (train.py)."""
-    return Path(name).is_dir()
+    """A controller name that is an existing directory (and not a registry name) is a
+    training run of train.py."""
+    from jaxtrack.controllers import REGISTRY
+
+    return name not in REGISTRY and Path(name).is_dir()
 
 
 def build_controllers(names: list[str], gains: dict[str, dict]):

@@ -704,8 +704,12 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult:
     timings = {"validation_s": 0.0, "validations": 0}
     last_chunk = trainer.config.num_chunks
 
+    first_chunk: list[int] = []
+
     def extra(state: Any, row: dict[str, float]) -> dict[str, float]:
         chunk = int(row["chunk"])
+        if not first_chunk:
+            first_chunk.append(chunk)
         if chunk % config.validate_every and chunk != last_chunk:
             return {}
         t0 = time.perf_counter()
@@ -737,6 +741,8 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult:
         "env_steps": int(state.env_steps),
         "updates": int(state.agent.critic_updates),
         "chunks": int(state.chunk),
+        # chunks restored from a checkpoint by --resume (0 for a fresh run)
+        "start_chunk": first_chunk[0] - 1 if first_chunk else int(state.chunk),
         "final": rows[-1] if rows else {},
         "timings": {"train_call_s": train_wall, **timings, **chunk_timings(rows)},
     }

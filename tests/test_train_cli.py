@@ -189,6 +189,9 @@ def test_resume_after_kill_9_ends_with_the_uninterrupted_parameters(tiny_run, tm
     assert 3 <= done < CHUNKS
     resumed = run_train([*args, "--resume"], env_vars)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
+    # it continued from the last checkpoint before the kill, not from scratch
+    start = json.loads((out / "summary.json").read_text())["start_chunk"]
+    assert 1 <= start <= done
     a, b = training.load_run(reference), training.load_run(out)
     assert a.step == b.step == CHUNKS
     chex.assert_trees_all_equal(a.actor_params, b.actor_params)

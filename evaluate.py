@@ -37,7 +37,8 @@ class EvaluateConfig:
     """Command-line options of ``evaluate.py``. Lists take space- or comma-separated names."""
 
     controllers: tuple[str, ...] = ("kanayama", "smc", "lqr", "nnfz")
-    """Controllers to evaluate (registry names; see jaxtrack.controllers.REGISTRY)."""
+    """Controllers to evaluate: registry names (jaxtrack.controllers.REGISTRY) or run
+    directories of train.py (e.g. runs/hybrid-seed0)."""
     references: tuple[str, ...] = ("circle", "figure_eight")
     """Evaluation references: circle (eq. 41), figure_eight (eq. 42)."""
     variants: tuple[str, ...] = ("paper", "feasible")
@@ -131,11 +132,24 @@ def write_atomic(path: Path, text: str) -> None:
     os.replace(f.name, path)
 
 
-def build_controllers(names: list[str], gains: dict[str, dict]):
+def is_run(name: str) -> bool:
+    """A controller name that is an existing directory (and not a registry name) is a
+    training run of train.py."""
     from jaxtrack.controllers import REGISTRY
+
+    return name not in REGISTRY and Path(name).is_dir()
+
+
+def build_controllers(names: list[str], gains: dict[str, dict]):
+    from jaxtrack.controllers import REGISTRY, trained
 
     built = {}
     for name in names:
+        if is_run(name):
+            if name in gains:
+                raise ValueError(f"{name} is a trained run; its gains cannot be overridden.")
+            built[name] = trained(name)
+            continue
         try:
             built[name] = REGISTRY[name](**gains.get(name, {}))
         except TypeError as error:
@@ -152,7 +166,9 @@ def run(config: EvaluateConfig) -> int:
     controllers = split_names(config.controllers)
     references, variants = split_names(config.references), split_names(config.variants)
     scenarios = split_names(config.scenarios)
-    evaluation.validate_names("controllers", controllers, tuple(REGISTRY))
+    named = [c for c in controllers if not is_run(c)]  # the rest are run directories
+    if named or not controllers:
+        evaluation.validate_names("controllers", named, tuple(REGISTRY))
     evaluation.validate_names("references", references, tuple(evaluation.REFERENCES))
     evaluation.validate_names("variants", variants, evaluation.VARIANTS)
     evaluation.validate_names("scenarios", scenarios, SCENARIOS)

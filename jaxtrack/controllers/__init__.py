@@ -12,6 +12,14 @@ from jaxtrack.controllers.lqr import lqr
 from jaxtrack.controllers.pd import pd
 from jaxtrack.controllers.smc import smc
 
+
+def trained(run_dir):
+    """A run of train.py as a :class:`Controller` (:func:`jaxtrack.training.policy`)."""
+    from jaxtrack.training import policy as load
+
+    return load(run_dir)
+
+
 #: Controllers that ``evaluate.py`` can build by name, with their documented defaults
 #: (derived from :data:`jaxtrack.controllers.registry.ENTRIES`).
 REGISTRY = registry.builders()
@@ -27,5 +35,6 @@ __all__ = [
     "nnfz",
     "pd",
     "registry",
+    "trained",
     "smc",
 ]

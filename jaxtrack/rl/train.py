@@ -15,7 +15,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -233,6 +233,8 @@ class Trainer:
         callback: Callable[[TrainState, dict[str, float]], bool | None] | None = None,
         hyperparams: TD3Hyperparams | None = None,
         env_model: Any = None,
+        extra_metrics: Callable[[TrainState, dict[str, float]], dict[str, float]] | None = None,
+        extra_fields: Sequence[str] = (),
     ) -> TrainState:
         """Run all ``config.num_chunks`` chunks and return the final :class:`TrainState`.
 
@@ -245,11 +247,15 @@ class Trainer:
         bit for bit) or starts afresh if there is none; without it an existing run in
         ``run_dir`` is an error. ``callback(state, row)`` runs after every chunk; if it
         returns True, training stops early (``state`` is valid only during the call: its
-        buffers are donated to the next chunk).
+        buffers are donated to the next chunk). ``extra_metrics(state, row)`` runs before
+        the row is written and returns more columns for it (names in ``extra_fields``,
+        appended to ``metrics.csv``'s columns; a chunk may leave them out, e.g. a validation
+        every few chunks) and for the progress bar.
         """
         cfg = self.config
         if hyperparams is not None:  # validated; checkpoints record the values used
             cfg = hyperparams.agent_config(cfg)
+        fields = METRIC_FIELDS + tuple(extra_fields)
         state = self.init(key, hyperparams, env_model)
         start_chunk = 0
         wall_offset = 0.0
@@ -275,7 +281,7 @@ class Trainer:
                     raise ValueError(
                         f"checkpoint step {start_chunk} holds chunk {int(state.chunk)}."
                     )
-            wall_offset = _rewrite_metrics(metrics_path, start_chunk)
+            wall_offset = _rewrite_metrics(metrics_path, start_chunk, fields)
             (run / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
 
         bar = tqdm(
@@ -293,8 +299,10 @@ class Trainer:
                 m = jax.device_get(m)
                 now = time.perf_counter()
                 row = metrics_row(cfg, chunk + 1, m, wall_offset + now - t0, now - t_chunk)
+                extra = extra_metrics(state, row) if extra_metrics is not None else {}
+                row.update(extra)
                 if metrics_path is not None:
-                    _append_metrics(metrics_path, row)
+                    _append_metrics(metrics_path, row, fields)
                 last = chunk + 1 == cfg.num_chunks
                 if ckpt is not None and ((chunk + 1) % cfg.checkpoint_every == 0 or last):
                     ckpt.save(chunk + 1, state)
@@ -303,6 +311,7 @@ class Trainer:
                 bar.set_postfix(
                     steps_per_s=f"{row['env_steps_per_s']:.0f}",
                     ret="n/a" if math.isnan(ret) else f"{ret:.1f}",
+                    **{k: f"{v:.4g}" for k, v in extra.items()},
                 )
                 if callback is not None and callback(state, row):
                     break
@@ -344,7 +353,7 @@ def metrics_row(
     }
 
 
-def _rewrite_metrics(path: Path, keep_chunks: int) -> float:
+def _rewrite_metrics(path: Path, keep_chunks: int, fields: Sequence[str] = METRIC_FIELDS) -> float:
     """Keep the rows of the first ``keep_chunks`` chunks; return the last kept wall time."""
     rows: list[dict[str, str]] = []
     if path.exists():
@@ -352,16 +361,18 @@ def _rewrite_metrics(path: Path, keep_chunks: int) -> float:
             rows = [r for r in csv.DictReader(f) if int(r["chunk"]) <= keep_chunks]
     tmp = path.with_suffix(".csv.tmp")
     with open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=METRIC_FIELDS)
+        writer = csv.DictWriter(f, fieldnames=fields, restval="", extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
     os.replace(tmp, path)
     return float(rows[-1]["wall_s"]) if rows else 0.0
 
 
-def _append_metrics(path: Path, row: dict[str, float]) -> None:
+def _append_metrics(
+    path: Path, row: dict[str, float], fields: Sequence[str] = METRIC_FIELDS
+) -> None:
     with open(path, "a", newline="") as f:
-        csv.DictWriter(f, fieldnames=METRIC_FIELDS).writerow(row)
+        csv.DictWriter(f, fieldnames=fields, restval="").writerow(row)
 
 
 def is_pytree(env: Any) -> bool:

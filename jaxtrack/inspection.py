@@ -1,0 +1,504 @@
+"""What a hybrid controller does along a rollout: gains, fusion weights, fuzzy rules and
+the Lyapunov value (paper eq. 14, 18-21, 31-33, 36; docs/HYBRID.md).
+
+:func:`trace` runs the same closed loop as :func:`jaxtrack.rollout.simulate` (it calls
+:func:`jaxtrack.rollout.init_robot` and :func:`jaxtrack.rollout.control_step`, jitted as
+one ``lax.scan`` of a ``vmap``), with the same per-robot draws for the same key, and
+records at every sample what the hybrid used: the 10 gains of eq. 14 and the 3 fusion
+logits in force (a trained policy's decoded decision, or ``hybrid-fixed``'s constants),
+the fusion weights ``softmax(alpha)`` (eq. 32), the normalised NNFZ rule activations
+(eq. 20) of the measured error under the premises the NNFZ used at that sample, the
+external force and the Lyapunov value of eq. 33. The NNFZ premises and consequents
+before (pre-trained) and after (each robot's, at the end) online adaptation come back
+too. The notebook ``notebooks/learned_gains.ipynb`` and the figures of
+:mod:`jaxtrack.inspection_plots` read a :class:`Trace`.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jaxtrack import disturbances as dist
+from jaxtrack.controllers.anfis import NNFZParams, NNFZState, Premise, RuleBase, anfis_forward
+from jaxtrack.controllers.base import Controller
+from jaxtrack.controllers.hybrid import HybridParams
+from jaxtrack.controllers.policy import PolicyParams
+from jaxtrack.controllers.smc import SMCGains, sliding_surface
+from jaxtrack.controllers.structures import GAIN_FIELDS, GAIN_SIZES, HybridStructureParams
+from jaxtrack.references import Reference, ReferenceSample, sample
+from jaxtrack.robot import RobotParams
+from jaxtrack.rollout import (
+    HEADING_OFFSET,
+    OFFSET_RADIUS,
+    Rollout,
+    control_step,
+    init_robot,
+    random_offsets,
+)
+from jaxtrack.tracking import tracking_error
+
+Array = jax.Array
+
+#: Slopes ``lambda`` (1/s, rad/(m s)) of the sliding surface in the Lyapunov candidate of
+#: eq. 33: fixed (the tuned SMC's), so that ``V`` compares across controllers and along a
+#: run whatever ``lambda`` the agent chooses.
+LYAPUNOV_LAMBDA = (2.0, 1.0)
+#: Radius of the ultimate bound of eq. 36, ``|e| <= sqrt(2 delta / lambda_min(Q))``, on
+#: ``e = (e1, e2, e3)`` (m, m, rad). The paper gives no ``delta``; with ``Q = I`` this
+#: radius is ``delta = 1.25e-3``, equal to the convergence threshold of the metrics.
+LYAPUNOV_BOUND = 0.05
+
+#: Labels (with units) of the 13 recorded gains, in :data:`GAIN_FIELDS` order (eq. 14, 32).
+GAIN_LABELS = (
+    "Kp1 (1/s)",
+    "Kp2 (rad/(m s))",
+    "Kp3 (1/s)",
+    "Kd1 (-)",
+    "Kd2 (rad/m)",
+    "Kd3 (-)",
+    "lambda1 (1/s)",
+    "lambda2 (rad/(m s))",
+    "eta1 (m/s)",
+    "eta2 (rad/s)",
+    "alpha_TD3 (-)",
+    "alpha_NNFZ (-)",
+    "alpha_SMC (-)",
+)
+#: Index ranges of each gain group in the flat (13,) gains.
+GAIN_SLICES = {
+    name: slice(
+        sum(GAIN_SIZES[n] for n in GAIN_FIELDS[:i]),
+        sum(GAIN_SIZES[n] for n in GAIN_FIELDS[: i + 1]),
+    )
+    for i, name in enumerate(GAIN_FIELDS)
+}
+
+
+def lyapunov_value(
+    error: Array, velocity: Array, reference_velocity: Array, lam: Any = LYAPUNOV_LAMBDA
+) -> Array:
+    """Eq. 33, ``V = (s^T P s + e^T Q e) / 2`` with ``P = I`` (2 x 2), ``Q = I`` (3 x 3),
+    ``e`` the robot-frame error (eq. 6) and ``s = de + lambda e`` the sliding surface of
+    eq. 25 (``de`` from eq. 7-8 at the body velocity ``(v, w)`` and the reference's
+    ``(v_d, w_d)``); ``lam`` = :data:`LYAPUNOV_LAMBDA`. Broadcasts over leading axes of
+    ``error`` (..., 3), ``velocity`` (..., 2), ``reference_velocity`` (..., 2)."""
+    zero = jnp.zeros_like(error[..., 0])
+    ref = ReferenceSample(
+        x=zero,
+        y=zero,
+        theta=zero,
+        v=reference_velocity[..., 0],
+        w=reference_velocity[..., 1],
+        dv=zero,
+        dw=zero,
+    )
+    gains = SMCGains(lam=jnp.asarray(lam, jnp.float32), eta=None, phi=None)
+    e = jnp.moveaxis(error, -1, 0)
+    s1, s2 = sliding_surface(gains, e, velocity[..., 0], velocity[..., 1], ref)
+    return 0.5 * (s1 * s1 + s2 * s2 + jnp.sum(error * error, axis=-1))
+
+
+@struct.dataclass
+class Trace:
+    """A recorded batch of hybrid rollouts, ``(robots, steps, ...)`` per sample.
+
+    ``gains`` (13,) per sample are the gains in force (:data:`GAIN_LABELS`), ``weights``
+    (3,) the fusion weights over (u_TD3, u_NNFZ, u_SMC), ``firing`` ``(2, R)`` the
+    normalised rule activations of the v and w channels, ``force`` the external force
+    magnitude (N), ``curvature`` the reference's ``w_d / v_d`` (1/m), ``lyapunov`` eq. 33.
+    ``premise_before``/``consequents_before`` are the pre-trained NNFZ, ``*_after`` each
+    robot's at the end (leading robot axis); ``consequents`` are ``(2, 4, R)``."""
+
+    rollout: Rollout
+    gains: Array
+    weights: Array
+    firing: Array
+    force: Array
+    curvature: Array
+    lyapunov: Array
+    offsets: Array
+    premise_before: Premise
+    premise_after: Premise
+    consequents_before: Array
+    consequents_after: Array
+    rules: RuleBase = struct.field(pytree_node=False)
+
+
+def flat_gains(gains: Any) -> Array:
+    """A HybridGains as the flat (13,) vector of :data:`GAIN_LABELS` (eq. 14, 32)."""
+    return jnp.concatenate([jnp.ravel(getattr(gains, n)) for n in GAIN_FIELDS])
+
+
+def _view(controller: Controller) -> tuple[NNFZParams, Any]:
+    """The controller's NNFZ parameters and ``state -> (flat gains, NNFZ state)``."""
+    p = controller.params
+    if isinstance(p, PolicyParams) and isinstance(p.held.structure.params, HybridStructureParams):
+        return p.held.structure.params.layers.nnfz, lambda s: (
+            flat_gains(s.held.decoded),
+            s.held.inner,
+        )
+    if isinstance(p, HybridParams):
+        return p.layers.nnfz, lambda s: (flat_gains(p.gains), s)
+    raise ValueError(
+        "trace needs a trained hybrid policy (jaxtrack.training.policy of a 'hybrid' run) "
+        f"or hybrid_fixed(), got the controller {controller.name!r}."
+    )
+
+
+def _nnfz_parts(nnfz: NNFZParams, state: Any) -> tuple[Premise, Any, int | None]:
+    if isinstance(state, NNFZState):
+        return state.premise, state.consequents, None
+    return nnfz.premise, nnfz.consequents, 1
+
+
+@partial(jax.jit, static_argnames=("steps", "plant"))
+def _trace_batch(
+    controller: Controller,
+    reference: Reference,
+    scenario: dist.Scenario,
+    robot: RobotParams,
+    offsets: Array,
+    keys: Array,
+    *,
+    steps: int,
+    plant: str,
+) -> tuple[Any, dict[str, Array]]:
+    nnfz, view = _view(controller)
+    duration = steps * robot.ts
+    states = jax.vmap(init_robot, in_axes=(None, None, None, None, 0, 0, None))(
+        controller, reference, scenario, robot, offsets, keys, duration
+    )
+
+    def one(state, ref):
+        t = state.step.astype(jnp.float32) * robot.ts
+        premise, consequents, axis = _nnfz_parts(nnfz, view(state.controller)[1])
+        measured = dist.measure(scenario, state.disturbance, state.plant.pose, state.step)
+        x = tracking_error(measured, ref) / nnfz.input_scales
+        _, firing = anfis_forward(premise, consequents, x, nnfz.rules, coefficient_axis=axis)
+        velocity = state.plant.velocity
+        new, u, error = control_step(controller, scenario, robot, plant, state, ref)
+        gains = view(new.controller)[0]  # the decision taken at this sample is in force
+        if scenario.force:
+            force = jnp.linalg.norm(dist.world_force(scenario, state.disturbance, t)[0])
+        else:
+            force = jnp.zeros((), jnp.float32)
+        ref_vel = jnp.stack([ref.v, ref.w])
+        out = {
+            "pose": state.plant.pose,
+            "reference": ref.pose,
+            "reference_velocity": ref_vel,
+            "command": u,
+            "error": error,
+            "velocity": velocity,
+            "gains": gains,
+            "firing": firing,
+            "force": force,
+            "lyapunov": lyapunov_value(error, velocity, ref_vel),
+        }
+        return new, out
+
+    step_all = jax.vmap(one, in_axes=(0, None))
+
+    def body(states, k):
+        ref = sample(reference, k.astype(jnp.float32) * robot.ts)
+        return step_all(states, ref)
+
+    final, out = jax.lax.scan(body, states, jnp.arange(steps))
+    return final, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), out)
+
+
+def trace(
+    controller: Controller,
+    reference: Reference,
+    scenario: str | dist.Scenario = "nominal",
+    duration: float = 30.0,
+    robots: int = 8,
+    key: Array | None = None,
+    initial_offset: Any = None,
+    plant: str = "dynamic",
+    robot: RobotParams | None = None,
+) -> Trace:
+    """Simulate ``robots`` robots with a hybrid ``controller`` (a trained ``hybrid`` policy
+    or ``hybrid_fixed()``) and record the :class:`Trace`. ``key``, ``initial_offset``
+    (``None``: the random offsets of :func:`jaxtrack.rollout.simulate`), ``scenario`` and
+    ``plant`` mean what they mean for ``simulate``, which gives the same rollout."""
+    robot = RobotParams() if robot is None else robot
+    nnfz, _ = _view(controller)
+    if isinstance(scenario, str):
+        scenario = dist.scenario(scenario)
+    scenario = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), scenario)
+    if plant not in ("kinematic", "dynamic"):
+        raise ValueError(f"unknown plant {plant!r}; choose 'kinematic' or 'dynamic'.")
+    if scenario.needs_dynamics and plant != "dynamic":
+        raise ValueError(
+            f"scenario {scenario.name!r} acts on forces and masses and needs plant='dynamic'."
+        )
+    if isinstance(robots, bool) or not isinstance(robots, int) or robots < 1:
+        raise ValueError(f"robots must be a positive integer, got {robots!r}.")
+    ok = isinstance(duration, int | float) and not isinstance(duration, bool)
+    if not (ok and math.isfinite(duration) and duration >= robot.ts):
+        raise ValueError(
+            f"duration must be a number of seconds >= one sample ({robot.ts} s), got {duration!r}."
+        )
+    steps = int(round(duration / robot.ts))
+    key = jax.random.key(0) if key is None else key
+    k_offset, k_robots = jax.random.split(key)
+    if initial_offset is None:
+        offsets = random_offsets(k_offset, robots, OFFSET_RADIUS, HEADING_OFFSET)
+    else:
+        offsets = jnp.asarray(initial_offset, jnp.float32)
+        if offsets.shape == (3,):
+            offsets = jnp.tile(offsets, (robots, 1))
+        if offsets.shape != (robots, 3) or not bool(jnp.all(jnp.isfinite(offsets))):
+            raise ValueError(
+                "initial_offset must be finite (dx, dy, dtheta) or an array of shape "
+                f"({robots}, 3), got shape {tuple(offsets.shape)}."
+            )
+    keys = jax.random.split(k_robots, robots)
+    final, out = _trace_batch(
+        controller, reference, scenario, robot, offsets, keys, steps=steps, plant=plant
+    )
+    rollout = Rollout(
+        pose=out["pose"],
+        reference=out["reference"],
+        reference_velocity=out["reference_velocity"],
+        command=out["command"],
+        error=out["error"],
+        velocity=out["velocity"],
+        time=jnp.arange(steps, dtype=jnp.float32) * robot.ts,
+        diverged=final.diverged,
+        ts=float(robot.ts),
+    )
+    premise_after, consequents_after, axis = _nnfz_parts(
+        nnfz, _view(controller)[1](final.controller)[1]
+    )
+    if axis is None:  # the adapting state's layout: 4 arrays (robots, 2, R)
+        consequents_after = jnp.stack(consequents_after, axis=-2)
+    else:
+        premise_after = jax.tree_util.tree_map(
+            lambda x: jnp.broadcast_to(x, (robots, *x.shape)), premise_after
+        )
+        consequents_after = jnp.broadcast_to(consequents_after, (robots, *consequents_after.shape))
+    v_d, w_d = out["reference_velocity"][..., 0], out["reference_velocity"][..., 1]
+    logits = out["gains"][..., GAIN_SLICES["logits"]]
+    return Trace(
+        rollout=rollout,
+        gains=out["gains"],
+        weights=jax.nn.softmax(logits, axis=-1),
+        firing=out["firing"],
+        force=out["force"],
+        curvature=w_d / jnp.maximum(jnp.abs(v_d), 1e-6),
+        lyapunov=out["lyapunov"],
+        offsets=offsets,
+        premise_before=nnfz.premise,
+        premise_after=premise_after,
+        consequents_before=nnfz.consequents,
+        consequents_after=consequents_after,
+        rules=nnfz.rules,
+    )
+
+
+def scenarios() -> dict[str, dist.Scenario]:
+    """The five scenarios of section 5.4 as one superset scenario each (every component
+    on, the inactive ones at magnitude zero, as the tracking environment draws them), so
+    one compilation of :func:`trace` serves all five."""
+    from jaxtrack.env import scenario_table
+
+    table = scenario_table()
+    return {
+        name: jax.tree_util.tree_map(lambda x, i=i: x[i], table)
+        for i, name in enumerate(dist.SCENARIOS)
+    }
+
+
+def ring_offsets(key: Array, robots: int, radius: float, heading: float) -> Array:
+    """Initial offsets ``(dx, dy, dtheta)`` at exactly ``radius`` (m) from the start, in
+    a uniformly random direction, with the heading offset uniform in ``+-heading`` (rad)."""
+    k_a, k_h = jax.random.split(key)
+    angle = jax.random.uniform(k_a, (robots,), minval=-jnp.pi, maxval=jnp.pi)
+    dtheta = jax.random.uniform(k_h, (robots,), minval=-heading, maxval=heading)
+    return jnp.stack([radius * jnp.cos(angle), radius * jnp.sin(angle), dtheta], axis=-1)
+
+
+def best_baseline(
+    names: Any,
+    reference: Reference,
+    scenario: str | dist.Scenario = "nominal",
+    duration: float = 30.0,
+    robots: int = 8,
+    key: Array | None = None,
+) -> tuple[str, Rollout, dict[str, float]]:
+    """The fixed-gain registry controller among ``names`` with the lowest mean RMSE
+    (``jaxtrack.metrics``) on ``reference``, with the same draws as :func:`trace` for
+    the same arguments: its name, its rollout and every candidate's mean RMSE (m)."""
+    from jaxtrack.controllers import REGISTRY
+    from jaxtrack.metrics import summarize
+    from jaxtrack.rollout import simulate
+
+    unknown = [n for n in names if n not in REGISTRY]
+    if unknown or not names:
+        raise ValueError(
+            f"baselines must be registry controllers ({', '.join(REGISTRY)}), got {list(names)!r}."
+        )
+    key = jax.random.key(0) if key is None else key
+    plant = "dynamic"
+    runs, rmse = {}, {}
+    for name in names:
+        run = simulate(REGISTRY[name](), reference, duration, plant, scenario, None, robots, key)
+        rows = np.asarray(summarize(run)["rmse"], np.float64)
+        ok = ~np.asarray(run.diverged)
+        runs[name] = run
+        rmse[name] = float(rows[ok].mean()) if ok.any() else math.inf
+    best = min(rmse, key=rmse.get)
+    return best, runs[best], rmse
+
+
+# --------------------------------------------------------------------------------------
+# Summaries (NumPy; for the notebook's markdown and the figures)
+# --------------------------------------------------------------------------------------
+
+
+def binned(x: Any, y: Any, bins: int = 12) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean of ``y`` in ``bins`` equal-count bins of ``x`` (both flattened; ``y`` may
+    carry a trailing axis): bin centres (median ``x``), means and standard deviations.
+    Non-finite samples are left out."""
+    x = np.asarray(x, np.float64).reshape(-1)
+    y = np.asarray(y, np.float64).reshape(x.size, -1)
+    keep = np.isfinite(x) & np.all(np.isfinite(y), axis=1)
+    x, y = x[keep], y[keep]
+    if isinstance(bins, bool) or not isinstance(bins, int) or bins < 1:
+        raise ValueError(f"bins must be a positive integer, got {bins!r}.")
+    if x.size < bins:
+        raise ValueError(f"binned needs at least {bins} finite samples, got {x.size}.")
+    order = np.argsort(x, kind="stable")
+    groups = np.array_split(order, bins)
+    centres = np.array([np.median(x[g]) for g in groups])
+    means = np.stack([y[g].mean(axis=0) for g in groups])
+    stds = np.stack([y[g].std(axis=0) for g in groups])
+    return centres, means, stds
+
+
+def weight_summary(tr: Trace) -> dict[str, Any]:
+    """How much the fusion weights move: their mean over robots and time, the mean over
+    robots of each weight's standard deviation in time, and the largest change of any
+    weight between two samples (converged robots only)."""
+    w = np.asarray(tr.weights, np.float64)[~np.asarray(tr.rollout.diverged)]
+    return {
+        "mean": dict(zip(("td3", "nnfz", "smc"), w.mean(axis=(0, 1)).tolist(), strict=True)),
+        "std_in_time": dict(
+            zip(("td3", "nnfz", "smc"), w.std(axis=1).mean(axis=0).tolist(), strict=True)
+        ),
+        "max_step_change": float(np.max(np.abs(np.diff(w, axis=1)))) if w.shape[1] > 1 else 0.0,
+    }
+
+
+def gain_spread(tr: Trace, centre: Any) -> dict[str, float]:
+    """Per gain (:data:`GAIN_LABELS`), the mean over samples of ``|g - centre|``, as a
+    fraction of ``|centre|`` where ``centre != 0`` (else in the gain's units): how far the
+    agent moves each gain from ``centre`` (the ``hybrid-fixed`` gains, eq. 14)."""
+    g = np.asarray(tr.gains, np.float64)[~np.asarray(tr.rollout.diverged)]
+    c = np.asarray(centre, np.float64)
+    dev = np.abs(g - c).mean(axis=(0, 1))
+    scale = np.where(c != 0, np.abs(c), 1.0)
+    return dict(zip(GAIN_LABELS, (dev / scale).tolist(), strict=True))
+
+
+def rules_fired(tr: Trace, threshold: float = 0.05) -> np.ndarray:
+    """Per channel, the fraction of the rules whose normalised activation exceeds
+    ``threshold`` at some sample of some robot (eq. 20)."""
+    f = np.asarray(tr.firing)
+    return (f.max(axis=(0, 1)) > threshold).mean(axis=-1)
+
+
+# --------------------------------------------------------------------------------------
+# The run to inspect
+# --------------------------------------------------------------------------------------
+
+#: Where the notebook looks for a trained hybrid, in order: a shipped policy, then the run
+#: that the README's main command (``python train.py --num-envs 512``) writes.
+DEFAULT_RUNS = ("models/hybrid-seed0", "runs/hybrid-seed0")
+
+
+def small_train_config(out: Any, tiny: bool = False) -> Any:
+    """A small ``hybrid`` :class:`jaxtrack.training.TrainConfig` writing to ``out``: about
+    a minute on 2 CPU cores (``tiny``: a few seconds of training, for the test suite). Its
+    policy is barely trained; it shows the machinery, not the trained agent."""
+    import dataclasses
+    from pathlib import Path
+
+    from jaxtrack.env import EnvConfig
+    from jaxtrack.training import TrainConfig
+
+    envs, chunks, chunk = (4, 2, 10) if tiny else (32, 30, 50)
+    base = TrainConfig()
+    return TrainConfig(
+        controller="hybrid",
+        num_envs=envs,
+        total_steps=envs * chunk * chunks,
+        out=Path(out),
+        validate_every=chunks,
+        validation_references=2,
+        validation_duration=2.0,
+        final_evaluation=False,
+        progress=False,
+        td3=dataclasses.replace(
+            base.td3,
+            hidden_sizes=(32, 32) if tiny else (64, 64),
+            learning_starts=envs * chunk,
+            batch_size=16 if tiny else 128,
+            buffer_size=envs * chunk * chunks,
+            steps_per_chunk=chunk,
+            checkpoint_every=chunks,
+        ),
+        env=EnvConfig(episode_seconds=2.0 if tiny else 10.0),
+    )
+
+
+def _repo_root() -> Any:
+    from pathlib import Path
+
+    return Path(__file__).resolve().parents[1]
+
+
+def run_to_inspect(run_dir: Any = None, tiny: bool = False, log: Any = print) -> Any:
+    """The run directory to inspect: ``run_dir`` if given (it must hold a run), else the
+    first of :data:`DEFAULT_RUNS` (relative to the working directory, then to the
+    repository) that holds a run, else a small run trained now into
+    ``runs/notebook-small`` of the repository (:func:`small_train_config`; reused while
+    it loads, ``runs/notebook-tiny`` with ``tiny``)."""
+    import dataclasses
+    from pathlib import Path
+
+    from jaxtrack.training import RUN_FILE, load_run, train
+
+    if run_dir is not None:
+        if not (Path(run_dir) / RUN_FILE).is_file():
+            raise ValueError(f"{run_dir} is not a training run (it has no {RUN_FILE}).")
+        return Path(run_dir)
+    for root in (Path.cwd(), _repo_root()):
+        for candidate in DEFAULT_RUNS:
+            if (root / candidate / RUN_FILE).is_file():
+                return root / candidate
+    out = _repo_root() / "runs" / ("notebook-tiny" if tiny else "notebook-small")
+    where = " or ".join(DEFAULT_RUNS)
+    if (out / RUN_FILE).is_file():
+        try:
+            load_run(out, controller="hybrid")
+            log(f"No trained hybrid in {where}; using the small run in {out} (barely trained).")
+            return out
+        except ValueError:
+            pass  # written by an older version: train it again
+    log(
+        f"No trained hybrid in {where}: training a small one in {out} "
+        "(barely trained; run the README's training command for the real agent)."
+    )
+    config = dataclasses.replace(small_train_config(out, tiny), overwrite=out.exists())
+    train(config, log=lambda _: None)
+    return out

@@ -1,5 +1,6 @@
 """What a hybrid controller does along a rollout: gains, fusion weights, fuzzy rules and
-the Lyapunov value (paper eq. 14, 18-21, 31-33, 36; docs/HYBRID.md).
+the Lyapunov value (paper eq. 14, 18-21, 31-33, 36; docs/DESIGN.md, "The hierarchy and
+the environment").
 
 :func:`trace` runs the same closed loop as :func:`jaxtrack.rollout.simulate` (it calls
 :func:`jaxtrack.rollout.init_robot` and :func:`jaxtrack.rollout.control_step`, jitted as

@@ -1,4 +1,4 @@
-"""Figures of what a hybrid controller does (:mod:`jaxtrack.inspection`, docs/HYBRID.md).
+"""Figures of what a hybrid controller does (:mod:`jaxtrack.inspection`).
 
 Each function draws one idea into a new matplotlib figure and returns it; none chooses a
 backend. Robots that diverged are left out of every average.

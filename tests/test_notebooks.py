@@ -44,6 +44,12 @@ def test_notebook_executes_and_shows_its_figures(path, monkeypatch):
     # The kernel inherits our environment; an MPLBACKEND set for headless runs (Agg)
     # would replace the inline backend that Jupyter gives a user.
     monkeypatch.delenv("MPLBACKEND", raising=False)
+    # learned_gains.ipynb shrinks its robot counts, durations and fallback training
+    monkeypatch.setenv("JAXTRACK_NOTEBOOK_TINY", "1")
+    # the kernel shares the suite's persistent compilation cache (tests/conftest.py)
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(path.parent.parent / ".jax_cache"))
+    monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+    monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
     nb = nbformat.read(path, as_version=4)
     NotebookClient(
         nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(path.parent)}}

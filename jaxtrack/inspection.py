@@ -31,9 +31,9 @@ from jaxtrack.controllers.anfis import NNFZParams, NNFZState, Premise, RuleBase,
 from jaxtrack.controllers.base import Controller
 from jaxtrack.controllers.hybrid import HybridParams
 from jaxtrack.controllers.policy import PolicyParams
-from jaxtrack.controllers.smc import SMCGains, sliding_surface
 from jaxtrack.controllers.structures import GAIN_FIELDS, GAIN_SIZES, HybridStructureParams
-from jaxtrack.references import Reference, ReferenceSample, sample
+from jaxtrack.metrics import lyapunov_candidate
+from jaxtrack.references import Reference, sample
 from jaxtrack.robot import RobotParams
 from jaxtrack.rollout import (
     HEADING_OFFSET,
@@ -46,15 +46,6 @@ from jaxtrack.rollout import (
 from jaxtrack.tracking import tracking_error
 
 Array = jax.Array
-
-#: Slopes ``lambda`` (1/s, rad/(m s)) of the sliding surface in the Lyapunov candidate of
-#: eq. 33: fixed (the tuned SMC's), so that ``V`` compares across controllers and along a
-#: run whatever ``lambda`` the agent chooses.
-LYAPUNOV_LAMBDA = (2.0, 1.0)
-#: Radius of the ultimate bound of eq. 36, ``|e| <= sqrt(2 delta / lambda_min(Q))``, on
-#: ``e = (e1, e2, e3)`` (m, m, rad). The paper gives no ``delta``; with ``Q = I`` this
-#: radius is ``delta = 1.25e-3``, equal to the convergence threshold of the metrics.
-LYAPUNOV_BOUND = 0.05
 
 #: Labels (with units) of the 13 recorded gains, in :data:`GAIN_FIELDS` order (eq. 14, 32).
 GAIN_LABELS = (
@@ -80,30 +71,6 @@ GAIN_SLICES = {
     )
     for i, name in enumerate(GAIN_FIELDS)
 }
-
-
-def lyapunov_value(
-    error: Array, velocity: Array, reference_velocity: Array, lam: Any = LYAPUNOV_LAMBDA
-) -> Array:
-    """Eq. 33, ``V = (s^T P s + e^T Q e) / 2`` with ``P = I`` (2 x 2), ``Q = I`` (3 x 3),
-    ``e`` the robot-frame error (eq. 6) and ``s = de + lambda e`` the sliding surface of
-    eq. 25 (``de`` from eq. 7-8 at the body velocity ``(v, w)`` and the reference's
-    ``(v_d, w_d)``); ``lam`` = :data:`LYAPUNOV_LAMBDA`. Broadcasts over leading axes of
-    ``error`` (..., 3), ``velocity`` (..., 2), ``reference_velocity`` (..., 2)."""
-    zero = jnp.zeros_like(error[..., 0])
-    ref = ReferenceSample(
-        x=zero,
-        y=zero,
-        theta=zero,
-        v=reference_velocity[..., 0],
-        w=reference_velocity[..., 1],
-        dv=zero,
-        dw=zero,
-    )
-    gains = SMCGains(lam=jnp.asarray(lam, jnp.float32), eta=None, phi=None)
-    e = jnp.moveaxis(error, -1, 0)
-    s1, s2 = sliding_surface(gains, e, velocity[..., 0], velocity[..., 1], ref)
-    return 0.5 * (s1 * s1 + s2 * s2 + jnp.sum(error * error, axis=-1))
 
 
 @struct.dataclass
@@ -201,7 +168,7 @@ def _trace_batch(
             "gains": gains,
             "firing": firing,
             "force": force,
-            "lyapunov": lyapunov_value(error, velocity, ref_vel),
+            "lyapunov": lyapunov_candidate(error, velocity, ref_vel),
         }
         return new, out
 

@@ -13,7 +13,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from jaxtrack.controllers.structures import GAIN_FIELDS
-from jaxtrack.inspection import GAIN_LABELS, GAIN_SLICES, LYAPUNOV_BOUND, Trace, binned
+from jaxtrack.inspection import GAIN_LABELS, GAIN_SLICES, Trace, binned
+from jaxtrack.metrics import LYAPUNOV_BOUND
 
 #: Panel titles of the gain groups (eq. 14, 32).
 GROUP_TITLES = {

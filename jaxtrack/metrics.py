@@ -153,15 +153,33 @@ def _kahan(total: Array, comp: Array, x: Array) -> tuple[Array, Array]:
     return t, (t - total) - y
 
 
-def lyapunov_value(sample: MetricSample, lam: tuple[float, float] = LYAPUNOV_LAMBDA) -> Array:
-    """Eq. 33 with ``P = I``, ``Q = I``: ``V = (s.s + e.e) / 2``, ``s`` the sliding surface
-    of eq. 25 (``s = de + lambda e``, ``de`` from eq. 7-8 at the true body velocity)."""
-    zero = jnp.zeros_like(sample.position_error)
-    v_d, w_d = sample.reference_velocity[0], sample.reference_velocity[1]
-    ref = ReferenceSample(x=zero, y=zero, theta=zero, v=v_d, w=w_d, dv=zero, dw=zero)
+def lyapunov_candidate(
+    error: Array, velocity: Array, reference_velocity: Array, lam: Any = LYAPUNOV_LAMBDA
+) -> Array:
+    """Eq. 33, ``V = (s^T P s + e^T Q e) / 2`` with ``P = I`` (2 x 2), ``Q = I`` (3 x 3),
+    ``e`` the robot-frame error (eq. 6) and ``s = de + lambda e`` the sliding surface of
+    eq. 25 (``de`` from eq. 7-8 at the body velocity ``(v, w)`` and the reference's
+    ``(v_d, w_d)``). Broadcasts over leading axes of ``error`` (..., 3), ``velocity``
+    (..., 2) and ``reference_velocity`` (..., 2)."""
+    zero = jnp.zeros_like(error[..., 0])
+    ref = ReferenceSample(
+        x=zero,
+        y=zero,
+        theta=zero,
+        v=reference_velocity[..., 0],
+        w=reference_velocity[..., 1],
+        dv=zero,
+        dw=zero,
+    )
     gains = SMCGains(lam=jnp.asarray(lam, jnp.float32), eta=None, phi=None)
-    s1, s2 = sliding_surface(gains, sample.error, sample.velocity[0], sample.velocity[1], ref)
-    return 0.5 * (s1 * s1 + s2 * s2 + jnp.sum(sample.error * sample.error))
+    e = jnp.moveaxis(error, -1, 0)
+    s1, s2 = sliding_surface(gains, e, velocity[..., 0], velocity[..., 1], ref)
+    return 0.5 * (s1 * s1 + s2 * s2 + jnp.sum(error * error, axis=-1))
+
+
+def lyapunov_value(sample: MetricSample, lam: tuple[float, float] = LYAPUNOV_LAMBDA) -> Array:
+    """:func:`lyapunov_candidate` (eq. 33) of one sample."""
+    return lyapunov_candidate(sample.error, sample.velocity, sample.reference_velocity, lam)
 
 
 def update(acc: Accumulator, sample: MetricSample, config: MetricConfig) -> Accumulator:

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from jaxtrack import inspection as ins
+from jaxtrack import metrics as M
 from jaxtrack import training
 from jaxtrack.controllers import hybrid_fixed, kanayama
 from jaxtrack.controllers.policy import decision_observation
@@ -110,7 +111,7 @@ def test_lyapunov_value_matches_numpy(setup):
     v, w = np.asarray(tr.rollout.velocity, np.float64).transpose(2, 0, 1)
     vd, wd = np.asarray(tr.rollout.reference_velocity, np.float64).transpose(2, 0, 1)
     e1, e2, e3 = e.transpose(2, 0, 1)
-    lam1, lam2 = ins.LYAPUNOV_LAMBDA
+    lam1, lam2 = M.LYAPUNOV_LAMBDA
     s1 = e2 * w - v + vd * np.cos(e3) + lam1 * e1  # eq. 7 and 25
     s2 = -e1 * w + vd * np.sin(e3) + lam2 * e2  # eq. 8 and 25
     expected = 0.5 * (s1**2 + s2**2 + e1**2 + e2**2 + e3**2)

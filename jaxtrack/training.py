@@ -616,16 +616,16 @@ def read_metrics(run: Path) -> list[dict[str, float]]:
 
 
 def plot_learning_curve(rows: list[dict[str, float]], path: Path, title: str) -> Path:
-    """Mean episode return and validation RMSE against environment steps (PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """Mean episode return and validation RMSE against environment steps (PNG). Drawn on a
+    bare :class:`matplotlib.figure.Figure`, so it neither needs nor changes a backend (a
+    notebook that trains keeps its inline figures)."""
+    from matplotlib.figure import Figure
 
     steps = np.array([r["env_steps"] for r in rows])
     ret = np.array([r["mean_episode_return"] for r in rows])
     val = np.array([r.get("val_rmse", math.nan) for r in rows])
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    fig = Figure(figsize=(7, 6))
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
     ok = np.isfinite(ret)
     ax1.plot(steps[ok], ret[ok], "-", lw=1.2)
     ax1.set_ylabel("mean episode return (reward units)")
@@ -646,7 +646,6 @@ def plot_learning_curve(rows: list[dict[str, float]], path: Path, title: str) ->
     fig.tight_layout()
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=110)
-    plt.close(fig)
     os.replace(tmp, path)
     return path
 

@@ -107,6 +107,9 @@ class Cell:
     mean_effort_rate: np.ndarray = field(repr=False)
     traces: np.ndarray = field(repr=False)
     reference_path: np.ndarray = field(repr=False)
+    #: ``{metric: (robots,)}`` plus ``diverged``: the per-robot values behind ``metrics``,
+    #: robot ``i`` the same draw for every controller (paired comparisons).
+    per_robot: dict = field(repr=False, default_factory=dict)
 
 
 @dataclass
@@ -345,9 +348,8 @@ def _run_cells(
     out = []
     for g, (rname, variant, sc) in enumerate(batch):
         block = slice(g * robots, (g + 1) * robots)
-        summary = metrics.aggregate(
-            {**{k: v[block] for k, v in per_robot_metrics.items()}, "diverged": diverged[block]}
-        )
+        own = {**{k: v[block] for k, v in per_robot_metrics.items()}, "diverged": diverged[block]}
+        summary = metrics.aggregate(own)
         path = np.asarray(_reference_path(members[rname, variant][0], jnp.asarray(time_axis)))
         out.append(
             Cell(
@@ -361,6 +363,7 @@ def _run_cells(
                 curves[g, :, 2],
                 traces[g],
                 path,
+                own,
             )
         )
     return out

@@ -476,30 +476,6 @@ def make_validator(config: TrainConfig) -> Callable[[Any], dict[str, float]]:
     return validate
 
 
-def _per_robot_rmse(
-    controller: Any, reference: str, scenario: str, robots: int, duration: float, seed: int
-) -> np.ndarray:
-    from jaxtrack import disturbances as dist
-    from jaxtrack import metrics
-    from jaxtrack.evaluation import cell_key, reference_variant
-    from jaxtrack.robot import RobotParams
-    from jaxtrack.rollout import simulate
-
-    template = dist.union_flags([dist.scenario(s) for s in dist.SCENARIOS])
-    rollout = simulate(
-        controller,
-        reference_variant(reference, "feasible", RobotParams()),
-        duration=duration,
-        plant="dynamic",
-        scenario=dist.as_superset(dist.scenario(scenario), template),
-        robots=robots,
-        key=cell_key(seed, reference, "feasible", scenario),
-    )
-    per_robot = metrics.summarize(rollout)
-    rmse = np.asarray(per_robot["rmse"], np.float64)
-    return np.where(np.asarray(per_robot["diverged"]), np.nan, rmse)
-
-
 def compare(
     trained: Any,
     baselines: Sequence[str],
@@ -511,28 +487,46 @@ def compare(
     """Per cell: RMSE of ``trained`` and of each baseline, and the paired per-robot ratio
     RMSE(trained) / RMSE(baseline) (mean and 95 % CI over robots), on the feasible
     circle and figure-eight, nominal and noise, with evaluate.py's draws."""
-    from jaxtrack import metrics
     from jaxtrack.controllers import REGISTRY
+    from jaxtrack.evaluation import sweep
+
+    controllers = {name: trained, **{b: REGISTRY[b]() for b in baselines}}
+    result = sweep(
+        controllers,
+        references=COMPARISON_REFERENCES,
+        variants=("feasible",),
+        scenarios=COMPARISON_SCENARIOS,
+        robots=robots,
+        duration=duration,
+        seed=seed,
+    )
+
+    def per_robot_rmse(controller: str, reference: str, scenario: str) -> np.ndarray:
+        (cell,) = (
+            c
+            for c in result.cells
+            if (c.controller, c.reference, c.scenario) == (controller, reference, scenario)
+        )
+        rmse = np.asarray(cell.per_robot["rmse"], np.float64)
+        return np.where(np.asarray(cell.per_robot["diverged"]), np.nan, rmse)
 
     rows = []
-    built = {b: REGISTRY[b]() for b in baselines}
     for reference in COMPARISON_REFERENCES:
         for scenario in COMPARISON_SCENARIOS:
-            ours = _per_robot_rmse(trained, reference, scenario, robots, duration, seed)
+            ours = per_robot_rmse(name, reference, scenario)
             row: dict[str, Any] = {
                 "reference": reference,
                 "scenario": scenario,
                 "rmse": {name: _mean_ci(ours)},
                 "ratio": {},
             }
-            for b, controller in built.items():
-                theirs = _per_robot_rmse(controller, reference, scenario, robots, duration, seed)
+            for b in baselines:
+                theirs = per_robot_rmse(b, reference, scenario)
                 row["rmse"][b] = _mean_ci(theirs)
                 row["ratio"][b] = _mean_ci(ours / theirs)
-            means = {b: row["rmse"][b]["mean"] for b in built}
+            means = {b: row["rmse"][b]["mean"] for b in baselines}
             row["best_baseline"] = min(means, key=means.get) if means else None
             rows.append(row)
-    del metrics
     return rows
 
 

@@ -369,7 +369,9 @@ def max_time_scale(reference: Reference, robot: RobotParams | None = None) -> Ar
     return jnp.min(factors)
 
 
-def training_reference(key: Array, robot: RobotParams | None = None) -> Reference:
+def training_reference(
+    key: Array, robot: RobotParams | None = None, at_limit: bool = False
+) -> Reference:
     """One random TRAINING reference (docs/TUNING.md, "Training references").
 
     Family from :data:`TRAINING_FAMILIES` with :data:`TRAINING_PROPORTIONS`; random size,
@@ -380,6 +382,8 @@ def training_reference(key: Array, robot: RobotParams | None = None) -> Referenc
     peak of ``v, |w|, |dv|, |dw|`` within :data:`FEASIBLE_MARGIN` of ``robot``'s limits,
     computed inside the trace, so the function is jittable and ``jax.vmap`` over keys
     gives one batched :class:`Reference` (all families share one pytree structure).
+    ``at_limit=True`` draws the same curves at that largest time scale (the hardest
+    speed of each curve, as the evaluation's feasible variants use).
     """
     k = jax.random.split(key, 12)
     family = jax.random.choice(
@@ -414,6 +418,8 @@ def training_reference(key: Array, robot: RobotParams | None = None) -> Referenc
             k[10], (), minval=TRAINING_SPEED_FRACTION[0], maxval=TRAINING_SPEED_FRACTION[1]
         ),
     )
+    if at_limit:
+        fraction = jnp.float32(1.0)
     return reference.replace(
         params={**params, "time_scale": fraction * max_time_scale(reference, robot)}
     )

@@ -26,6 +26,7 @@ import time
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Annotated
 
 import jax
@@ -38,7 +39,7 @@ from jaxtrack import metrics
 from jaxtrack.controllers import REGISTRY, kanayama, lqr, smc
 from jaxtrack.controllers.base import Controller
 from jaxtrack.evaluation import cell_key, reference_variant, validate_names
-from jaxtrack.references import Reference, training_reference
+from jaxtrack.references import TRAINING_FAMILIES, Reference, sample, training_reference
 from jaxtrack.robot import RobotParams
 from jaxtrack.rollout import random_offsets, simulate
 
@@ -55,31 +56,37 @@ GRIDS: dict[str, dict[str, tuple[tuple[float, ...], ...]]] = {
     },
     "smc": {
         "lam": ((1.0, 2.0, 4.0), (0.5, 1.0, 2.0)),
-        "eta": ((0.0, 0.02, 0.05), (1.0, 2.0, 4.0)),
+        "eta": ((0.0, 0.05), (1.0, 2.0, 4.0)),
         "phi": ((0.2,), (0.1, 0.2, 0.4)),
     },
     "lqr": {
-        "q": ((4.0, 8.0, 16.0), (2.0, 4.0, 8.0, 16.0), (0.0078125, 0.015625, 0.03125, 0.0625)),
-        "r": ((1.0,), (0.03125, 0.0625, 0.125)),
+        "q": ((2.0, 4.0, 8.0), (2.0, 4.0, 8.0), (2**-11, 2**-9, 2**-7)),
+        "r": ((1.0,), (2**-7, 2**-6, 2**-5, 2**-4)),
     },
 }
-#: Grid edges that are physical limits, not search limits: ``(controller, argument,
-#: component, "low" | "high")``. ``eta1 = 0`` is the smallest switching gain.
-PHYSICAL_EDGES = {("smc", "eta", 0, "low")}
+#: Grid edges that are limits of the admissible gains, not of the search:
+#: ``(controller, argument, component, "low" | "high")``. ``eta1 = 0`` is the smallest
+#: switching gain; the LQR heading weight ``q3`` tends to its limit 0 (``lqr`` takes
+#: positive weights only), over which the score is flat (docs/TUNING.md).
+PHYSICAL_EDGES = {("smc", "eta", 0, "low"), ("lqr", "q", 2, "low")}
 BUILDERS = {"kanayama": kanayama, "smc": smc, "lqr": lqr}
 #: Robots simulated per compiled call of the search (padded to this shape).
 CHUNK = 2048
 #: Steady-state RMSE above which a robot counts as having lost the reference (m).
 LOST_THRESHOLD = 0.05
+#: Relative score margin by which a grid point must beat the shipped defaults to replace
+#: them: on the ridges of these grids (e.g. SMC's ``eta2/phi2``) many points tie to 0.1 %.
+TIE = 0.005
 
 
 @dataclass
 class SearchResult:
     """A two-stage search: every grid point screened on ``screen_robots`` draws, the
     best ``finalists`` (and the shipped defaults) scored again on ``robots_per_point``
-    fresh draws. ``scores``, ``steady`` and ``lost`` are final-stage values per
-    ``finalists`` entry; ``default_score``/``default_lost`` those of the shipped
-    defaults on the same draws."""
+    other draws at their largest feasible time scale. ``scores``, ``steady`` and
+    ``lost`` are final-stage values per ``finalists`` entry (``lost``: runs, robots x
+    scenarios, with a steady-state RMSE above :data:`LOST_THRESHOLD`);
+    ``default_score``/``default_lost`` those of the shipped defaults on the same draws."""
 
     name: str
     points: list[dict]
@@ -92,7 +99,20 @@ class SearchResult:
     default_lost: int
     best: dict
     best_score: float
+    keep_default: bool
     seconds: float
+
+    def chosen(self) -> dict:
+        """The gains to ship: the shipped defaults if they stay, else the best point."""
+        if not self.keep_default:
+            return self.best
+        default = BUILDERS[self.name]().params
+        return {k: _plain(getattr(default, k)) for k in self.best}
+
+
+def _plain(value) -> float | tuple[float, ...]:
+    array = np.asarray(value, np.float64)
+    return float(array) if array.ndim == 0 else tuple(float(x) for x in array)
 
 
 def grid_points(name: str) -> list[dict]:
@@ -118,7 +138,8 @@ def grid_edges(name: str, best: dict) -> list[str]:
             if len(candidates) == 1:
                 continue
             for side, edge in (("low", min(candidates)), ("high", max(candidates))):
-                if values[i] == edge and (name, arg, i, side) not in PHYSICAL_EDGES:
+                on_edge = np.isclose(values[i], edge, rtol=1e-6, atol=0.0)
+                if on_edge and (name, arg, i, side) not in PHYSICAL_EDGES:
                     edges.append(f"{arg}[{i}]={edge:g} ({side})")
     return edges
 
@@ -132,13 +153,16 @@ def stack_controllers(controllers: list[Controller], repeat: int) -> Controller:
     return controllers[0].replace(params=params)
 
 
-def training_references(key: jax.Array, count: int) -> Reference:
+def training_references(key: jax.Array, count: int, at_limit: bool = False) -> Reference:
     """``count`` draws of :func:`~jaxtrack.references.training_reference` (one batched
-    pytree)."""
-    return _draw_references(jax.random.split(key, count))
+    pytree), at their largest feasible time scale with ``at_limit``."""
+    return _DRAW[at_limit](jax.random.split(key, count))
 
 
-_draw_references = jax.jit(jax.vmap(training_reference))
+_DRAW = {
+    False: jax.jit(jax.vmap(training_reference)),
+    True: jax.jit(jax.vmap(partial(training_reference, at_limit=True))),
+}
 
 
 def _tag(key: jax.Array, what: str) -> jax.Array:
@@ -173,12 +197,14 @@ def score(
     scenarios: Sequence[str],
     key: jax.Array,
     chunk: int = CHUNK,
+    at_limit: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-robot RMSE and steady-state RMSE, ``(scenarios, controllers, robots)``, of
     every controller (one gain point each) on the same ``robots`` training draws from
-    ``key`` (references, offsets, disturbances: paired). Diverged robots get infinity."""
+    ``key`` (references, offsets, disturbances: paired), at their largest feasible time
+    scale with ``at_limit``. Diverged robots get infinity."""
     n_points = len(controllers)
-    refs = training_references(_tag(key, "references"), robots)
+    refs = training_references(_tag(key, "references"), robots, at_limit)
     offsets = random_offsets(_tag(key, "offsets"), robots)
     robot_keys = jax.random.split(_tag(key, "robots"), robots)
     total = n_points * robots
@@ -213,6 +239,19 @@ def score(
     return rmse[:, :total].reshape(shape), steady[:, :total].reshape(shape)
 
 
+def pick_best(scores: np.ndarray, lost: np.ndarray) -> int:
+    """Index of the lowest score among the points with the fewest lost robots."""
+    return int(np.lexsort((scores, lost))[0])
+
+
+def keeps_default(
+    best_score: float, best_lost: int, default_score: float, default_lost: int
+) -> bool:
+    """Whether the shipped defaults stay: they lose no more robots than the best point and
+    score within :data:`TIE` of it (a smaller gain is below what a search resolves)."""
+    return default_lost <= best_lost and default_score <= (1 + TIE) * best_score
+
+
 def search(
     name: str,
     robots_per_point: int = 128,
@@ -220,12 +259,16 @@ def search(
     scenarios: Sequence[str] = ("nominal", "noise"),
     seed: int = 0,
     screen_robots: int = 24,
-    finalists: int = 6,
+    finalists: int = 8,
+    final_duration: float = 60.0,
     chunk: int = CHUNK,
 ) -> SearchResult:
-    """Two-stage grid search of ``GRIDS[name]`` (see :class:`SearchResult`); the score
-    of a point is its mean RMSE over robots and scenarios."""
+    """Two-stage grid search of ``GRIDS[name]`` (see :class:`SearchResult`): screening on
+    the training mixture for ``duration`` s, the final stage on draws at their largest
+    feasible time scale for ``final_duration`` s. The best point has the lowest mean RMSE
+    among the finalists that lose no robot (the fewest lost if every one loses some)."""
     _validate_search([name], robots_per_point, duration, scenarios)
+    _validate_search([name], robots_per_point, final_duration, scenarios)
     if not isinstance(screen_robots, int) or screen_robots < 1:
         raise ValueError(f"screen robots must be a positive integer, got {screen_robots}.")
     if not isinstance(finalists, int) or finalists < 1:
@@ -238,9 +281,12 @@ def search(
     screen_scores = rmse.mean(axis=(0, 2))
     chosen = np.argsort(screen_scores, kind="stable")[:finalists]
     final = [controllers[i] for i in chosen] + [BUILDERS[name]()]
-    rmse, steady = score(final, robots_per_point, duration, scenarios, _tag(key, "final"), chunk)
+    rmse, steady = score(
+        final, robots_per_point, final_duration, scenarios, _tag(key, "final"), chunk, True
+    )
     scores, lost = rmse.mean(axis=(0, 2)), (~(steady <= LOST_THRESHOLD)).sum(axis=(0, 2))
-    best = int(np.argmin(scores[:-1]))
+    best = pick_best(scores[:-1], lost[:-1])
+    keep = keeps_default(scores[best], lost[best], scores[-1], lost[-1])
     return SearchResult(
         name=name,
         points=points,
@@ -253,6 +299,7 @@ def search(
         default_lost=int(lost[-1]),
         best=points[chosen[best]],
         best_score=float(scores[best]),
+        keep_default=bool(keep),
         seconds=time.perf_counter() - start,
     )
 
@@ -264,11 +311,10 @@ def _fmt_point(point: dict) -> str:
     )
 
 
-def describe_training(key: jax.Array, count: int) -> str:
-    """Peaks of ``count`` training draws of the search: families and speed ranges."""
-    from jaxtrack.references import TRAINING_FAMILIES, sample
-
-    refs = training_references(_tag(key, "references"), count)
+def describe_training(key: jax.Array, count: int, at_limit: bool = False) -> str:
+    """Peaks of the ``count`` training draws that :func:`score` uses with ``key``:
+    families and speed ranges."""
+    refs = training_references(_tag(key, "references"), count, at_limit)
 
     def peaks(ref):
         times = jnp.linspace(0.0, 2 * jnp.pi / ref.time_scale, 512)
@@ -289,17 +335,19 @@ def describe_training(key: jax.Array, count: int) -> str:
 def search_table(results: list[SearchResult]) -> str:
     """The Markdown table of docs/TUNING.md (final-stage values)."""
     lines = [
-        "| controller | grid points | best gains | mean RMSE (m) | steady RMSE (m) "
-        "| lost robots | shipped defaults: RMSE, lost | best on a grid edge | time (s) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| controller | grid points | best final point | RMSE (m) | steady RMSE (m) | lost "
+        "| shipped defaults: RMSE, lost | chosen | chosen on a grid edge | time (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
-        b = int(np.argmin(r.scores))
-        edges = ", ".join(grid_edges(r.name, r.best)) or "none"
+        b = pick_best(r.scores, r.lost)
+        chosen = r.chosen()
+        edges = ", ".join(grid_edges(r.name, chosen)) or "none"
         lines.append(
             f"| {r.name} | {len(r.points)} | {_fmt_point(r.best)} | {r.best_score:.4f} "
             f"| {r.steady[b]:.4f} | {r.lost[b]} | {r.default_score:.4f}, {r.default_lost} "
-            f"| {edges} | {r.seconds:.0f} |"
+            f"| {'shipped defaults' if r.keep_default else 'best point'}: "
+            f"{_fmt_point(chosen)} | {edges} | {r.seconds:.0f} |"
         )
     return "\n".join(lines)
 
@@ -311,7 +359,7 @@ def finalist_table(results: list[SearchResult]) -> str:
         "|---|---|---|---|---|",
     ]
     for r in results:
-        for j in np.argsort(r.scores, kind="stable"):
+        for j in np.lexsort((r.scores, r.lost)):
             i = r.finalists[j]
             lines.append(
                 f"| {r.name} | {_fmt_point(r.points[i])} | {r.screen_scores[i]:.4f} "
@@ -436,8 +484,11 @@ class SearchConfig:
     and noise draw."""
     screen_robots: int = 24
     """Robots per grid point in the screening stage (other draws than the final's)."""
-    finalists: int = 6
+    finalists: int = 8
     """Best screened points scored again in the final stage."""
+    final_duration: float = 60.0
+    """Episode length of the final stage (s), whose draws run at their largest feasible
+    time scale."""
     duration: float = 30.0
     """Episode length in seconds (above the 10 s transient of the steady-state RMSE)."""
     seed: int = 0
@@ -483,12 +534,14 @@ def run_search(config: SearchConfig) -> str:
             config.seed,
             config.screen_robots,
             config.finalists,
+            config.final_duration,
         )
         for n in names
     ]
-    key = _tag(jax.random.key(config.seed), "final")
+    key = jax.random.key(config.seed)
     parts = [
-        "Final stage: " + describe_training(key, config.robots_per_point),
+        "Screening: " + describe_training(_tag(key, "screen"), config.screen_robots),
+        "Final stage: " + describe_training(_tag(key, "final"), config.robots_per_point, True),
         search_table(results),
         finalist_table(results),
         f"total wall time {time.perf_counter() - start:.0f} s",

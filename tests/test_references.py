@@ -1,5 +1,7 @@
 """References: autodiff derivatives against closed forms, custom curves, feasibility."""
 
+from functools import partial
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -187,6 +189,19 @@ def test_every_training_draw_is_within_the_feasible_margin(training_draws):
         assert report.feasible
         worst = max(report.ratio_v, report.ratio_w, report.ratio_dv, report.ratio_dw)
         assert worst <= R.FEASIBLE_MARGIN + 1e-5, report.describe()
+
+
+def test_at_limit_draws_the_same_curves_at_their_largest_feasible_time_scale(training_draws):
+    refs, peaks, _ = training_draws
+    keys = jax.random.split(jax.random.key(11), DRAWS)[:64]
+    limit = jax.jit(jax.vmap(partial(R.training_reference, at_limit=True)))(keys)
+    for name, value in limit.params.items():
+        if name != "time_scale":
+            chex.assert_trees_all_equal(value, refs.params[name][:64])
+    assert np.all(np.asarray(limit.time_scale) >= np.asarray(refs.time_scale[:64]))
+    worst = (np.asarray(jax.jit(jax.vmap(_dense_peaks))(limit))[:, :4] / LIMITS).max(axis=1)
+    assert np.all(worst <= R.FEASIBLE_MARGIN + 1e-5)
+    assert np.all(worst >= R.FEASIBLE_MARGIN * (1 - 2 * R.PEAK_SLACK))
 
 
 def test_rate_limits_bind_for_a_sluggish_robot():

@@ -55,10 +55,12 @@ def test_search_screens_then_scores_the_finalists_and_the_defaults(monkeypatch):
         scenarios=("noise",),
         screen_robots=ROBOTS,
         finalists=2,
+        final_duration=DURATION,
         chunk=CHUNK,
     )
     assert len(result.points) == 8 and len(result.finalists) == 2
     assert result.best == GOOD and result.best_score == pytest.approx(min(result.scores))
+    assert result.chosen() == GOOD  # GOOD also are the shipped defaults, kept or not
     assert result.screen_scores[result.finalists[0]] == result.screen_scores.min()
     # The shipped defaults are scored on the final draws too (not as a candidate).
     assert math.isfinite(result.default_score) and result.default_lost >= 0
@@ -69,6 +71,17 @@ def test_search_screens_then_scores_the_finalists_and_the_defaults(monkeypatch):
     ]
     table = tuning.search_table([result])
     assert "kx=2, ky=32, ktheta=8" in table
+
+
+def test_the_best_point_loses_the_fewest_robots_then_has_the_lowest_rmse():
+    assert tuning.pick_best(np.array([0.1, 0.3, 0.2]), np.array([1, 0, 0])) == 2
+    assert tuning.pick_best(np.array([0.1, 0.3, 0.2]), np.array([0, 0, 0])) == 0
+
+
+def test_the_shipped_defaults_stay_unless_beaten_by_more_than_the_tie_margin():
+    assert tuning.keeps_default(0.0400, 0, 0.0400 * (1 + tuning.TIE / 2), 0)
+    assert not tuning.keeps_default(0.0400, 0, 0.0400 * (1 + 2 * tuning.TIE), 0)
+    assert not tuning.keeps_default(0.0400, 0, 0.0399, 1)  # fewer lost robots wins
 
 
 def test_grid_points_cover_the_product_and_edges_skip_physical_limits():
@@ -108,7 +121,7 @@ def test_a_lost_robot_is_one_that_diverged_or_drifted_away():
         "noise",
         np.zeros(4),
         np.array([0.01, 0.2, np.nan, 0.01]),
-        np.array([False, False, True, True]),
+        np.array([False, False, False, True]),
     )
     assert row.lost(0.05) == 3
 

@@ -45,7 +45,7 @@ def _apply(
 
 
 #: Defaults from the vectorised gain search (docs/TUNING.md, ``python -m jaxtrack.tuning``).
-DEFAULT_GAINS = {"kx": 4.0, "ky": 64.0, "ktheta": 12.0}
+DEFAULT_GAINS = {"kx": 2.0, "ky": 32.0, "ktheta": 8.0}
 
 
 def kanayama(

@@ -154,7 +154,7 @@ def _apply(params: LQRParams, state, measurement: Measurement, ref: ReferenceSam
 
 
 #: Defaults from the vectorised gain search (docs/TUNING.md, ``python -m jaxtrack.tuning``).
-DEFAULT_WEIGHTS = {"q": (8.0, 8.0, 0.0625), "r": (1.0, 0.0625)}
+DEFAULT_WEIGHTS = {"q": (4.0, 4.0, 2**-11), "r": (1.0, 2**-5)}
 
 
 def lqr(

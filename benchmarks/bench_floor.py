@@ -72,7 +72,7 @@ def main() -> None:
             rollout = simulate(
                 REGISTRY[cname](), reference, args.duration, robots=args.robots, key=key
             )
-            rmse = np.asarray(jax.vmap(metrics.rmse)(rollout.position_error))
+            rmse = np.asarray(metrics.summarize(rollout)["rmse"])
             beaten = int(np.sum(rmse < result.rmse_floor))
             print(
                 f"  {cname}: mean RMSE {rmse.mean():.5f} m, ratio to floor "

@@ -2,8 +2,8 @@
 
 The relaxation: the robot as a point that may move in any direction, starting at rest at
 the robot's true start position, whose distance covered by sample ``k`` is at most the
-plant's budget ``C_k``. The RMSE is sampled as :func:`jaxtrack.metrics.rmse` samples it
-over a rollout: the position at ``t_k = k Ts``, ``k = 0..N-1``, is the state before the
+plant's budget ``C_k``. The RMSE is sampled as ``jaxtrack.metrics`` samples it over a
+rollout: the position at ``t_k = k Ts``, ``k = 0..N-1``, is the state before the
 ``k``-th control step, so ``p_k = p_0 + sum_{j<k} d_j`` with increments ``d_j``.
 
 The budget comes from the PLANT, not from the nominal limits (docs/BOUNDS.md, "The

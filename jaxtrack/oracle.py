@@ -165,7 +165,7 @@ def oracle_plan(
             robot=robot,
             batched_controller=True,
         )
-        return np.asarray(jax.vmap(metrics.rmse)(rollout.position_error))
+        return np.asarray(metrics.summarize(rollout)["rmse"])
 
     best_rmse, best_commands = None, None
     for name in WARM_START:
@@ -177,7 +177,7 @@ def oracle_plan(
             robots=robots,
             robot=robot,
         )
-        rmse = np.asarray(jax.vmap(metrics.rmse)(rollout.position_error))
+        rmse = np.asarray(metrics.summarize(rollout)["rmse"])
         if best_rmse is None:
             best_rmse, best_commands = rmse, rollout.command
         else:

@@ -233,7 +233,7 @@ def test_floor_is_below_every_controller_on_every_robot(test_cell, scenario):
             initial_offset=offsets,
             robots=8,
         )
-        rmse = np.asarray(jax.vmap(jt.metrics.rmse)(rollout.position_error))
+        rmse = np.asarray(jt.metrics.summarize(rollout)["rmse"])
         assert np.all(result.rmse_floor <= rmse), name
 
 

@@ -10,7 +10,7 @@ from jaxtrack.controllers import REGISTRY, registry
 
 
 def test_every_builder_builds_the_controller_of_its_name():
-    assert set(REGISTRY) == {"kanayama", "smc", "lqr", "nnfz", "pd"}
+    assert set(REGISTRY) == {"kanayama", "smc", "lqr", "nnfz", "pd", "hybrid-fixed"}
     for name, build in REGISTRY.items():
         controller = build()
         assert isinstance(controller, jt.controllers.Controller)

@@ -228,6 +228,11 @@ def test_relative_markdown_links_stay_inside_and_point_to_existing_files(tracked
     assert not problems, "\n".join(problems)
 
 
+def _one_line(title: str) -> str:
+    """A section title as cited across a wrapped docstring or comment line."""
+    return " ".join(title.replace("#", " ").split())
+
+
 def test_design_sections_exist_and_every_citation_names_one(tracked):
     titles = section_titles(tracked["docs/DESIGN.md"])
     missing = [s for s in DESIGN_SECTIONS if s not in titles]
@@ -235,7 +240,7 @@ def test_design_sections_exist_and_every_citation_names_one(tracked):
     wrong = [
         f"{name}: cites docs/DESIGN.md section {title!r}, which does not exist"
         for name, text in tracked.items()
-        for title in CITATION.findall(text)
+        for title in (_one_line(t) for t in CITATION.findall(text))
         if title not in titles
     ]
     assert not wrong, "\n".join(wrong)

@@ -9,6 +9,8 @@ docs/EVALUATION.md) and figures.
     python evaluate.py --controllers smc lqr --references circle --scenarios nominal noise \
         --robots 256 --duration 30 --json results/sweep.json --figures results/figures
     python evaluate.py --gain kanayama.kx=2.0 --gain smc.eta=0.05,0.5
+    python evaluate.py --controllers runs/hybrid-seed0 kanayama smc lqr nnfz hybrid-fixed \
+        --variants feasible --baseline best
 """
 
 from __future__ import annotations
@@ -51,6 +53,10 @@ class EvaluateConfig:
     """Episode length in seconds."""
     seed: int = 0
     """Root seed, 0 to 4294967295; the same seed gives bitwise-identical results."""
+    baseline: str | None = None
+    """Also print each controller's paired per-robot RMSE ratio (95 % CI) against this
+    controller of --controllers, or against the best other one per cell ('best'), and the
+    paper's improvement over SMC (docs/EVALUATION.md, "Paired ratios")."""
     gain: tuple[str, ...] = ()
     """Gain overrides CONTROLLER.PARAM=VALUE[,VALUE...], e.g. smc.eta=0.05,0.5."""
     json: Path | None = None
@@ -158,7 +164,7 @@ def build_controllers(names: list[str], gains: dict[str, dict]):
 
 
 def run(config: EvaluateConfig) -> int:
-    from jaxtrack import evaluation, plotting
+    from jaxtrack import comparison, evaluation, plotting
     from jaxtrack.controllers import REGISTRY
     from jaxtrack.disturbances import SCENARIOS
     from jaxtrack.robot import RobotParams
@@ -172,6 +178,7 @@ def run(config: EvaluateConfig) -> int:
     evaluation.validate_names("references", references, tuple(evaluation.REFERENCES))
     evaluation.validate_names("variants", variants, evaluation.VARIANTS)
     evaluation.validate_names("scenarios", scenarios, SCENARIOS)
+    comparison.check_baseline(config.baseline, controllers)
     if config.robots < 1:
         raise ValueError(f"--robots must be a positive integer, got {config.robots}.")
     if not (math.isfinite(config.duration) and config.duration > 0):
@@ -211,6 +218,8 @@ def run(config: EvaluateConfig) -> int:
     )
     wall = time.perf_counter() - started
     tables = evaluation.markdown_tables(result)
+    if config.baseline is not None:
+        tables += "\n" + comparison.ratio_tables(result, config.baseline)
     print(tables)
     print(
         f"{len(result.cells)} cells x {config.robots} robots x {config.duration:g} s in "
@@ -219,6 +228,11 @@ def run(config: EvaluateConfig) -> int:
     if config.json:
         payload = evaluation.to_json(result)
         payload["wall_seconds"] = wall
+        if config.baseline is not None:
+            payload["ratios"] = {
+                "baseline": config.baseline,
+                "rows": evaluation.strict_json(comparison.ratio_rows(result, config.baseline)),
+            }
         write_atomic(config.json, json.dumps(payload, indent=1))
     if config.markdown:
         write_atomic(config.markdown, tables)

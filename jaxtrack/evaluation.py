@@ -16,6 +16,7 @@ import math
 import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -477,11 +478,21 @@ def markdown_tables(result: SweepResult) -> str:
     return "\n".join(lines)
 
 
+def strict_json(x: Any) -> Any:
+    """``x`` with every NaN and infinity (at any depth of dicts and lists) as ``None``,
+    so that ``json.dumps`` writes strict JSON."""
+    if isinstance(x, dict):
+        return {k: strict_json(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [strict_json(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
 def to_json(result: SweepResult) -> dict:
     """The sweep as plain JSON (schema in docs/EVALUATION.md)."""
-
-    def clean(x):
-        return None if isinstance(x, float) and not math.isfinite(x) else x
+    clean = strict_json
 
     cells = [
         {

@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtrack.env import EnvConfig, TrackingEnv
+from jaxtrack.evaluation import strict_json
 from jaxtrack.rl import CorruptCheckpointError, TD3Config, Trainer, make_train
 from jaxtrack.rl.checkpoint import Checkpointer
 
@@ -487,6 +488,7 @@ def compare(
     """Per cell: RMSE of ``trained`` and of each baseline, and the paired per-robot ratio
     RMSE(trained) / RMSE(baseline) (mean and 95 % CI over robots), on the feasible
     circle and figure-eight, nominal and noise, with evaluate.py's draws."""
+    from jaxtrack.comparison import paired_ratio, per_robot_rmse, summary
     from jaxtrack.controllers import REGISTRY
     from jaxtrack.evaluation import sweep
 
@@ -501,44 +503,31 @@ def compare(
         seed=seed,
     )
 
-    def per_robot_rmse(controller: str, reference: str, scenario: str) -> np.ndarray:
-        (cell,) = (
-            c
-            for c in result.cells
-            if (c.controller, c.reference, c.scenario) == (controller, reference, scenario)
-        )
-        rmse = np.asarray(cell.per_robot["rmse"], np.float64)
-        return np.where(np.asarray(cell.per_robot["diverged"]), np.nan, rmse)
-
+    cells = {(c.controller, c.reference, c.scenario): c for c in result.cells}
     rows = []
     for reference in COMPARISON_REFERENCES:
         for scenario in COMPARISON_SCENARIOS:
-            ours = per_robot_rmse(name, reference, scenario)
+            ours = per_robot_rmse(cells[(name, reference, scenario)])
             row: dict[str, Any] = {
                 "reference": reference,
                 "scenario": scenario,
-                "rmse": {name: _mean_ci(ours)},
+                "rmse": {name: summary(ours)},
                 "ratio": {},
             }
             for b in baselines:
-                theirs = per_robot_rmse(b, reference, scenario)
-                row["rmse"][b] = _mean_ci(theirs)
-                row["ratio"][b] = _mean_ci(ours / theirs)
+                theirs = per_robot_rmse(cells[(b, reference, scenario)])
+                row["rmse"][b] = summary(theirs)
+                row["ratio"][b] = paired_ratio(ours, theirs)
             means = {b: row["rmse"][b]["mean"] for b in baselines}
             row["best_baseline"] = min(means, key=means.get) if means else None
             rows.append(row)
     return rows
 
 
-def _mean_ci(values: np.ndarray) -> dict[str, float]:
-    from jaxtrack.metrics import mean_ci
-
-    mean, half, n = mean_ci(values)
-    return {"mean": mean, "ci95": half, "n": n, "robots": int(np.size(values))}
-
-
 def comparison_table(rows: list[dict], name: str) -> str:
     """The comparison as Markdown: RMSE (mm) per controller, ratios with 95 % CI."""
+    from jaxtrack.comparison import ratio_text
+
     if not rows:
         return ""
     baselines = list(rows[0]["ratio"])
@@ -549,16 +538,10 @@ def comparison_table(rows: list[dict], name: str) -> str:
     def mm(e: dict) -> str:
         return "n/a" if not math.isfinite(e["mean"]) else f"{1000 * e['mean']:.2f}"
 
-    def ratio(e: dict) -> str:
-        if not math.isfinite(e["mean"]):
-            return "n/a"
-        half = e["ci95"] if math.isfinite(e["ci95"]) else 0.0
-        return f"{e['mean']:.3f} [{e['mean'] - half:.3f}, {e['mean'] + half:.3f}]"
-
     for r in rows:
         cells = [f"{r['reference']} feasible / {r['scenario']}", mm(r["rmse"][name])]
         cells += [mm(r["rmse"][b]) for b in baselines]
-        cells += [ratio(r["ratio"][b]) for b in baselines]
+        cells += [ratio_text(r["ratio"][b]) for b in baselines]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -584,17 +567,6 @@ def _json_default(x: Any) -> Any:
     raise TypeError(f"{type(x).__name__} is not JSON serialisable")
 
 
-def _clean(x: Any) -> Any:
-    """NaN and infinities as null (strict JSON)."""
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_clean(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
 def read_metrics(run: Path) -> list[dict[str, float]]:
     """metrics.csv as floats (blank cells as NaN)."""
     import csv
@@ -609,10 +581,16 @@ def read_metrics(run: Path) -> list[dict[str, float]]:
         ]
 
 
-def plot_learning_curve(rows: list[dict[str, float]], path: Path, title: str) -> Path:
-    """Mean episode return and validation RMSE against environment steps (PNG). Drawn on a
-    bare :class:`matplotlib.figure.Figure`, so it neither needs nor changes a backend (a
-    notebook that trains keeps its inline figures)."""
+def plot_learning_curve(
+    rows: list[dict[str, float]],
+    path: Path,
+    title: str,
+    zero_action: dict[str, float] | None = None,
+) -> Path:
+    """Mean episode return and validation RMSE against environment steps (PNG), with the
+    validation RMSE of the zero action (``zero_action``, the structure's fixed-gain
+    controller) as a dashed line. Drawn on a bare :class:`matplotlib.figure.Figure`, so it
+    neither needs nor changes a backend (a notebook that trains keeps its inline figures)."""
     from matplotlib.figure import Figure
 
     steps = np.array([r["env_steps"] for r in rows])
@@ -633,6 +611,9 @@ def plot_learning_curve(rows: list[dict[str, float]], path: Path, title: str) ->
     ok = np.isfinite(val)
     if ok.any():
         ax2.plot(steps[ok], 1000 * val[ok], "k.-", lw=1.5, label="mean")
+    if zero_action is not None:
+        ax2.axhline(1000 * zero_action["val_rmse"], color="0.3", ls="--", label="zero action, mean")
+    if ok.any() or zero_action is not None:
         ax2.legend()
     ax2.set_ylabel("validation RMSE (mm)")
     ax2.set_xlabel("environment steps (decision intervals)")
@@ -696,6 +677,10 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult:
 
     timings = {"validation_s": 0.0, "validations": 0}
     last_chunk = trainer.config.num_chunks
+    # the structure's zero action (its fixed-gain controller), the start the agent must beat
+    shapes = _template(trainer, 0).agent.actor_params
+    zero_actor = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+    zero_action = plan.validate(zero_actor)
 
     first_chunk: list[int] = []
 
@@ -724,7 +709,10 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult:
     actor_params = jax.tree_util.tree_map(jnp.asarray, state.actor_params)
     rows = read_metrics(run)
     plot_learning_curve(
-        rows, run / CURVE_FILE, f"{config.controller}, seed {config.seed}, {config.num_envs} envs"
+        rows,
+        run / CURVE_FILE,
+        f"{config.controller}, seed {config.seed}, {config.num_envs} envs",
+        zero_action,
     )
     summary: dict[str, Any] = {
         "schema": "jaxtrack.train/1",
@@ -737,6 +725,8 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult:
         # chunks restored from a checkpoint by --resume (0 for a fresh run)
         "start_chunk": first_chunk[0] - 1 if first_chunk else int(state.chunk),
         "final": rows[-1] if rows else {},
+        # validation of the zero action: the curve's dashed line
+        "zero_action_validation": zero_action,
         "timings": {"train_call_s": train_wall, **timings, **chunk_timings(rows)},
     }
     if config.final_evaluation:
@@ -758,7 +748,7 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult:
             f"(seed {config.eval_seed}); ratio = per-robot RMSE ratio, mean [95 % CI]:\n"
         )
         log(comparison_table(comparison, config.controller))
-    write_json_atomic(run / SUMMARY_FILE, _clean(summary))
+    write_json_atomic(run / SUMMARY_FILE, strict_json(summary))
     log(f"\nrun: {run}\nsummary: {run / SUMMARY_FILE}\nlearning curve: {run / CURVE_FILE}")
     return RunResult(run, config, actor_params, summary)
 

@@ -60,6 +60,11 @@ def error_line(capsys) -> str:
             "names controller 'lqr', which is not being evaluated.",
         ),
         (["--controllers", "kanayama", "--gain", "kanayama.kx=nan"], "gain kanayama.kx must be"),
+        (
+            ["--baseline", "lqr"],
+            "--baseline 'lqr' is not one of the evaluated controllers (smc); name one of them",
+        ),
+        (["--baseline", "best"], "--baseline best needs at least two --controllers."),
         (["--gain", "smc.eta=0.1,-1"], "gain eta must be finite and >= 0"),
         pytest.param(
             ["--json", "/proc/self/out.json"],
@@ -155,6 +160,8 @@ def test_tiny_sweep_of_every_registered_controller_writes_json_and_figures(tmp_p
             *names,
             "--variants",
             "paper",
+            "--baseline",
+            "best",
             "--json",
             str(out),
             "--figures",
@@ -180,6 +187,15 @@ def test_tiny_sweep_of_every_registered_controller_writes_json_and_figures(tmp_p
         )
         assert cell["metrics"]["rmse"]["n"] == 2
     assert data["feasibility"]["circle"]["paper"]["feasible"] is False
+    assert "### Paired RMSE ratio against the best other controller of the cell" in proc.stdout
+    assert "### Improvement over SMC (%)" in proc.stdout
+    (row,) = data["ratios"]["rows"]
+    assert data["ratios"]["baseline"] == "best" and sorted(row["ratio"]) == names
+    means = {c: row["rmse"][c]["mean"] for c in names}
+    for c in names:  # each against the best of the others, two robots paired
+        others = {o: m for o, m in means.items() if o != c}
+        assert row["baseline"][c] == min(others, key=others.get)
+        assert row["ratio"][c]["n"] == 2
     assert sorted(p.name for p in figures.iterdir()) == [
         f"circle_paper_nominal_{k}.png"
         for k in ("effort", "orientation_error", "position_error", "trajectories")

@@ -63,6 +63,8 @@ def _remove_unfinished_steps(directory: Path) -> None:
 
 
 def _config_diff(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
+    # a setting added after the checkpoint was written takes its default there
+    stored = {**TD3Config().to_dict(), **stored}
     keys = sorted(set(stored) | set(current))
     return [
         f"{k}: {stored.get(k, '<missing>')!r} vs {current.get(k, '<missing>')!r}"

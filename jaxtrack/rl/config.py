@@ -57,6 +57,13 @@ class TD3Config:
     """Environment steps of uniform random actions before learning (warm-up)."""
     hidden_sizes: tuple[int, ...] = (256, 256)
     """Hidden layer widths of actor and critics (ReLU)."""
+    actor_output_scale: float = 1.0
+    """Factor on the Xavier-initialised output weights of the actor: 1 is Table 2's
+    initialisation; near 0 the initial policy is near the zero action."""
+    actor_action_penalty: float = 0.0
+    """beta of the actor loss -Q1(s, pi(s)) + beta |pi(s)|^2 (reward units per squared
+    action): the agent leaves the zero action only where the critic values it more than
+    this; 0 is Algorithm 1."""
     updates_per_step: int = 1
     """Gradient (critic) updates after each agent step."""
     steps_per_chunk: int = 1000
@@ -105,6 +112,8 @@ class TD3Config:
             "exploration_noise_start",
             "exploration_noise_end",
             "exploration_anneal_fraction",
+            "actor_output_scale",
+            "actor_action_penalty",
         ):
             _real(self, name)
         for name in ("actor_lr", "critic_lr"):
@@ -120,6 +129,8 @@ class TD3Config:
             "target_noise_clip",
             "exploration_noise_start",
             "exploration_noise_end",
+            "actor_output_scale",
+            "actor_action_penalty",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):

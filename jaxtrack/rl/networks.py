@@ -14,17 +14,27 @@ _bias_init = nn.initializers.zeros
 
 
 class Actor(nn.Module):
-    """Deterministic policy pi(s) in [-1, 1]^action_size (Algorithm 1)."""
+    """Deterministic policy pi(s) in [-1, 1]^action_size (Algorithm 1).
+
+    ``output_scale`` multiplies the Xavier-initialised weights of the output layer: 1 is
+    Table 2's initialisation; a small value starts the policy near the zero action, which
+    is a tuned controller in the structures of docs/HYBRID.md ("Structures")."""
 
     hidden_sizes: Sequence[int]
     action_size: int
+    output_scale: float = 1.0
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
         x = obs
         for width in self.hidden_sizes:
             x = nn.relu(nn.Dense(width, kernel_init=_kernel_init, bias_init=_bias_init)(x))
-        x = nn.Dense(self.action_size, kernel_init=_kernel_init, bias_init=_bias_init)(x)
+        scale = self.output_scale
+
+        def output_init(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32):
+            return scale * _kernel_init(key, shape, dtype)
+
+        x = nn.Dense(self.action_size, kernel_init=output_init, bias_init=_bias_init)(x)
         return jnp.tanh(x)
 
 

@@ -102,9 +102,16 @@ def critic_loss(q: jax.Array, target: jax.Array) -> jax.Array:
     return jnp.sum(jnp.mean((q - target[None]) ** 2, axis=-1))
 
 
-def actor_loss(q1: jax.Array) -> jax.Array:
-    """-J = -(1/N) sum_b Q1(s_b, pi(s_b)) (Algorithm 1, step 14), to be minimised."""
-    return -jnp.mean(q1)
+def actor_loss(
+    q1: jax.Array, action: jax.Array | None = None, action_penalty: float = 0.0
+) -> jax.Array:
+    """-J = -(1/N) sum_b Q1(s_b, pi(s_b)) (Algorithm 1, step 14), to be minimised, plus
+    ``action_penalty * (1/N) sum_b |pi(s_b)|^2`` when a penalty is set (a pull toward the
+    zero action, docs/RL.md, "Action penalty"; 0 is Algorithm 1)."""
+    loss = -jnp.mean(q1)
+    if action_penalty:
+        loss = loss + action_penalty * jnp.mean(jnp.sum(action**2, axis=-1))
+    return loss
 
 
 class TD3:
@@ -114,7 +121,11 @@ class TD3:
         self.config = config
         self.observation_size = observation_size
         self.action_size = action_size
-        self.actor = Actor(hidden_sizes=config.hidden_sizes, action_size=action_size)
+        self.actor = Actor(
+            hidden_sizes=config.hidden_sizes,
+            action_size=action_size,
+            output_scale=config.actor_output_scale,
+        )
         self.critic = Critic(hidden_sizes=config.hidden_sizes)
 
     @staticmethod
@@ -196,7 +207,7 @@ class TD3:
                 q1 = self.critic.apply(
                     jax.tree_util.tree_map(lambda p: p[0], s.critic_params), batch.obs, a
                 )
-                return actor_loss(q1)
+                return actor_loss(q1, a, self.config.actor_action_penalty)
 
             aloss, agrads = jax.value_and_grad(a_loss)(s.actor_params)
             aupd, actor_opt_state = self.optimizer(hp.actor_lr).update(

@@ -292,6 +292,7 @@ class Trainer:
             dynamic_ncols=True,
         )
         t0 = time.perf_counter()
+        shown_return = "n/a"  # the newest chunk in which an episode ended
         try:
             for chunk in range(start_chunk, cfg.num_chunks):
                 t_chunk = time.perf_counter()
@@ -308,9 +309,10 @@ class Trainer:
                     ckpt.save(chunk + 1, state)
                 bar.update(cfg.steps_per_chunk * cfg.num_envs)
                 ret = row["mean_episode_return"]
+                shown_return = shown_return if math.isnan(ret) else f"{ret:.1f}"
                 bar.set_postfix(
                     steps_per_s=f"{row['env_steps_per_s']:.0f}",
-                    ret="n/a" if math.isnan(ret) else f"{ret:.1f}",
+                    ret=shown_return,
                     **{k: f"{v:.4g}" for k, v in extra.items()},
                 )
                 if callback is not None and callback(state, row):

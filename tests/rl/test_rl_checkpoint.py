@@ -258,3 +258,13 @@ def test_saving_a_step_that_is_not_newer_is_refused(tmp_path: Path) -> None:
             ckpt.save(step, state)
     assert ckpt.steps() == [3]
     ckpt.close()
+
+
+def test_config_written_before_a_setting_existed_reads_it_as_its_default() -> None:
+    from jaxtrack.rl.checkpoint import _config_diff
+
+    current = tiny_config(total_steps=400).to_dict()
+    older = {k: v for k, v in current.items() if k != "actor_action_penalty"}
+    assert _config_diff(older, current) == []
+    changed = {**current, "actor_action_penalty": 0.5}
+    assert _config_diff(older, changed) == ["actor_action_penalty: 0.0 vs 0.5"]

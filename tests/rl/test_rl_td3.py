@@ -176,3 +176,51 @@ def test_xavier_initialisation_and_twin_critics_differ() -> None:
     assert float(jnp.max(jnp.abs(state.actor_params["params"]["Dense_1"]["bias"]))) == 0.0
     c = state.critic_params["params"]["Dense_1"]["kernel"]
     assert c.shape == (2, 256, 256) and not np.array_equal(c[0], c[1])
+
+
+def test_actor_loss_action_penalty_by_hand() -> None:
+    q1 = jnp.array([1.0, 3.0])
+    a = jnp.array([[0.5, -1.0], [0.0, 2.0]])  # |a|^2 = 1.25 and 4, mean 2.625
+    assert float(actor_loss(q1, a, 0.4)) == pytest.approx(-2.0 + 0.4 * 2.625)
+    assert float(actor_loss(q1, a, 0.0)) == pytest.approx(-2.0)
+
+
+def test_actor_output_scale_scales_only_the_output_layer() -> None:
+    base = TD3(TD3Config(hidden_sizes=(8, 8)), 3, 2).init(jax.random.key(0)).actor_params
+    scaled = TD3(TD3Config(hidden_sizes=(8, 8), actor_output_scale=0.25), 3, 2)
+    params = scaled.init(jax.random.key(0)).actor_params
+    chex.assert_trees_all_equal(params["params"]["Dense_0"], base["params"]["Dense_0"])
+    np.testing.assert_array_equal(
+        params["params"]["Dense_2"]["kernel"], 0.25 * base["params"]["Dense_2"]["kernel"]
+    )
+    zero = TD3(TD3Config(hidden_sizes=(8, 8), actor_output_scale=0.0), 3, 2)
+    obs = jax.random.normal(jax.random.key(1), (5, 3))
+    out = zero.actor.apply(zero.init(jax.random.key(0)).actor_params, obs)
+    np.testing.assert_array_equal(out, np.zeros((5, 2)))
+
+
+def test_action_penalty_pulls_the_actor_to_the_zero_action() -> None:
+    """With a flat critic (all weights zero) only the penalty has a gradient: the actor's
+    actions shrink; without the penalty they do not move."""
+    obs = jax.random.normal(jax.random.key(2), (64, 3))
+    sizes = []
+    for penalty in (0.0, 1.0):
+        td3 = TD3(TD3Config(hidden_sizes=(8, 8), actor_action_penalty=penalty), 3, 2)
+        state = td3.init(jax.random.key(0))
+        flat = jax.tree_util.tree_map(jnp.zeros_like, state.critic_params)
+        state = state.replace(critic_params=flat)
+        before = float(jnp.mean(td3.actor.apply(state.actor_params, obs) ** 2))
+
+        def loss(params, td3=td3, flat=flat):
+            a = td3.actor.apply(params, obs)
+            q1 = td3.critic.apply(jax.tree_util.tree_map(lambda p: p[0], flat), obs, a)
+            return actor_loss(q1, a, td3.config.actor_action_penalty)
+
+        params = state.actor_params
+        for _ in range(50):
+            grads = jax.grad(loss)(params)
+            params = jax.tree_util.tree_map(lambda p, g: p - 0.05 * g, params, grads)
+        sizes.append((before, float(jnp.mean(td3.actor.apply(params, obs) ** 2))))
+    (free_before, free_after), (pen_before, pen_after) = sizes
+    assert free_after == pytest.approx(free_before)
+    assert pen_after < 0.5 * pen_before

@@ -1,0 +1,177 @@
+"""Paired comparisons of a sweep's controllers (docs/EVALUATION.md, "Paired ratios").
+
+Every controller of a sweep meets the same robots (initial offsets, disturbance draws) in
+a cell, so the per-robot ratio ``RMSE_c(i) / RMSE_b(i)`` compares the two on equal terms
+and its confidence interval is much narrower than that of the difference of two means. A
+robot that diverged under either controller has no ratio; ``n`` says how many remained.
+
+The paper reports improvements over SMC as ``100 (SMC - X) / SMC`` of the mean
+(:func:`improvement`); Table 4's RMSE, 0.061 for SMC and 0.048 for the hybrid, gives its
+21.3 %.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from jaxtrack.metrics import mean_ci
+
+#: ``--baseline`` value that compares each controller with the best OTHER controller of
+#: every cell (lowest mean RMSE over the robots none of them lost).
+BEST = "best"
+
+
+def summary(values: np.ndarray) -> dict[str, float]:
+    """``{"mean", "ci95", "n", "robots"}`` of the finite entries of ``values``."""
+    mean, half, n = mean_ci(values)
+    return {"mean": mean, "ci95": half, "n": n, "robots": int(np.size(values))}
+
+
+def per_robot_rmse(cell: Any) -> np.ndarray:
+    """A sweep cell's per-robot RMSE (float64), NaN where the robot diverged."""
+    rmse = np.asarray(cell.per_robot["rmse"], np.float64)
+    return np.where(np.asarray(cell.per_robot["diverged"]), np.nan, rmse)
+
+
+def paired_ratio(numerator: np.ndarray, denominator: np.ndarray) -> dict[str, float]:
+    """Mean and 95 % CI (Student t) of ``numerator[i] / denominator[i]`` over the robots
+    where both are finite."""
+    numerator = np.asarray(numerator, np.float64)
+    denominator = np.asarray(denominator, np.float64)
+    if numerator.shape != denominator.shape:
+        raise ValueError(
+            f"paired values must have one entry per robot each, got {numerator.shape} "
+            f"and {denominator.shape}."
+        )
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return summary(numerator / denominator)
+
+
+def improvement(baseline: float, value: float) -> float:
+    """The paper's improvement over a baseline, in percent: ``100 (baseline - value) /
+    baseline`` (positive: ``value`` is lower, i.e. better for an error)."""
+    if not (math.isfinite(baseline) and math.isfinite(value)) or baseline == 0:
+        return math.nan
+    return 100.0 * (baseline - value) / baseline
+
+
+def check_baseline(baseline: str | None, controllers: list[str]) -> None:
+    """``baseline`` must be one of ``controllers`` or :data:`BEST` (with two or more)."""
+    if baseline is None:
+        return
+    if baseline == BEST:
+        if len(controllers) < 2:
+            raise ValueError("--baseline best needs at least two --controllers.")
+        return
+    if baseline not in controllers:
+        raise ValueError(
+            f"--baseline {baseline!r} is not one of the evaluated controllers "
+            f"({', '.join(controllers)}); name one of them or 'best'."
+        )
+
+
+def _cells(result: Any) -> dict[tuple[str, str, str, str], Any]:
+    return {(c.controller, c.reference, c.variant, c.scenario): c for c in result.cells}
+
+
+def ratio_rows(result: Any, baseline: str) -> list[dict[str, Any]]:
+    """Per (reference, variant, scenario): each controller's paired RMSE ratio against
+    ``baseline`` (a controller of the sweep) or, with :data:`BEST`, against the best
+    other controller of that cell (whose name is given per controller)."""
+    controllers = list(result.config["controllers"])
+    check_baseline(baseline, controllers)
+    cells = _cells(result)
+    rows = []
+    for reference in result.config["references"]:
+        for variant in result.config["variants"]:
+            for scenario in result.config["scenarios"]:
+                rmse = {
+                    c: per_robot_rmse(cells[(c, reference, variant, scenario)]) for c in controllers
+                }
+                means = {c: summary(rmse[c])["mean"] for c in controllers}
+                ratios, against = {}, {}
+                for c in controllers:
+                    if baseline == BEST:
+                        others = {o: m for o, m in means.items() if o != c and math.isfinite(m)}
+                        if not others:
+                            continue
+                        b = min(others, key=others.get)
+                    elif c == baseline:
+                        continue
+                    else:
+                        b = baseline
+                    ratios[c] = paired_ratio(rmse[c], rmse[b])
+                    against[c] = b
+                rows.append(
+                    {
+                        "reference": reference,
+                        "variant": variant,
+                        "scenario": scenario,
+                        "rmse": {c: summary(rmse[c]) for c in controllers},
+                        "ratio": ratios,
+                        "baseline": against,
+                    }
+                )
+    return rows
+
+
+def ratio_text(entry: dict[str, float]) -> str:
+    """``mean [low, high]`` of a :func:`paired_ratio` (``n/a`` without robots)."""
+    mean, half = entry["mean"], entry["ci95"]
+    if not math.isfinite(mean):
+        return "n/a"
+    if not math.isfinite(half):
+        return f"{mean:.3f}"
+    return f"{mean:.3f} [{mean - half:.3f}, {mean + half:.3f}]"
+
+
+def ratio_tables(result: Any, baseline: str) -> str:
+    """Markdown: per (reference, variant) the paired RMSE ratio (mean [95 % CI]) of each
+    controller against ``baseline`` by scenario, and, when the sweep has ``smc``, the
+    paper's improvement over SMC (percent, of the mean RMSE)."""
+    rows = ratio_rows(result, baseline)
+    controllers = list(result.config["controllers"])
+    shown = [c for c in controllers if baseline == BEST or c != baseline]
+    lines: list[str] = []
+    for reference in result.config["references"]:
+        for variant in result.config["variants"]:
+            block = [r for r in rows if (r["reference"], r["variant"]) == (reference, variant)]
+            against = "the best other controller of the cell" if baseline == BEST else baseline
+            lines.append(
+                f"### Paired RMSE ratio against {against}, {reference}, {variant} variant "
+                "(mean [95 % CI] over robots)\n"
+            )
+            lines.append("| Scenario | " + " | ".join(shown) + " |")
+            lines.append("|---" * (len(shown) + 1) + "|")
+            for r in block:
+                texts = []
+                for c in shown:
+                    if c not in r["ratio"]:
+                        texts.append("n/a")
+                        continue
+                    text = ratio_text(r["ratio"][c])
+                    texts.append(f"{text} vs {r['baseline'][c]}" if baseline == BEST else text)
+                lines.append(f"| {r['scenario']} | " + " | ".join(texts) + " |")
+            lines.append("")
+            if "smc" not in controllers:
+                continue
+            others = [c for c in controllers if c != "smc"]
+            lines.append(
+                f"### Improvement over SMC (%), 100 (SMC - X) / SMC of the mean RMSE, "
+                f"{reference}, {variant} variant\n"
+            )
+            lines.append("| Scenario | " + " | ".join(others) + " |")
+            lines.append("|---" * (len(others) + 1) + "|")
+            for r in block:
+                smc = r["rmse"]["smc"]["mean"]
+                values = [improvement(smc, r["rmse"][c]["mean"]) for c in others]
+                lines.append(
+                    f"| {r['scenario']} | "
+                    + " | ".join("n/a" if not math.isfinite(v) else f"{v:+.1f}" for v in values)
+                    + " |"
+                )
+            lines.append("")
+    return "\n".join(lines)

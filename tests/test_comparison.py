@@ -1,0 +1,79 @@
+"""Paired ratios, the best-of-the-others baseline and the paper's improvement formula."""
+
+import math
+
+import numpy as np
+import pytest
+
+from jaxtrack import comparison
+from jaxtrack.evaluation import Cell, SweepResult
+
+EMPTY = np.zeros(0)
+
+
+def cell(controller: str, scenario: str, rmse, diverged=None) -> Cell:
+    rmse = np.asarray(rmse, np.float64)
+    diverged = np.zeros(rmse.shape, bool) if diverged is None else np.asarray(diverged)
+    return Cell(
+        controller, "circle", "feasible", scenario, {}, EMPTY, EMPTY, EMPTY, EMPTY, EMPTY,
+        per_robot={"rmse": rmse, "diverged": diverged},
+    )  # fmt: skip
+
+
+def result(cells: list[Cell]) -> SweepResult:
+    config = {
+        "controllers": list(dict.fromkeys(c.controller for c in cells)),
+        "references": ["circle"],
+        "variants": ["feasible"],
+        "scenarios": list(dict.fromkeys(c.scenario for c in cells)),
+    }
+    return SweepResult(cells, {}, EMPTY, config)
+
+
+def test_paired_ratio_by_hand() -> None:
+    # ratios 1, 2, 2: mean 5/3, sample std sqrt(1/3), t(0.975, 2) = 4.302653
+    out = comparison.paired_ratio(np.array([1.0, 2.0, 3.0]), np.array([1.0, 1.0, 1.5]))
+    assert out["mean"] == pytest.approx(5 / 3)
+    assert out["ci95"] == pytest.approx(4.302653 * math.sqrt(1 / 3) / math.sqrt(3), rel=1e-6)
+    assert (out["n"], out["robots"]) == (3, 3)
+
+
+def test_a_robot_lost_by_either_controller_has_no_ratio() -> None:
+    out = comparison.paired_ratio(np.array([1.0, np.nan, 3.0]), np.array([2.0, 1.0, np.nan]))
+    assert (out["mean"], out["n"], out["robots"]) == (0.5, 1, 3)
+    with pytest.raises(ValueError, match="one entry per robot each"):
+        comparison.paired_ratio(np.ones(3), np.ones(2))
+
+
+def test_improvement_is_the_papers_formula_on_its_table_4() -> None:
+    # Table 4, RMSE: SMC 0.061, hybrid 0.048, "21.3 % better"
+    assert comparison.improvement(0.061, 0.048) == pytest.approx(21.31, abs=0.01)
+    assert comparison.improvement(0.061, 0.072) < 0  # TD3 is worse than SMC
+    assert math.isnan(comparison.improvement(0.0, 0.1))
+
+
+def test_ratio_rows_against_a_named_and_the_best_other_controller() -> None:
+    cells = [
+        cell("a", "nominal", [1.0, 2.0]),
+        cell("b", "nominal", [2.0, 2.0]),
+        cell("smc", "nominal", [4.0, 1.0], diverged=[False, True]),
+    ]
+    (named,) = comparison.ratio_rows(result(cells), "b")
+    assert sorted(named["ratio"]) == ["a", "smc"]
+    assert named["ratio"]["a"]["mean"] == pytest.approx(0.75)
+    assert named["ratio"]["smc"]["n"] == 1  # its second robot diverged
+    (best,) = comparison.ratio_rows(result(cells), comparison.BEST)
+    # means: a 1.5, b 2.0, smc 4.0 (the robot it lost is left out)
+    assert best["baseline"] == {"a": "b", "b": "a", "smc": "a"}
+    assert best["ratio"]["b"]["mean"] == pytest.approx((2.0 + 1.0) / 2)
+    text = comparison.ratio_tables(result(cells), comparison.BEST)
+    assert "| nominal | 0.750 [" in text and "vs b" in text
+    # improvement over SMC of the mean RMSE: a (4 - 1.5) / 4 = +62.5 %, b +50.0 %
+    assert "| nominal | +62.5 | +50.0 |" in text
+
+
+def test_baseline_must_be_evaluated() -> None:
+    with pytest.raises(ValueError, match=r"--baseline 'x' is not one of the evaluated"):
+        comparison.check_baseline("x", ["a", "b"])
+    comparison.check_baseline(None, ["a"])
+    comparison.check_baseline("a", ["a", "b"])

@@ -15,7 +15,7 @@ latency, the dynamic plant and the disturbance scenarios are the rollout's own.
   whose state turns non-finite or whose position error exceeds ``max_position_error``
   terminates with reward ``-divergence_penalty``.
 * Domain randomisation per episode from the reset key (docs/HYBRID.md,
-  "Randomisation"): a random training reference, a random initial offset and one of
+  "The environment"): a random training reference, a random initial offset and one of
   the five scenarios (as one superset scenario with per-robot magnitudes).
 """
 

@@ -57,6 +57,8 @@ DESIGN_SECTIONS = (
 )
 
 CITATION = re.compile(r"DESIGN\.md,[\s#*/]*\"([^\"]+)\"")
+#: A cited section of any doc: ``docs/NAME.md, "Title"`` or ``docs/NAME.md ("Title")``.
+DOC_CITATION = re.compile(r"docs/([A-Z_]+\.md),?[\s#*/(]*\"([^\"]+)\"")
 FENCE = re.compile(r"^\s*(```|~~~)")
 INLINE_CODE = re.compile(r"(`+)(?:(?!\1).)+?\1")
 INLINE_LINK = re.compile(r"!?\[[^\]]*\]\(\s*<?([^()\s<>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
@@ -242,6 +244,32 @@ def test_design_sections_exist_and_every_citation_names_one(tracked):
         for name, text in tracked.items()
         for title in (_one_line(t) for t in CITATION.findall(text))
         if title not in titles
+    ]
+    assert not wrong, "\n".join(wrong)
+
+
+def test_every_cited_section_of_any_doc_exists(tracked):
+    """``docs/HYBRID.md, "Reward"`` and the like: the doc has a heading (any level) with
+    that title, or one that continues it with a parenthesis ("Lyapunov check" for
+    "Lyapunov check (eq. 33-36)"). This file is left out: its strings are examples."""
+    headings = {}
+    for name, text in tracked.items():
+        if name.startswith("docs/") and name.endswith(".md"):
+            headings[name[len("docs/") :]] = {
+                m.group(2).strip()
+                for _, line in _prose_lines(text, strip_code=False)
+                if (m := HEADING.match(line))
+            }
+
+    def exists(doc: str, title: str) -> bool:
+        return any(h == title or h.startswith(title + " (") for h in headings[doc])
+
+    wrong = [
+        f"{name}: cites docs/{doc} section {title!r}, which does not exist"
+        for name, text in tracked.items()
+        if name != "tests/test_repository.py"
+        for doc, raw in DOC_CITATION.findall(text)
+        if doc in headings and not exists(doc, title := _one_line(raw))
     ]
     assert not wrong, "\n".join(wrong)
 

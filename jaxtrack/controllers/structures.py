@@ -1,4 +1,4 @@
-"""The three learned policy structures on one TD3 engine (docs/HYBRID.md, "Structures").
+"""The three learned policy structures on one TD3 engine (docs/HYBRID.md, "Policy structures").
 
 A :class:`Structure` turns an agent action in ``[-1, 1]^action_size`` into a per-robot
 command law. Every decision interval the action is ``decode``-d once (gains, or a command

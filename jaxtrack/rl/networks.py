@@ -18,7 +18,7 @@ class Actor(nn.Module):
 
     ``output_scale`` multiplies the Xavier-initialised weights of the output layer: 1 is
     Table 2's initialisation; a small value starts the policy near the zero action, which
-    is a tuned controller in the structures of docs/HYBRID.md ("Structures")."""
+    is a tuned controller in the structures of docs/HYBRID.md ("Policy structures")."""
 
     hidden_sizes: Sequence[int]
     action_size: int

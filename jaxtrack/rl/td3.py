@@ -107,7 +107,7 @@ def actor_loss(
 ) -> jax.Array:
     """-J = -(1/N) sum_b Q1(s_b, pi(s_b)) (Algorithm 1, step 14), to be minimised, plus
     ``action_penalty * (1/N) sum_b |pi(s_b)|^2`` when a penalty is set (a pull toward the
-    zero action, docs/RL.md, "Action penalty"; 0 is Algorithm 1)."""
+    zero action, docs/RL.md, "Departures from Algorithm 1"; 0 is Algorithm 1)."""
     loss = -jnp.mean(q1)
     if action_penalty:
         loss = loss + action_penalty * jnp.mean(jnp.sum(action**2, axis=-1))

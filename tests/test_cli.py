@@ -65,6 +65,10 @@ def error_line(capsys) -> str:
             "--baseline 'lqr' is not one of the evaluated controllers (smc); name one of them",
         ),
         (["--baseline", "best"], "--baseline best needs at least two --controllers."),
+        (
+            ["--controllers", str(ROOT / "docs"), "smc"],
+            "docs is not a training run (it has no train_config.json).",
+        ),
         (["--gain", "smc.eta=0.1,-1"], "gain eta must be finite and >= 0"),
         pytest.param(
             ["--json", "/proc/self/out.json"],

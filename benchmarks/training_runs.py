@@ -20,8 +20,11 @@ from jaxtrack.training import RUN_FILE, SUMMARY_FILE, TrainConfig
 
 def changed_settings(config: dict) -> list[str]:
     """``name=value`` for every setting (td3.*, env.*, top level) that differs from the
-    current defaults; the run's identity (seed, out, resume, ...) is left out."""
+    current defaults; the run's identity (seed, out, resume, ...) is left out. A setting
+    that did not exist when the run was made is read as the engine's default, which the
+    run used (``TrainConfig.from_dict``)."""
     defaults = TrainConfig().to_dict()
+    config = TrainConfig.from_dict(config).to_dict()
     skip = {"out", "resume", "overwrite", "progress", "baselines", "final_evaluation"}
     out = []
     for key, value in config.items():

@@ -78,7 +78,9 @@ RUNTIME_FIELDS = (
 #: TD3 defaults for this project's 2-core CPU: a run of
 #: ``python train.py --num-envs 512`` finishes in at most 10 minutes wall, compilation
 #: and the final comparison included. ``num_envs`` and ``total_steps`` are placeholders:
-#: TrainConfig's own fields replace them.
+#: TrainConfig's own fields replace them. The last three settings keep the agent at its
+#: tuned zero action unless the critic values a change (docs/HYBRID.md, "Training
+#: results": without them the trained hybrid was 11-14 % worse than hybrid-fixed).
 DEFAULT_TD3 = TD3Config(
     num_envs=1,
     total_steps=10**12,
@@ -90,6 +92,9 @@ DEFAULT_TD3 = TD3Config(
     steps_per_chunk=20,
     checkpoint_every=20,
     keep_checkpoints=2,
+    gamma=0.95,
+    actor_output_scale=0.01,
+    actor_action_penalty=5.0,
 )
 
 
@@ -614,7 +619,7 @@ def plot_learning_curve(
     if zero_action is not None:
         ax2.axhline(1000 * zero_action["val_rmse"], color="0.3", ls="--", label="zero action, mean")
     if ok.any() or zero_action is not None:
-        ax2.legend()
+        ax2.legend(loc="best", ncols=2, fontsize=8, framealpha=0.9)
     ax2.set_ylabel("validation RMSE (mm)")
     ax2.set_xlabel("environment steps (decision intervals)")
     ax2.grid(alpha=0.3)

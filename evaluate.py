@@ -55,8 +55,9 @@ class EvaluateConfig:
     """Root seed, 0 to 4294967295; the same seed gives bitwise-identical results."""
     baseline: str | None = None
     """Also print each controller's paired per-robot RMSE ratio (95 % CI) against this
-    controller of --controllers, or against the best other one per cell ('best'), and the
-    paper's improvement over SMC (docs/EVALUATION.md, "Paired ratios")."""
+    controller of --controllers, or against the best other registry controller per cell
+    ('best'; trained runs are never the baseline), and the paper's improvement over SMC
+    (docs/EVALUATION.md, "Paired ratios")."""
     gain: tuple[str, ...] = ()
     """Gain overrides CONTROLLER.PARAM=VALUE[,VALUE...], e.g. smc.eta=0.05,0.5."""
     json: Path | None = None
@@ -219,7 +220,7 @@ def run(config: EvaluateConfig) -> int:
     wall = time.perf_counter() - started
     tables = evaluation.markdown_tables(result)
     if config.baseline is not None:
-        tables += "\n" + comparison.ratio_tables(result, config.baseline)
+        tables += "\n" + comparison.ratio_tables(result, config.baseline, named or None)
     print(tables)
     print(
         f"{len(result.cells)} cells x {config.robots} robots x {config.duration:g} s in "
@@ -231,7 +232,9 @@ def run(config: EvaluateConfig) -> int:
         if config.baseline is not None:
             payload["ratios"] = {
                 "baseline": config.baseline,
-                "rows": evaluation.strict_json(comparison.ratio_rows(result, config.baseline)),
+                "rows": evaluation.strict_json(
+                    comparison.ratio_rows(result, config.baseline, named or None)
+                ),
             }
         write_atomic(config.json, json.dumps(payload, indent=1))
     if config.markdown:

@@ -13,6 +13,7 @@ The paper reports improvements over SMC as ``100 (SMC - X) / SMC`` of the mean
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -77,12 +78,17 @@ def _cells(result: Any) -> dict[tuple[str, str, str, str], Any]:
     return {(c.controller, c.reference, c.variant, c.scenario): c for c in result.cells}
 
 
-def ratio_rows(result: Any, baseline: str) -> list[dict[str, Any]]:
+def ratio_rows(
+    result: Any, baseline: str, pool: Sequence[str] | None = None
+) -> list[dict[str, Any]]:
     """Per (reference, variant, scenario): each controller's paired RMSE ratio against
     ``baseline`` (a controller of the sweep) or, with :data:`BEST`, against the best
-    other controller of that cell (whose name is given per controller)."""
+    other controller of ``pool`` (default: all of them) in that cell, whose name is given
+    per controller. ``evaluate.py`` pools the registry controllers only, so that trained
+    runs are compared with the fixed-gain baselines, not with each other."""
     controllers = list(result.config["controllers"])
     check_baseline(baseline, controllers)
+    pool = controllers if pool is None else list(pool)
     cells = _cells(result)
     rows = []
     for reference in result.config["references"]:
@@ -95,7 +101,11 @@ def ratio_rows(result: Any, baseline: str) -> list[dict[str, Any]]:
                 ratios, against = {}, {}
                 for c in controllers:
                     if baseline == BEST:
-                        others = {o: m for o, m in means.items() if o != c and math.isfinite(m)}
+                        others = {
+                            o: m
+                            for o, m in means.items()
+                            if o != c and o in pool and math.isfinite(m)
+                        }
                         if not others:
                             continue
                         b = min(others, key=others.get)
@@ -128,18 +138,19 @@ def ratio_text(entry: dict[str, float]) -> str:
     return f"{mean:.3f} [{mean - half:.3f}, {mean + half:.3f}]"
 
 
-def ratio_tables(result: Any, baseline: str) -> str:
+def ratio_tables(result: Any, baseline: str, pool: Sequence[str] | None = None) -> str:
     """Markdown: per (reference, variant) the paired RMSE ratio (mean [95 % CI]) of each
-    controller against ``baseline`` by scenario, and, when the sweep has ``smc``, the
-    paper's improvement over SMC (percent, of the mean RMSE)."""
-    rows = ratio_rows(result, baseline)
+    controller against ``baseline`` (``pool`` as in :func:`ratio_rows`) by scenario, and,
+    when the sweep has ``smc``, the paper's improvement over SMC (percent, of the mean
+    RMSE)."""
+    rows = ratio_rows(result, baseline, pool)
     controllers = list(result.config["controllers"])
     shown = [c for c in controllers if baseline == BEST or c != baseline]
     lines: list[str] = []
     for reference in result.config["references"]:
         for variant in result.config["variants"]:
             block = [r for r in rows if (r["reference"], r["variant"]) == (reference, variant)]
-            against = "the best other controller of the cell" if baseline == BEST else baseline
+            against = "the best other baseline of the cell" if baseline == BEST else baseline
             lines.append(
                 f"### Paired RMSE ratio against {against}, {reference}, {variant} variant "
                 "(mean [95 % CI] over robots)\n"

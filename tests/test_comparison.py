@@ -66,6 +66,9 @@ def test_ratio_rows_against_a_named_and_the_best_other_controller() -> None:
     # means: a 1.5, b 2.0, smc 4.0 (the robot it lost is left out)
     assert best["baseline"] == {"a": "b", "b": "a", "smc": "a"}
     assert best["ratio"]["b"]["mean"] == pytest.approx((2.0 + 1.0) / 2)
+    # with a pool, only its controllers are baselines ("a" is a trained run, say)
+    (pooled,) = comparison.ratio_rows(result(cells), comparison.BEST, pool=["b", "smc"])
+    assert pooled["baseline"] == {"a": "b", "b": "smc", "smc": "b"}
     text = comparison.ratio_tables(result(cells), comparison.BEST)
     assert "| nominal | 0.750 [" in text and "vs b" in text
     # improvement over SMC of the mean RMSE: a (4 - 1.5) / 4 = +62.5 %, b +50.0 %

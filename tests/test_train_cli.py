@@ -122,6 +122,8 @@ def test_tiny_run_writes_the_run_directory(tiny_run):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["env_steps"] == CHUNKS * 10 * 4 == int(rows[-1]["env_steps"])
     assert summary["updates"] == int(rows[-1]["updates"]) > 0
+    zero = summary["zero_action_validation"]  # the dashed line of the learning curve
+    assert set(zero) == set(training.VALIDATION_FIELDS) and 0 < zero["val_rmse"] < 10
     cells = {(c["reference"], c["scenario"]) for c in summary["comparison"]}
     assert cells == {(r, s) for r in ("circle", "figure_eight") for s in ("nominal", "noise")}
     for cell in summary["comparison"]:

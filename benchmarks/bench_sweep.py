@@ -116,6 +116,7 @@ def nnfz_batches(args) -> None:
                 groups=groups,
                 trace=4,
                 metric_config=config,
+                robots=groups * robots,  # the rest is shard_robots' padding
             )
             jax.block_until_ready(out)
 

@@ -47,6 +47,7 @@ from jaxtrack.rollout import (
     resolve_scenario,
     run_batch,
     shard_robots,
+    unpad_robots,
 )
 
 #: Evaluation references: the paper's eq. 41 and 42.
@@ -327,6 +328,8 @@ def _run_cells(
     offsets = jnp.concatenate([d[0] for d in draws])
     keys = jnp.concatenate([d[1] for d in draws])
     n = groups * robots
+    # Padded to a multiple of the device count; run_batch leaves the padding out of the
+    # curves and traces, and the metrics below keep the first n robots only.
     offsets, keys, scenario = shard_robots((offsets, keys, scenario), n)
     final, stream = run_batch(
         controller,
@@ -342,9 +345,10 @@ def _run_cells(
         groups=groups,
         trace=trace,
         metric_config=config,
+        robots=n,
     )
-    per_robot_metrics = {k: np.asarray(v) for k, v in stream.metrics.items()}
-    diverged = np.asarray(final.diverged)
+    per_robot_metrics = {k: np.asarray(v) for k, v in unpad_robots(stream.metrics, n).items()}
+    diverged = np.asarray(unpad_robots(final.diverged, n))
     curves, traces = np.asarray(stream.mean_curves), np.asarray(stream.traces)
     out = []
     for g, (rname, variant, sc) in enumerate(batch):

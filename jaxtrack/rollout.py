@@ -254,7 +254,16 @@ class Stream:
 
 @partial(
     jax.jit,
-    static_argnames=("steps", "plant", "output", "batched", "groups", "trace", "metric_config"),
+    static_argnames=(
+        "steps",
+        "plant",
+        "output",
+        "batched",
+        "groups",
+        "trace",
+        "metric_config",
+        "robots",
+    ),
 )
 def run_batch(
     controller: Controller,
@@ -271,6 +280,7 @@ def run_batch(
     groups: int = 1,
     trace: int = 0,
     metric_config: metrics_lib.MetricConfig | None = None,
+    robots: int | None = None,
 ) -> tuple[RobotState, Step | Stream | None]:
     """A batch of robots for ``steps`` samples: ``lax.scan`` over time of the
     ``vmap``-ed per-robot :func:`control_step`.
@@ -283,7 +293,12 @@ def run_batch(
     ``output``: ``"final"``, only the final states; ``"record"``, also the per-step
     :class:`Step` as ``(robots, steps, ...)``; ``"stream"``, also a :class:`Stream`
     (metrics accumulated in the scan carry with ``metric_config``, mean curves per group,
-    ``trace`` traced robots per group)."""
+    ``trace`` traced robots per group).
+
+    ``robots``: how many of the leading entries of the robot axis are real robots (``None``:
+    all); the rest is the padding of :func:`shard_robots`, copies of the last real robot,
+    left out of the mean curves and traces (and of the groups). The per-robot outputs keep
+    the padded length; callers slice it off with :func:`unpad_robots`."""
     if output not in ("final", "record", "stream"):
         raise ValueError(f"unknown output {output!r}; choose 'final', 'record' or 'stream'.")
     grouped = batched[1] == "groups"
@@ -292,10 +307,17 @@ def run_batch(
         for x, b in zip((controller, reference, scenario, robot), batched, strict=True)
     )
     n = offsets.shape[0]
-    per_group = n // groups
+    real = n if robots is None else robots
+    per_group = real // groups
     duration = steps * robot.ts
+
+    def per_robot(x):
+        """Group-major leaves ``(groups, ...)`` as ``(n, ...)``, padding as the last robot."""
+        x = jnp.repeat(x, per_group, 0)
+        return jnp.concatenate([x, jnp.repeat(x[-1:], n - real, 0)]) if n > real else x
+
     if grouped:
-        robot_reference = jax.tree_util.tree_map(lambda x: jnp.repeat(x, per_group, 0), reference)
+        robot_reference = jax.tree_util.tree_map(per_robot, reference)
         states = jax.vmap(init_robot, in_axes=(c_ax, 0, s_ax, p_ax, 0, 0, None))(
             controller, robot_reference, scenario, robot, offsets, keys, duration
         )
@@ -308,7 +330,7 @@ def run_batch(
     def sample_at(t):
         if grouped:
             ref = jax.vmap(sample, in_axes=(0, None))(reference, t)
-            return jax.tree_util.tree_map(lambda x: jnp.repeat(x, per_group), ref)
+            return jax.tree_util.tree_map(per_robot, ref)
         if batched[1]:
             return jax.vmap(sample, in_axes=(0, None))(reference, t)
         return sample(reference, t)
@@ -342,7 +364,7 @@ def run_batch(
     update_all = jax.vmap(metrics_lib.update, in_axes=(0, sample_axes, None))
 
     def by_group(x):
-        return x.reshape((groups, per_group) + x.shape[1:])
+        return x[:real].reshape((groups, per_group) + x.shape[1:])
 
     def stream_body(carry, k):
         states, acc = carry
@@ -383,21 +405,46 @@ def run_batch(
     )
 
 
+def padded_robots(robots: int) -> int:
+    """``robots`` rounded up to a multiple of the local device count: the length of the
+    robot axis after :func:`shard_robots` (docs/DESIGN.md, "Scale")."""
+    devices = jax.local_device_count()
+    return -(-robots // devices) * devices
+
+
 def shard_robots(tree: Any, robots: int) -> Any:
     """Place the leading (robot) axis of every leaf across all local devices
     (docs/DESIGN.md, "Scale").
 
-    With one device, or a robot count the devices do not divide, the tree is returned
-    as it is. The rollout is data-parallel over robots, so ``jit`` partitions it without
-    communication; on a CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` gives
-    N devices, one per core.
+    With one device the tree is returned as it is. Otherwise every leaf's robot axis is
+    padded from ``robots`` to :func:`padded_robots` entries by repeating its last robot,
+    so that every robot count uses every device. The padding robots are copies of robot
+    ``robots - 1`` (same offset, key, scenario and reference), so they run the same
+    finite computation and change nothing else: :func:`run_batch` called with
+    ``robots=robots`` leaves them out of the mean curves and traces, and the caller slices
+    them off every per-robot output with :func:`unpad_robots`. The rollout is
+    data-parallel over robots, so ``jit`` partitions it and the robots need no
+    communication (only mean curves sum across devices); on a CPU,
+    ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` gives N devices, one per core.
     """
     devices = jax.local_devices()
-    if len(devices) < 2 or robots % len(devices):
+    if len(devices) < 2:
         return tree
+    pad = padded_robots(robots) - robots
+    if pad:
+        tree = jax.tree_util.tree_map(
+            lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), tree
+        )
     mesh = jax.sharding.Mesh(np.array(devices), ("robots",))
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("robots"))
     return jax.device_put(tree, sharding)
+
+
+def unpad_robots(tree: Any, robots: int) -> Any:
+    """The first ``robots`` entries of the leading axis of every leaf: a per-robot output
+    of :func:`run_batch` without the padding of :func:`shard_robots`. A leaf without
+    padding comes back as it is (no copy of a recorded rollout on one device)."""
+    return jax.tree_util.tree_map(lambda x: x if x.shape[0] == robots else x[:robots], tree)
 
 
 def _leading(tree: Any) -> int | None:
@@ -475,7 +522,9 @@ def check_memory(estimate: int, max_memory_gb: float | None, what: str) -> None:
 
 @struct.dataclass
 class Prepared:
-    """Checked, float32, sharded inputs of one :func:`run_batch` call."""
+    """Checked, float32, sharded inputs of one :func:`run_batch` call: the robot axis of
+    ``offsets``, ``keys`` and the batched trees padded to :func:`padded_robots`, of which
+    the first ``robots`` are real."""
 
     controller: Any
     reference: Any
@@ -486,6 +535,7 @@ class Prepared:
     steps: int = struct.field(pytree_node=False)
     plant: str = struct.field(pytree_node=False)
     batched: tuple = struct.field(pytree_node=False)
+    robots: int = struct.field(pytree_node=False)
 
 
 def positive_int(value: Any, name: str) -> int:
@@ -542,7 +592,8 @@ def prepare(
 ) -> Prepared:
     """The input handling of :func:`simulate` (the reset's half of the simulation core):
     every check with one sentence, the offsets and per-robot keys, float32 scenario
-    leaves, the robot axis sharded over the local devices."""
+    leaves, the robot axis padded and sharded over the local devices
+    (:func:`shard_robots`)."""
     if not isinstance(controller, Controller):
         raise ValueError(
             "controller must be a jaxtrack Controller such as jt.controllers.smc(), got "
@@ -601,18 +652,20 @@ def prepare(
         for tree, flag in zip((controller, reference, scenario), batched, strict=False)
     )
     return Prepared(
-        controller, reference, scenario, robot, offsets, robot_keys, steps, plant, batched
+        controller, reference, scenario, robot, offsets, robot_keys, steps, plant, batched, robots
     )
 
 
 def _run(p: Prepared, output: str, max_memory_gb: float | None, **kwargs) -> tuple:
-    robots = p.offsets.shape[0]
+    """:func:`run_batch` on ``p`` after the memory check (of the padded batch, which is
+    what runs), with the padding sliced off the per-robot outputs."""
+    padded = p.offsets.shape[0]
     estimate = memory_estimate(
-        p.controller, p.reference, p.scenario, p.robot, robots, p.steps, output, p.batched
+        p.controller, p.reference, p.scenario, p.robot, padded, p.steps, output, p.batched
     )
     what = {"record": "recording", "final": "simulating", "stream": "evaluating"}[output]
-    check_memory(estimate, max_memory_gb, f"{what} {robots} robots for {p.steps} steps")
-    return run_batch(
+    check_memory(estimate, max_memory_gb, f"{what} {p.robots} robots for {p.steps} steps")
+    final, out = run_batch(
         p.controller,
         p.reference,
         p.scenario,
@@ -623,8 +676,15 @@ def _run(p: Prepared, output: str, max_memory_gb: float | None, **kwargs) -> tup
         plant=p.plant,
         output=output,
         batched=p.batched,
+        robots=p.robots,
         **kwargs,
     )
+    final = unpad_robots(final, p.robots)
+    if output == "record":
+        out = unpad_robots(out, p.robots)
+    elif output == "stream":
+        out = out.replace(metrics=unpad_robots(out.metrics, p.robots))
+    return final, out
 
 
 def simulate(

@@ -2,10 +2,10 @@
 and traces equal those of stored trajectories, and sweep results depend neither on how
 cells are batched nor on the device count."""
 
-import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -186,39 +186,78 @@ def test_sweep_does_not_depend_on_how_cells_are_batched_and_matches_per_cell_sim
         np.testing.assert_allclose(new[name]["mean"], old[name]["mean"], rtol=2e-6)
 
 
+DEVICE_SCRIPT = """
+import sys, numpy as np, jax, jaxtrack as jt
+from jaxtrack import evaluation
+jax.config.update("jax_compilation_cache_dir", sys.argv[3])
+assert jax.device_count() == int(sys.argv[2])
+ref = jt.references.feasible_variant(jt.references.figure_eight())
+run = dict(duration=1.0, robots=7, scenario="combined", key=4)
+out = {}
+r = jt.simulate(jt.controllers.smc(), ref, **run)
+out["pose"], out["diverged"] = np.asarray(r.pose), np.asarray(r.diverged)
+m = jt.evaluate_metrics(jt.controllers.smc(), ref, **run)
+out.update({"evaluate/" + k: np.asarray(v) for k, v in m.items()})
+s = evaluation.sweep(["lqr"], references=["figure_eight"], variants=["feasible"],
+                     scenarios=["nominal", "noise", "combined"], robots=3, duration=1.0)
+for c in s.cells:
+    out.update({c.scenario + "/" + k: np.asarray(v) for k, v in c.per_robot.items()})
+    out[c.scenario + "/curves"] = np.stack(
+        [c.mean_position_error, c.mean_heading_error, c.mean_effort_rate])
+    out[c.scenario + "/traces"] = np.asarray(c.traces)
+    for k, v in c.metrics.items():
+        if k != "diverged":
+            out[c.scenario + "/mean/" + k] = np.float64(v["mean"])
+            out[c.scenario + "/ci95/" + k] = np.float64(v["ci95"])
+np.savez(sys.argv[1], **out)
+"""
+
+
 def test_rollout_and_sweep_results_do_not_depend_on_the_number_of_devices(tmp_path):
-    """The robot axis sharded over 2 CPU devices gives the same recorded rollout and the
-    same sweep cells as one device (docs/DESIGN.md, "Scale")."""
-    script = (
-        "import json, sys, numpy as np, jax, jaxtrack as jt\n"
-        "from jaxtrack import evaluation\n"
-        "assert jax.device_count() == int(sys.argv[2])\n"
-        "ref = jt.references.feasible_variant(jt.references.figure_eight())\n"
-        "r = jt.simulate(jt.controllers.smc(), ref, duration=2.0, robots=8, scenario='combined',"
-        " key=4)\n"
-        "np.save(sys.argv[1] + '.npy', np.asarray(r.pose))\n"
-        "r = evaluation.sweep(['lqr'], references=['figure_eight'], scenarios=['combined'],"
-        " robots=4, duration=2.0)\n"
-        "json.dump(evaluation.to_json(r)['cells'], open(sys.argv[1], 'w'))\n"
-    )
-    outputs, poses = [], []
-    for devices in (1, 2):
+    """7 robots recorded and streamed, and a sweep of 3 cells x 3 robots (9 in one
+    rollout), on 1, 2 and 4 forced CPU devices: neither 2 nor 4 divides 7 or 9, so the
+    robot axis is padded to 8 / 12 (docs/DESIGN.md, "Scale"). Every per-robot output
+    keeps exactly its robots, and no metric, mean, CI, curve or trace sees a padded one.
+
+    2 and 4 devices agree bitwise. 1 and 2+ devices agree to float32 rounding only:
+    XLA's CPU compiler optimises a module partitioned over several devices differently
+    (algebraic simplification and where multiply-adds are contracted to FMA), so the plant
+    integration rounds differently by an ulp now and then (measured here: 4.7e-10 m in
+    the poses, 1.9e-7 relative in one per-robot metric, 2.3e-7 in the mean curves; with
+    ``--xla_cpu_max_isa=SSE4_2 --xla_disable_hlo_passes=algsimp`` 1 and 2 devices agree
+    bitwise). It is not the per-device batch shape (one device with a batch of 1, 2, 4 or
+    7 of the robots gives the same bits as with all 8) and not communication (the robots
+    need none, and with those flags even the mean curves, summed across devices, agree
+    bitwise). Tolerance: 1e-6 relative (poses also 1e-7 m absolute, for coordinates near
+    zero); the time metrics, multiples of Ts, could move by a sample if a threshold
+    crossing fell within that rounding, and do not for these draws."""
+    cache = str(Path(__file__).resolve().parent.parent / ".jax_cache")
+    results = {}
+    for devices in (1, 2, 4):
         env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
-        out = tmp_path / f"cells{devices}.json"
+        out = tmp_path / f"devices{devices}.npz"
         subprocess.run(
-            [sys.executable, "-c", script, str(out), str(devices)], env=env, check=True, timeout=300
+            [sys.executable, "-c", DEVICE_SCRIPT, str(out), str(devices), cache],
+            env=env,
+            check=True,
+            timeout=300,
         )
-        outputs.append(json.loads(out.read_text()))
-        poses.append(np.load(str(out) + ".npy"))
-    np.testing.assert_allclose(poses[0], poses[1], rtol=1e-5, atol=1e-5)
-    one, two = outputs
-    assert len(one) == 2
-    for a, b in zip(one, two, strict=True):
-        for name in metrics.METRICS:
-            x, y = a["metrics"][name]["mean"], b["metrics"][name]["mean"]
-            assert (x is None) == (y is None)
-            if x is not None:
-                np.testing.assert_allclose(x, y, rtol=1e-5, err_msg=name)
+        results[devices] = dict(np.load(out))
+    one = results[1]
+    assert one["pose"].shape == (7, 100, 3) and one["evaluate/rmse"].shape == (7,)
+    assert one["noise/rmse"].shape == (3,) and one["noise/curves"].shape == (3, 100)
+    assert np.ptp(one["evaluate/rmse"]) > 1e-3  # the robots differ: not a vacuous check
+    for key in results[2]:
+        np.testing.assert_array_equal(results[2][key], results[4][key], err_msg=key)
+    assert results[2].keys() == one.keys()
+    for key, want in one.items():
+        got = results[2][key]
+        assert got.shape == want.shape, key
+        if want.dtype == bool:
+            np.testing.assert_array_equal(got, want, err_msg=key)
+        else:
+            atol = 1e-7 if key == "pose" or key.endswith("/traces") else 0
+            np.testing.assert_allclose(got, want, rtol=1e-6, atol=atol, err_msg=key)
 
 
 @pytest.mark.parametrize(

@@ -79,8 +79,8 @@ RUNTIME_FIELDS = (
 #: ``python train.py --num-envs 512`` finishes in at most 10 minutes wall, compilation
 #: and the final comparison included. ``num_envs`` and ``total_steps`` are placeholders:
 #: TrainConfig's own fields replace them. The last three settings keep the agent at its
-#: tuned zero action unless the critic values a change (docs/HYBRID.md, "Training
-#: results": without them the trained hybrid was 11-14 % worse than hybrid-fixed).
+#: tuned zero action unless the critic values a change; without them the trained hybrid
+#: was 11-14 % worse than hybrid-fixed (docs/HYBRID.md, "Training results").
 DEFAULT_TD3 = TD3Config(
     num_envs=1,
     total_steps=10**12,

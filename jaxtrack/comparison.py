@@ -31,10 +31,11 @@ def summary(values: np.ndarray) -> dict[str, float]:
     return {"mean": mean, "ci95": half, "n": n, "robots": int(np.size(values))}
 
 
-def per_robot_rmse(cell: Any) -> np.ndarray:
-    """A sweep cell's per-robot RMSE (float64), NaN where the robot diverged."""
-    rmse = np.asarray(cell.per_robot["rmse"], np.float64)
-    return np.where(np.asarray(cell.per_robot["diverged"]), np.nan, rmse)
+def per_robot_rmse(cell: Any, metric: str = "rmse") -> np.ndarray:
+    """A sweep cell's per-robot ``metric`` (default the RMSE; any name of
+    ``jaxtrack.metrics.METRICS``) as float64, NaN where the robot diverged."""
+    values = np.asarray(cell.per_robot[metric], np.float64)
+    return np.where(np.asarray(cell.per_robot["diverged"]), np.nan, values)
 
 
 def paired_ratio(numerator: np.ndarray, denominator: np.ndarray) -> dict[str, float]:
@@ -79,13 +80,15 @@ def _cells(result: Any) -> dict[tuple[str, str, str, str], Any]:
 
 
 def ratio_rows(
-    result: Any, baseline: str, pool: Sequence[str] | None = None
+    result: Any, baseline: str, pool: Sequence[str] | None = None, metric: str = "rmse"
 ) -> list[dict[str, Any]]:
-    """Per (reference, variant, scenario): each controller's paired RMSE ratio against
-    ``baseline`` (a controller of the sweep) or, with :data:`BEST`, against the best
-    other controller of ``pool`` (default: all of them) in that cell, whose name is given
-    per controller. ``evaluate.py`` pools the registry controllers only, so that trained
-    runs are compared with the fixed-gain baselines, not with each other."""
+    """Per (reference, variant, scenario): each controller's paired ``metric`` ratio
+    (default the RMSE) against ``baseline`` (a controller of the sweep) or, with
+    :data:`BEST`, against the best other controller of ``pool`` (default: all of them) in
+    that cell by the mean of ``metric``, whose name is given per controller.
+    ``evaluate.py`` pools the registry controllers only, so that trained runs are compared
+    with the fixed-gain baselines, not with each other. Each row has the per-controller
+    summaries of ``metric`` (``"values"``), the ratios and the baseline of each ratio."""
     controllers = list(result.config["controllers"])
     check_baseline(baseline, controllers)
     pool = controllers if pool is None else list(pool)
@@ -95,7 +98,8 @@ def ratio_rows(
         for variant in result.config["variants"]:
             for scenario in result.config["scenarios"]:
                 rmse = {
-                    c: per_robot_rmse(cells[(c, reference, variant, scenario)]) for c in controllers
+                    c: per_robot_rmse(cells[(c, reference, variant, scenario)], metric)
+                    for c in controllers
                 }
                 means = {c: summary(rmse[c])["mean"] for c in controllers}
                 ratios, against = {}, {}
@@ -120,7 +124,8 @@ def ratio_rows(
                         "reference": reference,
                         "variant": variant,
                         "scenario": scenario,
-                        "rmse": {c: summary(rmse[c]) for c in controllers},
+                        "metric": metric,
+                        "values": {c: summary(rmse[c]) for c in controllers},
                         "ratio": ratios,
                         "baseline": against,
                     }
@@ -138,37 +143,57 @@ def ratio_text(entry: dict[str, float]) -> str:
     return f"{mean:.3f} [{mean - half:.3f}, {mean + half:.3f}]"
 
 
-def ratio_tables(result: Any, baseline: str, pool: Sequence[str] | None = None) -> str:
-    """Markdown: per (reference, variant) the paired RMSE ratio (mean [95 % CI]) of each
-    controller against ``baseline`` (``pool`` as in :func:`ratio_rows`) by scenario, and,
-    when the sweep has ``smc``, the paper's improvement over SMC (percent, of the mean
-    RMSE)."""
-    rows = ratio_rows(result, baseline, pool)
+#: Metrics of :func:`ratio_tables`: the RMSE and the steady-state RMSE (after the
+#: transient, where measurement noise rather than the initial offset sets the error).
+RATIO_METRICS = ("rmse", "steady_rmse")
+
+
+def _ratio_block(rows: list[dict], shown: list[str], baseline: str, title: str) -> list[str]:
+    lines = [title + "\n", "| Scenario | " + " | ".join(shown) + " |"]
+    lines.append("|---" * (len(shown) + 1) + "|")
+    for r in rows:
+        texts = []
+        for c in shown:
+            if c not in r["ratio"]:
+                texts.append("n/a")
+                continue
+            text = ratio_text(r["ratio"][c])
+            texts.append(f"{text} vs {r['baseline'][c]}" if baseline == BEST else text)
+        lines.append(f"| {r['scenario']} | " + " | ".join(texts) + " |")
+    return [*lines, ""]
+
+
+def ratio_tables(
+    result: Any,
+    baseline: str,
+    pool: Sequence[str] | None = None,
+    metrics: Sequence[str] = RATIO_METRICS,
+) -> str:
+    """Markdown: per (reference, variant) and metric of ``metrics``, the paired ratio (mean
+    [95 % CI]) of each controller against ``baseline`` (``pool`` as in :func:`ratio_rows`)
+    by scenario; and, when the sweep has ``smc``, the paper's improvement over SMC
+    (percent, of the mean RMSE)."""
+    from jaxtrack.metrics import METRICS
+
+    by_metric = {m: ratio_rows(result, baseline, pool, m) for m in (*metrics, "rmse")}
     controllers = list(result.config["controllers"])
     shown = [c for c in controllers if baseline == BEST or c != baseline]
+    against = "the best other baseline of the cell" if baseline == BEST else baseline
     lines: list[str] = []
     for reference in result.config["references"]:
         for variant in result.config["variants"]:
-            block = [r for r in rows if (r["reference"], r["variant"]) == (reference, variant)]
-            against = "the best other baseline of the cell" if baseline == BEST else baseline
-            lines.append(
-                f"### Paired RMSE ratio against {against}, {reference}, {variant} variant "
-                "(mean [95 % CI] over robots)\n"
-            )
-            lines.append("| Scenario | " + " | ".join(shown) + " |")
-            lines.append("|---" * (len(shown) + 1) + "|")
-            for r in block:
-                texts = []
-                for c in shown:
-                    if c not in r["ratio"]:
-                        texts.append("n/a")
-                        continue
-                    text = ratio_text(r["ratio"][c])
-                    texts.append(f"{text} vs {r['baseline'][c]}" if baseline == BEST else text)
-                lines.append(f"| {r['scenario']} | " + " | ".join(texts) + " |")
-            lines.append("")
+            here = (reference, variant)
+            for m in metrics:
+                block = [r for r in by_metric[m] if (r["reference"], r["variant"]) == here]
+                name = METRICS[m].split(" (")[0]
+                title = (
+                    f"### Paired {name} ratio against {against}, {reference}, {variant} "
+                    "variant (mean [95 % CI] over robots)"
+                )
+                lines += _ratio_block(block, shown, baseline, title)
             if "smc" not in controllers:
                 continue
+            block = [r for r in by_metric["rmse"] if (r["reference"], r["variant"]) == here]
             others = [c for c in controllers if c != "smc"]
             lines.append(
                 f"### Improvement over SMC (%), 100 (SMC - X) / SMC of the mean RMSE, "
@@ -177,8 +202,8 @@ def ratio_tables(result: Any, baseline: str, pool: Sequence[str] | None = None) 
             lines.append("| Scenario | " + " | ".join(others) + " |")
             lines.append("|---" * (len(others) + 1) + "|")
             for r in block:
-                smc = r["rmse"]["smc"]["mean"]
-                values = [improvement(smc, r["rmse"][c]["mean"]) for c in others]
+                smc = r["values"]["smc"]["mean"]
+                values = [improvement(smc, r["values"][c]["mean"]) for c in others]
                 lines.append(
                     f"| {r['scenario']} | "
                     + " | ".join("n/a" if not math.isfinite(v) else f"{v:+.1f}" for v in values)

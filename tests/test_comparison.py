@@ -16,7 +16,7 @@ def cell(controller: str, scenario: str, rmse, diverged=None) -> Cell:
     diverged = np.zeros(rmse.shape, bool) if diverged is None else np.asarray(diverged)
     return Cell(
         controller, "circle", "feasible", scenario, {}, EMPTY, EMPTY, EMPTY, EMPTY, EMPTY,
-        per_robot={"rmse": rmse, "diverged": diverged},
+        per_robot={"rmse": rmse, "steady_rmse": rmse / 2, "diverged": diverged},
     )  # fmt: skip
 
 
@@ -73,6 +73,9 @@ def test_ratio_rows_against_a_named_and_the_best_other_controller() -> None:
     assert "| nominal | 0.750 [" in text and "vs b" in text
     # improvement over SMC of the mean RMSE: a (4 - 1.5) / 4 = +62.5 %, b +50.0 %
     assert "| nominal | +62.5 | +50.0 |" in text
+    assert "### Paired Steady-state RMSE ratio against the best other baseline" in text
+    (steady,) = comparison.ratio_rows(result(cells), "b", metric="steady_rmse")
+    assert steady["metric"] == "steady_rmse" and steady["values"]["a"]["mean"] == 0.75
 
 
 def test_baseline_must_be_evaluated() -> None:

@@ -5,7 +5,8 @@ the jitted ``run_chunk(state)`` (one ``lax.scan`` over ``steps_per_chunk`` agent
 each acting in ``num_envs`` environments, storing the transitions and doing
 ``updates_per_step`` TD3 updates of Algorithm 1) and ``train(key)``, which runs the whole
 schedule of ``config.num_chunks`` chunks with a progress bar, ``metrics.csv`` rows and
-orbax checkpoints, and resumes a run exactly.
+orbax checkpoints, and resumes a run exactly. The environment axis is data-parallel over
+the local devices (docs/RL.md, "Several devices").
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 from jaxtrack.rl.buffer import BufferState, Transition, buffer_add, buffer_init, buffer_sample
@@ -45,6 +47,9 @@ METRIC_FIELDS = (
     "actor_loss",
     "mean_q",
 )
+
+ENV_AXIS = "envs"
+"""Name of the mesh axis over which the ``num_envs`` environments are split."""
 
 
 @struct.dataclass
@@ -86,10 +91,52 @@ def _safe_mean(total: jax.Array, count: jax.Array) -> jax.Array:
     return jnp.where(count > 0, total / jnp.maximum(count, 1), jnp.nan)
 
 
-class Trainer:
-    """TD3 on a protocol environment; build it with :func:`make_train`."""
+def env_devices(num_envs: int, devices: Sequence[jax.Device] | None = None) -> list[jax.Device]:
+    """The devices over which ``num_envs`` environments are split (docs/RL.md, "Several
+    devices").
 
-    def __init__(self, config: TD3Config, env: Any) -> None:
+    Default: all local devices if their count divides ``num_envs``, else the first local
+    device alone (e.g. the default ``num_envs=1``). Devices given explicitly must divide
+    ``num_envs``; otherwise ``ValueError``.
+    """
+    if devices is None:
+        local = jax.local_devices()
+        return local if num_envs % len(local) == 0 else local[:1]
+    devices = list(devices)
+    if not devices:
+        raise ValueError("devices must name at least one device.")
+    if num_envs % len(devices):
+        raise ValueError(
+            f"{num_envs} environments cannot be split evenly over {len(devices)} devices; "
+            f"use a num_envs that is a multiple of {len(devices)} or pass devices= with a "
+            "count that divides it."
+        )
+    return devices
+
+
+def state_shardings(template: TrainState, mesh: Mesh) -> TrainState:
+    """Where each leaf of a :class:`TrainState` lives: the batched environments' leaves
+    (``state.env``, leading axis ``num_envs``) split over ``mesh``'s ``"envs"`` axis,
+    everything else (networks, optimisers, buffer, keys, counters) replicated."""
+    replicated = NamedSharding(mesh, PartitionSpec())
+    split = NamedSharding(mesh, PartitionSpec(ENV_AXIS))
+    out = jax.tree_util.tree_map(lambda _: replicated, template)
+    return out.replace(env=jax.tree_util.tree_map(lambda _: split, template.env))
+
+
+class Trainer:
+    """TD3 on a protocol environment; build it with :func:`make_train`.
+
+    The ``num_envs`` environments (acting and stepping) are split over ``devices``
+    (default: see :func:`env_devices`); the networks, optimisers and replay buffer are
+    replicated, so every device does the same updates (docs/RL.md, "Several devices").
+    ``self.shardings`` is where :meth:`init` puts each leaf of the state, and where
+    ``run_chunk`` expects and leaves it.
+    """
+
+    def __init__(
+        self, config: TD3Config, env: Any, devices: Sequence[jax.Device] | None = None
+    ) -> None:
         if not isinstance(config, TD3Config):
             raise TypeError(f"config must be a TD3Config, got {type(config).__name__}.")
         check_environment(env)
@@ -98,9 +145,32 @@ class Trainer:
         self.batched = BatchedAutoReset(env, config.num_envs)
         self.env_is_pytree = is_pytree(env)
         self.td3 = TD3(config, env.observation_size, env.action_size)
-        self.init = jax.jit(self._init)
-        self.run_chunk = jax.jit(self._run_chunk)
-        self._run_chunk_donating = jax.jit(self._run_chunk, donate_argnums=0)
+        self.devices = env_devices(config.num_envs, devices)
+        self.mesh = Mesh(np.array(self.devices), (ENV_AXIS,))
+        self._replicated = NamedSharding(self.mesh, PartitionSpec())
+        self.shardings = state_shardings(jax.eval_shape(self._init, jax.random.key(0)), self.mesh)
+        out = (self.shardings, self._replicated)
+        self._init_jit = jax.jit(self._init, out_shardings=self.shardings)
+        self.run_chunk = jax.jit(self._run_chunk, in_shardings=(self.shardings,), out_shardings=out)
+        self._run_chunk_donating = jax.jit(
+            self._run_chunk, in_shardings=(self.shardings,), out_shardings=out, donate_argnums=0
+        )
+
+    def init(
+        self,
+        key: jax.Array,
+        hyperparams: TD3Hyperparams | None = None,
+        env_model: Any = None,
+    ) -> TrainState:
+        """A fresh state, placed on ``self.shardings`` (jitted; see :meth:`_init`)."""
+        # arguments that live elsewhere (e.g. one agent's env_model from a ManyTrainer)
+        # are copied to this trainer's devices first
+        args = jax.device_put((key, hyperparams, env_model), self._replicated)
+        return self._init_jit(*args)
+
+    def place(self, state: TrainState) -> TrainState:
+        """``state`` (e.g. restored host arrays) put where ``run_chunk`` expects it."""
+        return jax.device_put(state, self.shardings)
 
     # -- pure parts -------------------------------------------------------------------
     def _batched_env(self, env_model: Any) -> BatchedAutoReset:
@@ -276,7 +346,7 @@ class Trainer:
             if restored is not None:
                 start_chunk, leaves = restored
                 check_resumed_env(state.env_model, leaves.env_model, run)
-                state = jax.tree_util.tree_map(jnp.asarray, leaves)
+                state = self.place(leaves)  # the same shardings as a fresh state
                 if int(state.chunk) != start_chunk:
                     raise ValueError(
                         f"checkpoint step {start_chunk} holds chunk {int(state.chunk)}."
@@ -382,9 +452,13 @@ def is_pytree(env: Any) -> bool:
     return not jax.tree_util.treedef_is_leaf(jax.tree_util.tree_structure(env))
 
 
-def make_train(config: TD3Config, env: Any) -> Trainer:
-    """PureJaxRL-style entry point: ``make_train(config, env)(key) -> TrainState``."""
-    return Trainer(config, env)
+def make_train(config: TD3Config, env: Any, devices: Sequence[jax.Device] | None = None) -> Trainer:
+    """PureJaxRL-style entry point: ``make_train(config, env)(key) -> TrainState``.
+
+    ``devices`` split the environments (default: all local devices if their count divides
+    ``num_envs``, else one; docs/RL.md, "Several devices").
+    """
+    return Trainer(config, env, devices)
 
 
 def evaluate(

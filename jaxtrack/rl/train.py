@@ -477,8 +477,10 @@ def evaluate(
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps <= 0:
         raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}.")
     actor = actor_from_params(params, env.action_size)
-    run = _evaluate_pytree_env if is_pytree(env) else _evaluate
-    return float(run(env, actor, episodes, max_steps, params, as_raw_key(key)))
+    key = as_raw_key(key)
+    if is_pytree(env):
+        return float(_evaluate_pytree_env(env, actor, episodes, max_steps, params, key, type(env)))
+    return float(_evaluate(env, actor, episodes, max_steps, params, key))
 
 
 def _evaluate_impl(
@@ -507,6 +509,23 @@ def _evaluate_impl(
     return jnp.mean(ret)
 
 
+def _evaluate_pytree_impl(
+    env: Any,
+    actor: Any,
+    episodes: int,
+    max_steps: int,
+    params: Any,
+    key: jax.Array,
+    env_type: type,
+) -> jax.Array:
+    """:func:`_evaluate_impl` for a pytree environment, an argument rather than a constant
+    (e.g. an agent's ``state.env_model``). ``env_type`` (static) keys the compiled program
+    by the environment's class: JAX's tree structures of a dataclass pytree and of a
+    subclass with the same fields compare EQUAL (with different hashes), so without it a
+    jit-cache lookup that lands in the same bucket runs the other class's ``step``."""
+    del env_type
+    return _evaluate_impl(env, actor, episodes, max_steps, params, key)
+
+
 _evaluate = jax.jit(_evaluate_impl, static_argnums=(0, 1, 2, 3))
-# a pytree environment (e.g. an agent's ``state.env_model``) is an argument, not a constant
-_evaluate_pytree_env = jax.jit(_evaluate_impl, static_argnums=(1, 2, 3))
+_evaluate_pytree_env = jax.jit(_evaluate_pytree_impl, static_argnums=(1, 2, 3, 6))

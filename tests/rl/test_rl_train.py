@@ -130,6 +130,34 @@ def _numpy_return(
     return total, steps
 
 
+def test_a_subclass_env_is_never_run_with_its_parents_compiled_program(monkeypatch) -> None:
+    """JAX's tree structures of ``Pendulum`` and a subclass with the same fields compare
+    equal (their hashes differ), so a jit cache keyed on the structure alone returned the
+    parent's program for the subclass whenever the lookup landed in the same bucket: the
+    suite once saw the non-terminating return (-1556) for ``_UprightEndsPendulum`` (-157).
+    ``evaluate`` passes the class as a static argument, which keys the program by it."""
+    import jaxtrack.rl.train as train_module
+
+    plain, upright = Pendulum(max_episode_steps=200), _UprightEndsPendulum(max_episode_steps=200)
+    assert jax.tree_util.tree_structure(plain) == jax.tree_util.tree_structure(upright)
+    seen = []
+    compiled = train_module._evaluate_pytree_env
+
+    def spy(*args):
+        seen.append(args)
+        return compiled(*args)
+
+    monkeypatch.setattr(train_module, "_evaluate_pytree_env", spy)
+    params = Actor(hidden_sizes=(16, 8), action_size=1).init(
+        jax.random.key(42), jnp.zeros((3,), jnp.float32)
+    )
+    key = jax.random.key(9)
+    first = evaluate(plain, params, key, episodes=6, max_steps=1000)
+    second = evaluate(upright, params, key, episodes=6, max_steps=1000)
+    assert [args[6] for args in seen] == [Pendulum, _UprightEndsPendulum]
+    assert second != first
+
+
 @pytest.mark.parametrize(
     ("episode_steps", "max_steps", "upright_ends"),
     [

@@ -31,7 +31,7 @@ def summary(values: np.ndarray) -> dict[str, float]:
     return {"mean": mean, "ci95": half, "n": n, "robots": int(np.size(values))}
 
 
-def per_robot_rmse(cell: Any, metric: str = "rmse") -> np.ndarray:
+def per_robot(cell: Any, metric: str = "rmse") -> np.ndarray:
     """A sweep cell's per-robot ``metric`` (default the RMSE; any name of
     ``jaxtrack.metrics.METRICS``) as float64, NaN where the robot diverged."""
     values = np.asarray(cell.per_robot[metric], np.float64)
@@ -97,11 +97,11 @@ def ratio_rows(
     for reference in result.config["references"]:
         for variant in result.config["variants"]:
             for scenario in result.config["scenarios"]:
-                rmse = {
-                    c: per_robot_rmse(cells[(c, reference, variant, scenario)], metric)
+                values = {
+                    c: per_robot(cells[(c, reference, variant, scenario)], metric)
                     for c in controllers
                 }
-                means = {c: summary(rmse[c])["mean"] for c in controllers}
+                means = {c: summary(values[c])["mean"] for c in controllers}
                 ratios, against = {}, {}
                 for c in controllers:
                     if baseline == BEST:
@@ -117,7 +117,7 @@ def ratio_rows(
                         continue
                     else:
                         b = baseline
-                    ratios[c] = paired_ratio(rmse[c], rmse[b])
+                    ratios[c] = paired_ratio(values[c], values[b])
                     against[c] = b
                 rows.append(
                     {
@@ -125,7 +125,7 @@ def ratio_rows(
                         "variant": variant,
                         "scenario": scenario,
                         "metric": metric,
-                        "values": {c: summary(rmse[c]) for c in controllers},
+                        "values": {c: summary(values[c]) for c in controllers},
                         "ratio": ratios,
                         "baseline": against,
                     }
@@ -175,7 +175,9 @@ def ratio_tables(
     (percent, of the mean RMSE)."""
     from jaxtrack.metrics import METRICS
 
-    by_metric = {m: ratio_rows(result, baseline, pool, m) for m in (*metrics, "rmse")}
+    by_metric = {
+        m: ratio_rows(result, baseline, pool, m) for m in dict.fromkeys((*metrics, "rmse"))
+    }
     controllers = list(result.config["controllers"])
     shown = [c for c in controllers if baseline == BEST or c != baseline]
     against = "the best other baseline of the cell" if baseline == BEST else baseline

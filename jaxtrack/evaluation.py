@@ -496,8 +496,6 @@ def strict_json(x: Any) -> Any:
 
 def to_json(result: SweepResult) -> dict:
     """The sweep as plain JSON (schema in docs/EVALUATION.md)."""
-    clean = strict_json
-
     cells = [
         {
             "controller": c.controller,
@@ -505,7 +503,7 @@ def to_json(result: SweepResult) -> dict:
             "variant": c.variant,
             "scenario": c.scenario,
             "metrics": {
-                k: {kk: clean(vv) for kk, vv in v.items()}
+                k: {kk: strict_json(vv) for kk, vv in v.items()}
                 for k, v in c.metrics.items()
                 if k != "diverged"
             },
@@ -516,7 +514,7 @@ def to_json(result: SweepResult) -> dict:
     feas = {
         r: {
             v: {
-                k: clean(getattr(f, k))
+                k: strict_json(getattr(f, k))
                 for k in (
                     "peak_v",
                     "peak_w",

@@ -493,7 +493,7 @@ def compare(
     """Per cell: RMSE of ``trained`` and of each baseline, and the paired per-robot ratio
     RMSE(trained) / RMSE(baseline) (mean and 95 % CI over robots), on the feasible
     circle and figure-eight, nominal and noise, with evaluate.py's draws."""
-    from jaxtrack.comparison import paired_ratio, per_robot_rmse, summary
+    from jaxtrack.comparison import paired_ratio, per_robot, summary
     from jaxtrack.controllers import REGISTRY
     from jaxtrack.evaluation import sweep
 
@@ -512,7 +512,7 @@ def compare(
     rows = []
     for reference in COMPARISON_REFERENCES:
         for scenario in COMPARISON_SCENARIOS:
-            ours = per_robot_rmse(cells[(name, reference, scenario)])
+            ours = per_robot(cells[(name, reference, scenario)])
             row: dict[str, Any] = {
                 "reference": reference,
                 "scenario": scenario,
@@ -520,7 +520,7 @@ def compare(
                 "ratio": {},
             }
             for b in baselines:
-                theirs = per_robot_rmse(cells[(b, reference, scenario)])
+                theirs = per_robot(cells[(b, reference, scenario)])
                 row["rmse"][b] = summary(theirs)
                 row["ratio"][b] = paired_ratio(ours, theirs)
             means = {b: row["rmse"][b]["mean"] for b in baselines}

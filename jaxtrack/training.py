@@ -19,6 +19,12 @@ runs the trained policy and the tuned baselines on the evaluation cells of
 ``evaluate.py`` (feasible circle and figure-eight, nominal and noise) with the same
 paired draws (:func:`jaxtrack.evaluation.cell_key`) and reports per-robot RMSE ratios.
 
+``train.py --seeds K`` trains K agents (seeds ``seed .. seed+K-1``) in one program
+(:func:`jaxtrack.rl.many.make_train_many`): the group directory holds
+``train_group.json`` (the group's TrainConfig) and one complete run directory per agent,
+``seed-<s>/``, with the files above, so each agent is loaded, evaluated or resumed like a
+single run (docs/HYBRID.md, "Several seeds in one program").
+
 A finished (or interrupted) run is a controller: :func:`load_run` returns its config and
 actor parameters from the newest valid checkpoint and :func:`policy` the
 :class:`~jaxtrack.controllers.base.Controller`.
@@ -46,9 +52,12 @@ from jaxtrack.env import EnvConfig, TrackingEnv
 from jaxtrack.evaluation import strict_json
 from jaxtrack.rl import CorruptCheckpointError, TD3Config, Trainer, make_train
 from jaxtrack.rl.checkpoint import Checkpointer
+from jaxtrack.rl.many import ManyTrainer, make_train_many
 
 #: Files of a run directory written by :func:`train` (``train_config.json`` marks a run).
 RUN_FILE = "train_config.json"
+#: Marks a group directory of ``--seeds K`` (K > 1) runs; each agent is a run in ``seed-<s>/``.
+GROUP_FILE = "train_group.json"
 SUMMARY_FILE = "summary.json"
 CURVE_FILE = "learning_curve.png"
 #: Columns added to the engine's metrics.csv: mean and per-scenario validation RMSE (m).
@@ -110,6 +119,13 @@ class TrainConfig:
     """Policy structure to train: hybrid, td3 or lqr-rl (docs/HYBRID.md)."""
     seed: int = 0
     """Root seed of the run (networks, exploration, episode draws)."""
+    seeds: int = 1
+    """Agents trained together in one program, with seeds seed .. seed+seeds-1; each
+    writes its own run into <out>/seed-<s>/ (docs/HYBRID.md, "Several seeds in one
+    program")."""
+    batching: str = "vmap"
+    """How --seeds agents share the program: vmap (vectorised) or loop (one after another,
+    bitwise each seed's single run; docs/RL.md, "Many agents")."""
     num_envs: int = 512
     """Robots (environments) simulated in parallel, each an independent episode."""
     total_steps: int = 2_048_000
@@ -147,12 +163,25 @@ class TrainConfig:
 
     @property
     def run_dir(self) -> Path:
-        """``out``, or ``runs/<controller>-seed<seed>``."""
-        return (
-            self.out
-            if self.out is not None
-            else Path("runs") / f"{self.controller}-seed{self.seed}"
-        )
+        """``out``, or ``runs/<controller>-seed<seed>`` (``-seeds<first>-<last>`` for a
+        group of ``--seeds``)."""
+        if self.out is not None:
+            return self.out
+        if self.seeds == 1:
+            return Path("runs") / f"{self.controller}-seed{self.seed}"
+        return Path("runs") / f"{self.controller}-seeds{self.seed}-{self.seed + self.seeds - 1}"
+
+    def agent_configs(self) -> list[TrainConfig]:
+        """The single run of each agent: its own seed, ``--out <run_dir>/seed-<s>``
+        (just ``[self]`` without ``--seeds``)."""
+        if self.seeds == 1:
+            return [self]
+        return [
+            dataclasses.replace(
+                self, seed=s, seeds=1, out=self.run_dir / f"seed-{s}", overwrite=False
+            )
+            for s in range(self.seed, self.seed + self.seeds)
+        ]
 
     def td3_config(self) -> TD3Config:
         """The engine's config: ``td3`` with this config's ``num_envs`` and ``total_steps``."""
@@ -234,6 +263,13 @@ def check_config(config: TrainConfig) -> TD3Config:
             f"unknown controller {config.controller!r}; choose from {', '.join(names)}."
         )
     _positive_int("--num-envs", config.num_envs)
+    _positive_int("--seeds", config.seeds)
+    from jaxtrack.rl.many import BATCHING
+
+    if config.batching not in BATCHING:
+        raise ValueError(
+            f"--batching must be one of {', '.join(BATCHING)}, got {config.batching!r}."
+        )
     _positive_int("--total-steps", config.total_steps)
     _positive_int("--validate-every", config.validate_every)
     _positive_int("--validation-references", config.validation_references)
@@ -253,8 +289,8 @@ def check_config(config: TrainConfig) -> TD3Config:
     return config.td3_config()
 
 
-def _stored_config(run: Path) -> TrainConfig:
-    path = run / RUN_FILE
+def _stored_config(run: Path, marker: str = RUN_FILE) -> TrainConfig:
+    path = run / marker
     try:
         return TrainConfig.from_dict(json.loads(path.read_text()))
     except (OSError, ValueError, TypeError, KeyError) as e:
@@ -282,14 +318,16 @@ def check_run_dir(config: TrainConfig) -> Path:
     run = config.run_dir
     if run.exists() and not run.is_dir():
         raise ValueError(f"--out {run} is a file, not a run directory; choose a directory.")
-    is_run = (run / RUN_FILE).is_file()
+    marker = RUN_FILE if config.seeds == 1 else GROUP_FILE
+    is_run = (run / RUN_FILE).is_file() or (run / GROUP_FILE).is_file()
     if config.resume:
         if _is_empty(run):
             state = "missing" if not run.exists() else "empty"
             raise ValueError(f"--resume needs an existing run, but {run} is {state}.")
-        if not is_run:
-            raise ValueError(f"--resume: {run} holds no training run (no {RUN_FILE}).")
-        diff = _config_diff(_stored_config(run), config)
+        if not (run / marker).is_file():
+            what = "training run" if config.seeds == 1 else "--seeds group of runs"
+            raise ValueError(f"--resume: {run} holds no {what} (no {marker}).")
+        diff = _config_diff(_stored_config(run, marker), config)
         if diff:
             raise ValueError(
                 f"{run} holds a run with a different configuration ({'; '.join(diff)}); "
@@ -398,6 +436,12 @@ def load_run(run_dir: str | os.PathLike, *, controller: str | None = None) -> Lo
     run = Path(run_dir)
     if not run.is_dir():
         raise ValueError(f"{run} is not a run directory (it does not exist).")
+    if (run / GROUP_FILE).is_file():
+        group = _stored_config(run, GROUP_FILE)
+        raise ValueError(
+            f"{run} holds {group.seeds} runs trained together (train.py --seeds); name one "
+            f"of them, e.g. {run / f'seed-{group.seed}'}."
+        )
     if not (run / RUN_FILE).is_file():
         raise ValueError(f"{run} is not a training run (it has no {RUN_FILE}).")
     config = _stored_config(run)
@@ -493,11 +537,26 @@ def compare(
     """Per cell: RMSE of ``trained`` and of each baseline, and the paired per-robot ratio
     RMSE(trained) / RMSE(baseline) (mean and 95 % CI over robots), on the feasible
     circle and figure-eight, nominal and noise, with evaluate.py's draws."""
+    return compare_all({name: trained}, baselines, robots, duration, seed)[name]
+
+
+def compare_all(
+    trained: dict[str, Any],
+    baselines: Sequence[str],
+    robots: int = 256,
+    duration: float = 60.0,
+    seed: int = 0,
+) -> dict[str, list[dict]]:
+    """:func:`compare` for several trained controllers (name -> controller) in one sweep:
+    the baselines are simulated once, on the same draws as every trained one."""
     from jaxtrack.comparison import paired_ratio, per_robot, summary
     from jaxtrack.controllers import REGISTRY
     from jaxtrack.evaluation import sweep
 
-    controllers = {name: trained, **{b: REGISTRY[b]() for b in baselines}}
+    clash = sorted(set(trained) & set(baselines))
+    if clash:
+        raise ValueError(f"trained controllers may not be named like a baseline: {clash}.")
+    controllers = {**trained, **{b: REGISTRY[b]() for b in baselines}}
     result = sweep(
         controllers,
         references=COMPARISON_REFERENCES,
@@ -509,24 +568,26 @@ def compare(
     )
 
     cells = {(c.controller, c.reference, c.scenario): c for c in result.cells}
-    rows = []
-    for reference in COMPARISON_REFERENCES:
-        for scenario in COMPARISON_SCENARIOS:
-            ours = per_robot(cells[(name, reference, scenario)])
-            row: dict[str, Any] = {
-                "reference": reference,
-                "scenario": scenario,
-                "rmse": {name: summary(ours)},
-                "ratio": {},
-            }
-            for b in baselines:
-                theirs = per_robot(cells[(b, reference, scenario)])
-                row["rmse"][b] = summary(theirs)
-                row["ratio"][b] = paired_ratio(ours, theirs)
-            means = {b: row["rmse"][b]["mean"] for b in baselines}
-            row["best_baseline"] = min(means, key=means.get) if means else None
-            rows.append(row)
-    return rows
+    out: dict[str, list[dict]] = {}
+    for name in trained:
+        rows = out.setdefault(name, [])
+        for reference in COMPARISON_REFERENCES:
+            for scenario in COMPARISON_SCENARIOS:
+                ours = per_robot(cells[(name, reference, scenario)])
+                row: dict[str, Any] = {
+                    "reference": reference,
+                    "scenario": scenario,
+                    "rmse": {name: summary(ours)},
+                    "ratio": {},
+                }
+                for b in baselines:
+                    theirs = per_robot(cells[(b, reference, scenario)])
+                    row["rmse"][b] = summary(theirs)
+                    row["ratio"][b] = paired_ratio(ours, theirs)
+                means = {b: row["rmse"][b]["mean"] for b in baselines}
+                row["best_baseline"] = min(means, key=means.get) if means else None
+                rows.append(row)
+    return out
 
 
 def comparison_table(rows: list[dict], name: str) -> str:
@@ -637,125 +698,195 @@ def plot_learning_curve(
 
 @dataclasses.dataclass
 class Plan:
-    """A validated run, ready to start (:func:`prepare`); nothing has been written yet."""
+    """A validated run, ready to start (:func:`prepare`); nothing has been written yet.
+
+    ``trainer`` is a :class:`~jaxtrack.rl.Trainer`, or for ``--seeds K`` (K > 1) a
+    :class:`~jaxtrack.rl.many.ManyTrainer` of K agents."""
 
     config: TrainConfig
     run_dir: Path
-    trainer: Trainer
+    trainer: Trainer | ManyTrainer
     validate: Callable[[Any], dict[str, float]]
+
+    @property
+    def single(self) -> Trainer:
+        """The one-agent trainer (each agent's, for a group)."""
+        return self.trainer.trainer if isinstance(self.trainer, ManyTrainer) else self.trainer
 
 
 def prepare(config: TrainConfig) -> Plan:
     """Every check of :func:`train` before anything is written or deleted.
 
     Raises ``ValueError`` (one sentence) for a bad option, an occupied ``--out`` without
-    ``--resume``/``--overwrite``, a ``--resume`` with nothing to resume, or a checkpoint
-    that does not fit the run's structure.
+    ``--resume``/``--overwrite``, a ``--resume`` with nothing to resume, a checkpoint
+    that does not fit the run's structure, or ``--seeds`` that the devices do not divide.
     """
     td3 = check_config(config)
     run = check_run_dir(config)
-    trainer = make_train(td3, make_env(config))
-    if config.resume:
-        check_checkpoint_shapes(run, trainer, config.seed, config.controller)
+    env = make_env(config)
+    if config.seeds == 1:
+        trainer: Trainer | ManyTrainer = make_train(td3, env)
+        if config.resume:
+            check_checkpoint_shapes(run, trainer, config.seed, config.controller)
+    else:
+        devices = jax.local_device_count()
+        if config.batching == "vmap" and config.seeds % devices:
+            raise ValueError(
+                f"--seeds {config.seeds} cannot be split evenly over the {devices} local "
+                f"devices (the agents are sharded over them); use a multiple of {devices} "
+                "or --batching loop."
+            )
+        trainer = make_train_many(td3, env, config.seeds, batching=config.batching)
+        if config.resume:  # agents without a checkpoint yet start afresh with the others
+            agents = [a for a in config.agent_configs() if (a.run_dir / "checkpoints").is_dir()]
+            if not agents:
+                raise ValueError(
+                    f"{run} holds no checkpoint (the run stopped before its first one); "
+                    "start it again with --overwrite."
+                )
+            for a in agents:
+                check_checkpoint_shapes(a.run_dir, trainer.trainer, a.seed, a.controller)
     return Plan(config, run, trainer, make_validator(config))
 
 
-def train(config: TrainConfig, *, log: Callable[[str], None] = print) -> RunResult:
+def train(
+    config: TrainConfig, *, log: Callable[[str], None] = print
+) -> RunResult | list[RunResult]:
     """Train ``config.controller``, write the run directory, compare with the baselines.
 
     Everything is checked first (:func:`prepare`); ``--overwrite`` deletes the old run
-    only after that. ``log`` prints the comparison table and where the run is.
+    only after that. ``log`` prints the comparison table and where the run is. With
+    ``seeds > 1`` it returns one :class:`RunResult` per agent.
     """
     return run_plan(prepare(config), log=log)
 
 
-def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult:
+def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult | list[RunResult]:
     """Run a :class:`Plan` (see :func:`train`)."""
-    config, run, trainer = plan.config, plan.run_dir, plan.trainer
+    config, run = plan.config, plan.run_dir
+    agents = config.agent_configs()
     if config.overwrite and not _is_empty(run):
         trash = run.with_name(f".{run.name}.replaced-{os.getpid()}")
         os.replace(run, trash)
         shutil.rmtree(trash)
     run.mkdir(parents=True, exist_ok=True)
     if not config.resume:
-        write_json_atomic(run / RUN_FILE, config.to_dict())
+        if config.seeds > 1:
+            write_json_atomic(run / GROUP_FILE, config.to_dict())
+        for agent in agents:
+            agent.run_dir.mkdir(exist_ok=True)
+            write_json_atomic(agent.run_dir / RUN_FILE, agent.to_dict())
 
     timings = {"validation_s": 0.0, "validations": 0}
-    last_chunk = trainer.config.num_chunks
+    last_chunk = plan.single.config.num_chunks
     # the structure's zero action (its fixed-gain controller), the start the agent must beat
-    shapes = _template(trainer, 0).agent.actor_params
+    shapes = _template(plan.single, 0).agent.actor_params
     zero_actor = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
     zero_action = plan.validate(zero_actor)
 
     first_chunk: list[int] = []
 
-    def extra(state: Any, row: dict[str, float]) -> dict[str, float]:
+    def extra(actor_params: Any, row: dict[str, float]) -> dict[str, float]:
         chunk = int(row["chunk"])
         if not first_chunk:
             first_chunk.append(chunk)
         if chunk % config.validate_every and chunk != last_chunk:
             return {}
         t0 = time.perf_counter()
-        out = plan.validate(jax.tree_util.tree_map(jnp.copy, state.actor_params))
+        out = plan.validate(jax.tree_util.tree_map(jnp.copy, actor_params))
         timings["validation_s"] += time.perf_counter() - t0
         timings["validations"] += 1
         return out
 
     started = time.perf_counter()
-    state = trainer.train(
-        jax.random.key(config.seed),
-        run_dir=run,
-        resume=config.resume,
-        progress=config.progress,
-        extra_metrics=extra,
-        extra_fields=VALIDATION_FIELDS,
-    )
+    if isinstance(plan.trainer, ManyTrainer):
+        state = plan.trainer.train(
+            jnp.stack([jax.random.key_data(jax.random.key(a.seed)) for a in agents]),
+            run_dir=run,
+            resume=config.resume,
+            progress=config.progress,
+            agent_dirs=[a.run_dir.name for a in agents],
+            extra_metrics=lambda i, agent, row: extra(agent.actor_params, row),
+            extra_fields=VALIDATION_FIELDS,
+        )
+        actors = [
+            jax.tree_util.tree_map(lambda x, i=i: jnp.asarray(x[i]), state.actor_params)
+            for i in range(config.seeds)
+        ]
+    else:
+        state = plan.trainer.train(
+            jax.random.key(config.seed),
+            run_dir=run,
+            resume=config.resume,
+            progress=config.progress,
+            extra_metrics=lambda st, row: extra(st.actor_params, row),
+            extra_fields=VALIDATION_FIELDS,
+        )
+        actors = [jax.tree_util.tree_map(jnp.asarray, state.actor_params)]
     train_wall = time.perf_counter() - started
-    actor_params = jax.tree_util.tree_map(jnp.asarray, state.actor_params)
-    rows = read_metrics(run)
-    plot_learning_curve(
-        rows,
-        run / CURVE_FILE,
-        f"{config.controller}, seed {config.seed}, {config.num_envs} envs",
-        zero_action,
-    )
-    summary: dict[str, Any] = {
-        "schema": "jaxtrack.train/1",
-        "run_dir": str(run),
-        "controller": config.controller,
-        "seed": config.seed,
-        "env_steps": int(state.env_steps),
-        "updates": int(state.agent.critic_updates),
-        "chunks": int(state.chunk),
-        # chunks restored from a checkpoint by --resume (0 for a fresh run)
-        "start_chunk": first_chunk[0] - 1 if first_chunk else int(state.chunk),
-        "final": rows[-1] if rows else {},
-        # validation of the zero action: the curve's dashed line
-        "zero_action_validation": zero_action,
-        "timings": {"train_call_s": train_wall, **timings, **chunk_timings(rows)},
-    }
+
+    names = [f"{a.controller}-seed{a.seed}" if config.seeds > 1 else a.controller for a in agents]
+    comparisons: dict[str, list[dict]] = {}
+    final_s = 0.0
     if config.final_evaluation:
         t0 = time.perf_counter()
-        trained = policy_from_params(config, actor_params)
-        comparison = compare(
-            trained,
+        comparisons = compare_all(
+            {n: policy_from_params(config, p) for n, p in zip(names, actors, strict=True)},
             config.baselines,
             config.eval_robots,
             config.eval_duration,
             config.eval_seed,
-            name=config.controller,
         )
-        summary["timings"]["final_evaluation_s"] = time.perf_counter() - t0
-        summary["comparison"] = comparison
+        final_s = time.perf_counter() - t0
+    results = []
+    for agent, name, actor_params in zip(agents, names, actors, strict=True):
+        agent_run = agent.run_dir
+        rows = read_metrics(agent_run)
+        plot_learning_curve(
+            rows,
+            agent_run / CURVE_FILE,
+            f"{agent.controller}, seed {agent.seed}, {agent.num_envs} envs",
+            zero_action,
+        )
+        summary: dict[str, Any] = {
+            "schema": "jaxtrack.train/1",
+            "run_dir": str(agent_run),
+            "controller": agent.controller,
+            "seed": agent.seed,
+            "env_steps": int(state.env_steps),
+            "updates": int(state.agent.critic_updates),
+            "chunks": int(state.chunk),
+            # chunks restored from a checkpoint by --resume (0 for a fresh run)
+            "start_chunk": first_chunk[0] - 1 if first_chunk else int(state.chunk),
+            "final": rows[-1] if rows else {},
+            # validation of the zero action: the curve's dashed line
+            "zero_action_validation": zero_action,
+            # the whole group's times for --seeds (the agents share one program)
+            "timings": {"train_call_s": train_wall, **timings, **chunk_timings(rows)},
+        }
+        if config.seeds > 1:
+            summary["group"] = {
+                "run_dir": str(run),
+                "seeds": config.seeds,
+                "batching": config.batching,
+            }
+        if config.final_evaluation:
+            summary["timings"]["final_evaluation_s"] = final_s
+            summary["comparison"] = comparisons[name]
+            log(
+                f"\n{name} against the tuned baselines: feasible references, "
+                f"{config.eval_robots} robots x {config.eval_duration:g} s per cell, paired "
+                f"draws (seed {config.eval_seed}); ratio = per-robot RMSE ratio, mean "
+                "[95 % CI]:\n"
+            )
+            log(comparison_table(comparisons[name], name))
+        write_json_atomic(agent_run / SUMMARY_FILE, strict_json(summary))
         log(
-            f"\n{config.controller} against the tuned baselines: feasible references, "
-            f"{config.eval_robots} robots x {config.eval_duration:g} s per cell, paired draws "
-            f"(seed {config.eval_seed}); ratio = per-robot RMSE ratio, mean [95 % CI]:\n"
+            f"\nrun: {agent_run}\nsummary: {agent_run / SUMMARY_FILE}\n"
+            f"learning curve: {agent_run / CURVE_FILE}"
         )
-        log(comparison_table(comparison, config.controller))
-    write_json_atomic(run / SUMMARY_FILE, strict_json(summary))
-    log(f"\nrun: {run}\nsummary: {run / SUMMARY_FILE}\nlearning curve: {run / CURVE_FILE}")
-    return RunResult(run, config, actor_params, summary)
+        results.append(RunResult(agent_run, agent, actor_params, summary))
+    return results[0] if config.seeds == 1 else results
 
 
 def chunk_timings(rows: list[dict[str, float]]) -> dict[str, float]:

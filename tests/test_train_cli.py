@@ -224,10 +224,78 @@ def fails(argv: list[str], message: str, capsys) -> None:
     assert not any("Traceback" in line for line in err)
 
 
+@pytest.fixture(scope="module")
+def seeds_run(tmp_path_factory, env_vars) -> tuple[Path, str]:
+    """``--seeds 2`` with ``--batching loop``: seed 0 must be the tiny run, bit for bit."""
+    out = tmp_path_factory.mktemp("runs") / "group"
+    proc = run_train(
+        [*TINY, *FINAL, "--seeds", "2", "--batching", "loop", "--out", str(out)], env_vars
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out, proc.stdout
+
+
+def without_wall_time(rows: list[dict[str, str]]) -> list[dict[str, str]]:
+    return [{k: v for k, v in r.items() if k not in ("wall_s", "env_steps_per_s")} for r in rows]
+
+
+def test_seeds_trains_each_agent_as_its_own_run(tiny_run, seeds_run, tmp_path, capsys):
+    group, stdout = seeds_run
+    single = tiny_run[0]
+    assert json.loads((group / "train_group.json").read_text())["seeds"] == 2
+    first, second = (training.load_run(group / f"seed-{s}") for s in (0, 1))
+    assert (first.config.seed, second.config.seed, first.config.seeds) == (0, 1, 1)
+    # one agent of the group is its single run: the same actor and metrics, bit for bit
+    chex.assert_trees_all_equal(first.actor_params, training.load_run(single).actor_params)
+    assert without_wall_time(rows_of(group / "seed-0")) == without_wall_time(rows_of(single))
+    gap = jax.tree_util.tree_map(
+        lambda a, b: float(jnp.max(jnp.abs(a - b))), first.actor_params, second.actor_params
+    )
+    assert min(jax.tree_util.tree_leaves(gap)) > 0  # the other seed trained otherwise
+    summaries = [json.loads((group / f"seed-{s}" / "summary.json").read_text()) for s in (0, 1)]
+    ours = json.loads((single / "summary.json").read_text())["comparison"]
+    for row, theirs in zip(summaries[0]["comparison"], ours, strict=True):  # one sweep for both
+        assert row["rmse"]["td3-seed0"] == theirs["rmse"]["td3"]
+        assert row["rmse"]["smc"] == theirs["rmse"]["smc"]
+    assert summaries[1]["group"] == {"run_dir": str(group), "seeds": 2, "batching": "loop"}
+    assert (group / "seed-1" / "learning_curve.png").is_file()
+    for s in (0, 1):
+        assert f"run: {group / f'seed-{s}'}" in stdout and f"td3-seed{s}/smc ratio" in stdout
+    with pytest.raises(ValueError, match="holds 2 runs trained together .* e.g. .*seed-0"):
+        training.load_run(group)
+    # a finished group resumes to the same agents (no chunk left to run)
+    copy = tmp_path / "group"
+    shutil.copytree(group, copy)
+    args = [*TINY, "--seeds", "2", "--batching", "loop", "--no-final-evaluation"]
+    assert train.main([*args, "--out", str(copy), "--resume"]) == 0, capsys.readouterr().err
+    chex.assert_trees_all_equal(
+        training.load_run(copy / "seed-1").actor_params, second.actor_params
+    )
+    fails([*args, "--seeds", "3", "--out", str(copy), "--resume"], "seeds: 2 vs 3", capsys)
+    fails([*args, "--out", str(copy)], "already holds a training run; pass --resume", capsys)
+    fails([*TINY, "--out", str(copy), "--resume"], "holds no training run (no train_config", capsys)
+
+
+def test_seeds_that_the_devices_do_not_divide_are_refused(env_vars, tmp_path):
+    env = {**env_vars, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    proc = run_train([*TINY, "--seeds", "3", "--out", str(tmp_path / "g")], env)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == (
+        "error: --seeds 3 cannot be split evenly over the 2 local devices (the agents are "
+        "sharded over them); use a multiple of 2 or --batching loop."
+    )
+    assert not (tmp_path / "g").exists()
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [
         (["--controller", "pid"], "unknown controller 'pid'; choose from hybrid, td3, lqr-rl."),
+        (["--seeds", "0"], "--seeds must be a positive integer, got 0."),
+        (
+            ["--seeds", "2", "--batching", "scan"],
+            "--batching must be one of vmap, loop, got 'scan'.",
+        ),
         (["--num-envs", "0"], "--num-envs must be a positive integer, got 0."),
         (["--total-steps", "-5"], "--total-steps must be a positive integer, got -5."),
         (["--td3.batch-size", "0"], "td3 option: batch_size must be a positive integer, got 0."),

@@ -44,7 +44,11 @@ class TD3Hyperparams:
         return cls(**{name: jnp.asarray(getattr(config, name), jnp.float32) for name in FIELDS})
 
     def agent_config(self, config: TD3Config, index: int | None = None) -> TD3Config:
-        """``config`` with this agent's values (``index`` into a batch), validated by it."""
+        """``config`` with this agent's values (``index`` into a batch), validated by it.
+
+        A leaf that is ``config``'s own value rounded to float32 keeps the config's value,
+        so an agent trained with the config's settings records exactly that config (its
+        checkpoints then load with it)."""
         values = {}
         for name in FIELDS:
             value = np.asarray(getattr(self, name))
@@ -52,7 +56,9 @@ class TD3Hyperparams:
                 raise ValueError(
                     f"hyperparams.{name} must be a scalar for one agent, got shape {value.shape}."
                 )
-            values[name] = float(value if index is None else value[index])
+            leaf = value if index is None else value[index]
+            own = getattr(config, name)
+            values[name] = own if np.float32(own) == leaf else float(leaf)
         return dataclasses.replace(config, **values)
 
 

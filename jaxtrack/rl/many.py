@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +30,9 @@ from tqdm.auto import tqdm
 from jaxtrack.rl.checkpoint import Checkpointer
 from jaxtrack.rl.config import TD3Config
 from jaxtrack.rl.hyperparams import TD3Hyperparams, check_batch, hyperparams_batch
+from jaxtrack.rl.td3 import AgentState
 from jaxtrack.rl.train import (
+    METRIC_FIELDS,
     Trainer,
     TrainState,
     _append_metrics,
@@ -129,14 +131,19 @@ class ManyTrainer:
         """``batching='loop'``: the single chunk for each agent in turn (``lax.map``)."""
         k = self.num_agents
         full = jax.tree_util.tree_map(
-            lambda ax, x: jnp.broadcast_to(x, (k, *jnp.shape(x))) if ax is None else x,
+            lambda ax, x: (
+                x if ax is not None or x is None else jnp.broadcast_to(x, (k, *jnp.shape(x)))
+            ),
             self.axes,
             state,
             is_leaf=_is_none,
         )
         out, metrics = jax.lax.map(self.trainer._run_chunk, full)
         out = jax.tree_util.tree_map(
-            lambda ax, x: x[0] if ax is None else x, self.axes, out, is_leaf=_is_none
+            lambda ax, x: x if ax is not None or x is None else x[0],
+            self.axes,
+            out,
+            is_leaf=_is_none,
         )
         return out, metrics
 
@@ -208,7 +215,11 @@ class ManyTrainer:
         """Inverse of :meth:`agent_state` (shared counters taken from the first agent)."""
         return jax.tree_util.tree_map(
             lambda ax, *xs: (
-                jnp.asarray(xs[0]) if ax is None else jnp.stack([jnp.asarray(x) for x in xs])
+                xs[0]  # a plain environment's env_model is None
+                if xs[0] is None
+                else jnp.asarray(xs[0])
+                if ax is None
+                else jnp.stack([jnp.asarray(x) for x in xs])
             ),
             self.axes,
             *states,
@@ -225,17 +236,30 @@ class ManyTrainer:
         run_dir: str | os.PathLike | None = None,
         resume: bool = False,
         progress: bool = True,
+        agent_dirs: Sequence[str] | None = None,
+        extra_metrics: Callable[[int, AgentState, dict[str, float]], dict[str, float]]
+        | None = None,
+        extra_fields: Sequence[str] = (),
     ) -> TrainState:
         """Run all chunks for every agent and return the final batch of states.
 
-        With ``run_dir``, agent ``i`` writes ``<run_dir>/agent-<i>/`` as one
-        :meth:`Trainer.train` run does (``config.json`` with its own values, ``env.json``
-        for a pytree environment, ``metrics.csv``, checkpoints of its own state), so each
-        can also be resumed alone. ``resume=True`` restores the newest checkpoint that all
-        agents hold (later ones, left by a kill between two agents' saves, are deleted:
-        the run writes them again, bit for bit).
+        With ``run_dir``, agent ``i`` writes ``<run_dir>/<agent_dirs[i]>/`` (default
+        ``agent-<i>``) as one :meth:`Trainer.train` run does (``config.json`` with its own
+        values, ``env.json`` for a pytree environment, ``metrics.csv``, checkpoints of its
+        own state), so each can also be loaded or resumed alone. ``resume=True`` restores
+        the newest checkpoint that all agents hold (later ones, left by a kill between two
+        agents' saves, are deleted: the run writes them again, bit for bit).
+        ``extra_metrics(i, agent, row)`` runs for each agent before its row is written,
+        with agent ``i``'s networks and optimiser states (not its buffer), and returns more
+        columns (names in ``extra_fields``), as in :meth:`Trainer.train`.
         """
         cfg = self.config
+        fields = METRIC_FIELDS + tuple(extra_fields)
+        names = [f"agent-{i}" for i in range(self.num_agents)] if agent_dirs is None else agent_dirs
+        if len(names) != self.num_agents or len(set(names)) != self.num_agents:
+            raise ValueError(
+                f"agent_dirs must hold {self.num_agents} distinct names, got {list(names)!r}."
+            )
         hp = hyperparams_batch(cfg, self.num_agents) if hyperparams is None else hyperparams
         state = self.init(keys, hp, envs)
         start_chunk = 0
@@ -245,7 +269,7 @@ class ManyTrainer:
         try:
             if run_dir is not None:
                 start_chunk, state, wall_offset, paths = self._open_run(
-                    Path(run_dir), state, hp, resume, ckpts
+                    Path(run_dir), names, state, hp, resume, ckpts, fields
                 )
             per_agent = cfg.steps_per_chunk * cfg.num_envs
             bar = tqdm(
@@ -272,8 +296,17 @@ class ManyTrainer:
                         )
                         for i in range(self.num_agents)
                     ]
+                    if extra_metrics is not None:
+                        for i, row in enumerate(rows):
+                            agent = jax.tree_util.tree_map(
+                                lambda ax, x, i=i: x if ax is None else x[i],
+                                self.axes.agent,
+                                state.agent,
+                                is_leaf=_is_none,
+                            )
+                            row.update(extra_metrics(i, agent, row))
                     for path, row in zip(paths, rows, strict=False):  # no paths: no run_dir
-                        _append_metrics(path / "metrics.csv", row)
+                        _append_metrics(path / "metrics.csv", row, fields)
                     last = chunk + 1 == cfg.num_chunks
                     if ckpts and ((chunk + 1) % cfg.checkpoint_every == 0 or last):
                         for i, ckpt in enumerate(ckpts):
@@ -292,14 +325,16 @@ class ManyTrainer:
     def _open_run(
         self,
         run: Path,
+        names: Sequence[str],
         state: TrainState,
         hp: TD3Hyperparams,
         resume: bool,
         ckpts: list[Checkpointer],
+        fields: Sequence[str],
     ) -> tuple[int, TrainState, float, list[Path]]:
         """Prepare the agents' directories; opens their checkpointers into ``ckpts``
         (the caller closes them, also when this raises)."""
-        paths = [run / f"agent-{i}" for i in range(self.num_agents)]
+        paths = [run / name for name in names]
         for path in paths:
             if ((path / "checkpoints").exists() or (path / "metrics.csv").exists()) and not resume:
                 raise FileExistsError(
@@ -333,7 +368,7 @@ class ManyTrainer:
                     states.append(r[1])
             if start_chunk:
                 state = jax.device_put(self.stack(states), self.shardings)
-        wall = [_rewrite_metrics(path / "metrics.csv", start_chunk) for path in paths]
+        wall = [_rewrite_metrics(path / "metrics.csv", start_chunk, fields) for path in paths]
         for i, (path, config) in enumerate(zip(paths, configs, strict=True)):
             (path / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
             env_model = fresh[i].env_model

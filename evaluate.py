@@ -11,6 +11,7 @@ docs/EVALUATION.md) and figures.
     python evaluate.py --gain kanayama.kx=2.0 --gain smc.eta=0.05,0.5
     python evaluate.py --controllers runs/hybrid-seed0 kanayama smc lqr nnfz hybrid-fixed \
         --variants feasible --baseline best
+    python evaluate.py --controllers runs/hybrid-seed0 smc kanayama --report results/RESULTS.md
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import errno
 import json
 import math
 import os
+import shlex
 import sys
 import tempfile
 import time
@@ -66,6 +68,13 @@ class EvaluateConfig:
     """Write figures (PNG) into this directory."""
     markdown: Path | None = None
     """Also write the tables as Markdown here."""
+    report: Path | None = None
+    """Write the results document here (e.g. docs/RESULTS.md): the command, the paper's
+    claims against our numbers, the tables, paired ratios, the certified floor and figures
+    (into <report>_figures/; docs/EVALUATION.md, "The results report")."""
+    floor_robots: int = 16
+    """With --report: robots per cell (the first ones) whose certified RMSE floor is
+    computed; 0 leaves the floor out (it costs about 3-5 s per robot of a 60 s cell)."""
     overwrite: bool = False
     """Allow replacing existing output files."""
 
@@ -164,7 +173,7 @@ def build_controllers(names: list[str], gains: dict[str, dict]):
     return built
 
 
-def run(config: EvaluateConfig) -> int:
+def run(config: EvaluateConfig, argv: list[str] | None = None) -> int:
     from jaxtrack import comparison, evaluation, plotting
     from jaxtrack.controllers import REGISTRY
     from jaxtrack.disturbances import SCENARIOS
@@ -195,6 +204,11 @@ def run(config: EvaluateConfig) -> int:
     check_output(config.json, config.overwrite)
     check_output(config.markdown, config.overwrite)
     check_output(config.figures, config.overwrite, directory=True)
+    check_output(config.report, config.overwrite)
+    if config.report is not None:
+        check_output(report_figures(config.report), config.overwrite, directory=True)
+    if config.floor_robots < 0:
+        raise ValueError(f"--floor-robots must be 0 or more, got {config.floor_robots}.")
     built = build_controllers(controllers, parse_gains(list(config.gain), controllers))
 
     started = time.perf_counter()
@@ -242,7 +256,54 @@ def run(config: EvaluateConfig) -> int:
     if config.figures:
         plotting.use_file_backend()
         plotting.sweep_figures(result, config.figures)
+    if config.report:
+        write_report(config, result, named, controllers, argv or [], started)
     return 0
+
+
+def report_figures(path: Path) -> Path:
+    """The figure directory of a ``--report`` file: ``<stem>_figures`` beside it."""
+    return path.with_name(f"{path.stem}_figures")
+
+
+def paper_names(controllers: list[str]) -> dict[str, str]:
+    """The paper's row name of each controller: a run's by its policy structure."""
+    from jaxtrack.evaluation import PAPER_NAMES
+    from jaxtrack.training import RUN_FILE
+
+    names = {}
+    for c in controllers:
+        structure = json.loads((Path(c) / RUN_FILE).read_text())["controller"] if is_run(c) else c
+        if structure in PAPER_NAMES:
+            names[c] = PAPER_NAMES[structure]
+    return names
+
+
+def write_report(
+    config: EvaluateConfig, result, named, controllers, argv: list[str], started: float
+) -> None:
+    """``--report``: the floor on the first robots, the figures, then the document (its
+    wall time is the whole command's after the import, compilation included)."""
+    from jaxtrack import comparison, plotting, report
+
+    floors = []
+    if config.floor_robots:
+        print(f"  certified floor: {config.floor_robots} robots per cell", file=sys.stderr)
+        floors = report.floor_rows(result, report.floor_cells(result, config.floor_robots))
+    figures = report_figures(config.report)
+    plotting.use_file_backend()
+    written = plotting.sweep_figures(result, figures)
+    text = report.results_markdown(
+        result,
+        command=" ".join(["python evaluate.py", *(shlex.quote(a) for a in argv)]),
+        paper_names=paper_names(controllers),
+        baseline=config.baseline or comparison.BEST,
+        pool=named or None,
+        floors=floors,
+        figures=[f"{figures.name}/{p.name}" for p in written],
+        wall_s=time.perf_counter() - started,
+    )
+    write_atomic(config.report, text)
 
 
 def use_all_cores() -> None:
@@ -258,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     config = tyro.cli(EvaluateConfig, args=argv, description=__doc__.split("\n\n")[0])
     use_all_cores()
     try:
-        return run(config)
+        return run(config, sys.argv[1:] if argv is None else argv)
     except (ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -75,7 +75,8 @@ def check_baseline(baseline: str | None, controllers: list[str]) -> None:
         )
 
 
-def _cells(result: Any) -> dict[tuple[str, str, str, str], Any]:
+def cells_by_key(result: Any) -> dict[tuple[str, str, str, str], Any]:
+    """A sweep's cells by (controller, reference, variant, scenario)."""
     return {(c.controller, c.reference, c.variant, c.scenario): c for c in result.cells}
 
 
@@ -92,7 +93,7 @@ def ratio_rows(
     controllers = list(result.config["controllers"])
     check_baseline(baseline, controllers)
     pool = controllers if pool is None else list(pool)
-    cells = _cells(result)
+    cells = cells_by_key(result)
     rows = []
     for reference in result.config["references"]:
         for variant in result.config["variants"]:

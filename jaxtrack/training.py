@@ -58,6 +58,8 @@ from jaxtrack.rl.many import ManyTrainer, make_train_many
 RUN_FILE = "train_config.json"
 #: Marks a group directory of ``--seeds K`` (K > 1) runs; each agent is a run in ``seed-<s>/``.
 GROUP_FILE = "train_group.json"
+#: The actor parameters of an exported model (:func:`export_model`), flax msgpack.
+ACTOR_FILE = "actor.msgpack"
 SUMMARY_FILE = "summary.json"
 CURVE_FILE = "learning_curve.png"
 #: Columns added to the engine's metrics.csv: mean and per-scenario validation RMSE (m).
@@ -70,6 +72,8 @@ VALIDATION_KEY_TAG = "jaxtrack.training/validation"
 #: Cells of the final comparison: (reference, scenario), feasible variant (evaluate.py).
 COMPARISON_REFERENCES = ("circle", "figure_eight")
 COMPARISON_SCENARIOS = ("nominal", "noise")
+#: Keys an exported model adds to its train_config.json (:func:`export_model`).
+EXPORT_FIELDS = ("exported_from", "exported_from_chunk")
 #: Fields of TrainConfig that say how to run and evaluate, not what is trained: they
 #: may differ between a run and its --resume.
 RUNTIME_FIELDS = (
@@ -199,7 +203,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         """Inverse of :meth:`to_dict`."""
-        d = dict(d)
+        d = {k: v for k, v in d.items() if k not in EXPORT_FIELDS}
         d["out"] = None if d.get("out") is None else Path(d["out"])
         d["baselines"] = tuple(d["baselines"])
         d["td3"] = TD3Config.from_dict(d["td3"])
@@ -449,6 +453,8 @@ def load_run(run_dir: str | os.PathLike, *, controller: str | None = None) -> Lo
         raise ValueError(f"{run} holds a {config.controller!r} run, not a {controller!r} one.")
     check_config(dataclasses.replace(config, resume=False, overwrite=False))
     trainer = make_train(config.td3_config(), make_env(config))
+    if (run / ACTOR_FILE).is_file() and not (run / "checkpoints").exists():
+        return _load_model(run, config, trainer)
     check_checkpoint_shapes(run, trainer, config.seed, config.controller)
     ckpt = Checkpointer(run, trainer.config)
     try:
@@ -461,6 +467,46 @@ def load_run(run_dir: str | os.PathLike, *, controller: str | None = None) -> Lo
         raise ValueError(f"{run} holds no valid checkpoint.")
     step, state = restored
     return LoadedRun(run, config, jax.tree_util.tree_map(jnp.asarray, state.actor_params), step)
+
+
+def _load_model(run: Path, config: TrainConfig, trainer: Trainer) -> LoadedRun:
+    """An exported model: the actor parameters of :data:`ACTOR_FILE`, checked against the
+    shapes of the run's configuration."""
+    from flax import serialization
+
+    template = _template(trainer, config.seed).agent.actor_params
+    try:
+        params = serialization.from_bytes(template, (run / ACTOR_FILE).read_bytes())
+    except Exception as e:  # msgpack or structure errors of a damaged or foreign file
+        raise ValueError(f"{run / ACTOR_FILE} is not a readable actor of this run ({e}).") from None
+    shapes = jax.tree_util.tree_map(lambda x: (tuple(x.shape), str(x.dtype)), params)
+    wanted = jax.tree_util.tree_map(lambda x: (tuple(x.shape), str(x.dtype)), template)
+    if shapes != wanted:
+        raise ValueError(
+            f"{run / ACTOR_FILE} does not fit a {config.controller!r} run with this "
+            "configuration (another structure or network); export it again from its run."
+        )
+    step = json.loads((run / RUN_FILE).read_text()).get("exported_from_chunk", 0)
+    return LoadedRun(run, config, jax.tree_util.tree_map(jnp.asarray, params), int(step))
+
+
+def export_model(run_dir: str | os.PathLike, out: str | os.PathLike) -> Path:
+    """Write the small, loadable form of a run into ``out``: its ``train_config.json``
+    (with the chunk it came from) and the actor parameters (:data:`ACTOR_FILE`), not the
+    replay buffer, critics or optimiser states. :func:`load_run`, ``evaluate.py`` and the
+    notebook take the result like the run itself. ``out`` must be new or empty."""
+    from flax import serialization
+
+    loaded = load_run(run_dir)
+    target = Path(out)
+    if not _is_empty(target):
+        raise ValueError(f"{target} is not empty; choose a new directory for the model.")
+    target.mkdir(parents=True, exist_ok=True)
+    payload = {**loaded.config.to_dict(), "out": None, "exported_from_chunk": loaded.step}
+    payload["exported_from"] = str(Path(run_dir))
+    (target / ACTOR_FILE).write_bytes(serialization.to_bytes(loaded.actor_params))
+    write_json_atomic(target / RUN_FILE, payload)
+    return target
 
 
 def policy(run_dir: str | os.PathLike) -> Any:

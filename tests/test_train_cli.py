@@ -8,6 +8,7 @@ the first one pays for most of the compilation.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import json
 import os
@@ -396,3 +397,31 @@ def test_checkpoints_keep_zero_size_leaves(tmp_path):
     ckpt.close()
     assert step == 1
     chex.assert_trees_all_equal(jax.tree_util.tree_map(jnp.asarray, restored), state)
+
+
+def test_an_exported_model_loads_like_its_run_and_refuses_damage(tiny_run, tmp_path, capsys):
+    from jaxtrack import export
+
+    run = tiny_run[0]
+    model = tmp_path / "model"
+    assert export.main([str(run), str(model)]) == 0, capsys.readouterr().err
+    assert sorted(p.name for p in model.iterdir()) == ["actor.msgpack", "train_config.json"]
+    loaded, original = training.load_run(model), training.load_run(run)
+    chex.assert_trees_all_equal(loaded.actor_params, original.actor_params)
+    assert loaded.config == dataclasses.replace(original.config, out=None)
+    assert loaded.step == original.step == CHUNKS
+    assert export.main([str(run), str(model)]) == 2  # never over an existing model
+    assert "is not empty" in capsys.readouterr().err
+
+    damaged = tmp_path / "damaged"
+    shutil.copytree(model, damaged)
+    (damaged / "actor.msgpack").write_bytes((model / "actor.msgpack").read_bytes()[:100])
+    with pytest.raises(ValueError, match="is not a readable actor of this run"):
+        training.load_run(damaged)
+    foreign = tmp_path / "foreign"
+    shutil.copytree(model, foreign)
+    stored = json.loads((foreign / "train_config.json").read_text())
+    stored["td3"]["hidden_sizes"] = [8, 8]
+    (foreign / "train_config.json").write_text(json.dumps(stored))
+    with pytest.raises(ValueError, match="does not fit a 'td3' run"):
+        training.load_run(foreign)

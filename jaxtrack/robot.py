@@ -12,7 +12,8 @@ Design decisions (docs/DESIGN.md, "Robot"):
   gives the equations of docs/DESIGN.md, "Robot"). A computed-torque PI velocity loop
   designed with the NOMINAL mass and inertia turns the command into wheel torques, clipped
   at ``torque_max``; the true plant may carry perturbed mass and inertia (the ``params``
-  scenario).
+  scenario). With ``velocity_lag > 0`` the command first passes a first-order actuator lag
+  before it enters the loop (:func:`lagged_command`).
 
 Everything here is per robot (scalars); batching is by ``jax.vmap`` outside.
 """
@@ -38,9 +39,10 @@ class RobotParams:
     give free-rolling time constants ``m/b_v = 3.6 s`` and ``I/b_w = 0.6 s``;
     ``torque_max`` (N m per wheel) is below the Dynamixel XM430's 3 N m stall torque.
     ``loop_bandwidth`` (rad/s) sets the low-level velocity PI loop. ``latency_steps``
-    (command delay in control steps) and ``velocity_lag`` (first-order lag time constant
-    of the velocity loop on the kinematic plant, s) are off by default; both are static
-    (they change array shapes or code paths).
+    (command delay in control steps) and ``velocity_lag`` (time constant of a first-order
+    actuator lag, s: on the kinematic plant the body velocity follows the command through
+    it, on the dynamic plant the velocity loop's setpoint does, :func:`lagged_command`)
+    are off by default; both are static (they change array shapes or code paths).
     """
 
     mass: float = 1.8
@@ -415,7 +417,27 @@ def velocity_loop(
     return wheel_torques(robot, *effort), jnp.stack(integral)
 
 
+def lagged_command(robot: RobotParams, state: PlantState, u: Array) -> Array:
+    """The setpoint of the velocity loop under a first-order actuator lag.
+
+    ``tau_a du_f/dt = u - u_f`` (``tau_a = robot.velocity_lag``) with the applied command
+    ``u`` held over the sample, discretised exactly:
+    ``u_f[k] = u_f[k-1] + (1 - exp(-Ts/tau_a)) (u[k] - u_f[k-1])``, where ``u_f[k-1]`` is
+    the loop's previous setpoint (``state.last_command``, 0 at rest). A unit step from rest
+    gives ``u_f[k] = 1 - exp(-(k+1) Ts/tau_a)``. ``u_f`` is a convex combination of
+    admissible commands and its increments are a first-order filter of ``u``'s, so it
+    respects eq. 11-12 whenever ``u`` does (docs/BOUNDS.md, "Stress cells"). Without a lag
+    (``velocity_lag = 0``) the setpoint is ``u`` itself.
+    """
+    if robot.velocity_lag <= 0:
+        return u
+    blend = 1.0 - math.exp(-robot.ts / robot.velocity_lag)
+    return state.last_command + blend * (u - state.last_command)
+
+
 def dynamic_step(robot: RobotParams, state: PlantState, u: Array, load: BodyLoad) -> PlantState:
-    """One sample of the dynamic plant: velocity loop, torque limit, RK4 of eq. 4."""
+    """One sample of the dynamic plant: actuator lag (if any), velocity loop, torque
+    limit, RK4 of eq. 4."""
+    u = lagged_command(robot, state, u)
     tau, integral = velocity_loop(robot, state, u)
     return plant_step_torque(robot, state, tau, load).update(loop_integral=integral, last_command=u)

@@ -134,3 +134,33 @@ def test_small_angle_cos_sin_matches_numpy():
     c, s = rb.cos_sin_small(jnp.asarray(angles))
     exact = angles.astype(np.float64)
     chex.assert_trees_all_close((c, s), (np.cos(exact), np.sin(exact)), atol=1e-7)
+
+
+def test_actuator_lag_is_a_first_order_step_response_on_both_plants():
+    """``velocity_lag = tau``: a unit step command from rest reaches the dynamic plant's
+    velocity loop as ``1 - exp(-(k+1) Ts/tau)`` (exact discretisation); the body velocity
+    follows that closed form to 1.5 % after ``2 tau``; the kinematic plant's velocity is
+    the closed form itself."""
+    tau, steps = 0.1, 100
+    robot = ROBOT.replace(velocity_lag=tau)
+    u = jnp.array([0.1, 0.5])
+    load = rb.nominal_load(robot)
+
+    def run(step_fn):
+        def body(s, _):
+            new = step_fn(s, u)
+            return new, (new.last_command, new.velocity)
+
+        return jax.jit(lambda s: jax.lax.scan(body, s, None, length=steps)[1])(
+            rb.plant_init(jnp.zeros(3))
+        )
+
+    t = (np.arange(steps) + 1) * robot.ts
+    closed = (1 - np.exp(-t / tau))[:, None] * np.asarray(u)
+    setpoint, velocity = run(lambda s, c: rb.dynamic_step(robot, s, c, load))
+    np.testing.assert_allclose(setpoint, closed, rtol=1e-5, atol=1e-7)
+    relative = np.abs(np.asarray(velocity) - closed) / np.asarray(u)
+    assert np.all(relative[t >= 2 * tau] <= 0.015)
+    assert np.all(relative <= 0.1)  # the PI loop leads its setpoint by up to 8 % at first
+    _, kinematic = run(lambda s, c: rb.kinematic_step(robot, s, c))
+    np.testing.assert_allclose(kinematic, closed, rtol=1e-5, atol=1e-7)

@@ -17,6 +17,20 @@ Defaults (section 5.4; docs/DESIGN.md, "Scenarios"):
 * ``noise``: Gaussian on the measured pose, 0.05 m on x and y, 0.1 rad on theta.
 * ``combined``: all three.
 
+Stress cells beyond the paper (docs/EVALUATION.md, "Stress cells"), :data:`STRESS_SCENARIOS`:
+the true plant differs from the one every controller and its gains were designed and tuned
+for, and nothing is re-tuned:
+
+* ``latency-2``, ``latency-5``: the command reaches the robot 2 or 5 samples late
+  (``latency_steps``, added to the robot's own, ``robot.actuate``).
+* ``lag``: a first-order actuator lag of 0.1 s before the velocity loop
+  (``actuator_lag``, ``robot.lagged_command``).
+* ``heavy``: true mass and yaw inertia 1.3 x nominal (``mass_factor``,
+  ``inertia_factor``); the low-level loop keeps the nominal values.
+
+These changes are static (:attr:`Scenario.plant_change`; :func:`true_robot` gives the robot
+the plant runs as), so each distinct one compiles its own rollout.
+
 The ``force`` and ``params`` components act on the dynamic plant only.
 """
 
@@ -35,7 +49,14 @@ Array = jax.Array
 
 @struct.dataclass
 class Scenario:
-    """Disturbance magnitudes (leaves) and the components that are on (static)."""
+    """Disturbance magnitudes (leaves) and the components that are on (static).
+
+    The true mass is ``mass_factor`` times nominal, and under ``params`` also times
+    ``1 + param_spread u``, ``u`` uniform in [-1, 1] per robot (likewise the inertia with
+    ``inertia_factor``).
+    ``latency_steps`` (samples) and ``actuator_lag`` (s) change the true actuators
+    (:func:`true_robot`). These four are static (:attr:`plant_change`), not leaves: a
+    leaf would change the tree of every stored training state that holds a scenario."""
 
     force_magnitude: float = 5.0
     force_duration: float = 0.1
@@ -47,30 +68,74 @@ class Scenario:
     force: bool = struct.field(pytree_node=False, default=False)
     params: bool = struct.field(pytree_node=False, default=False)
     noise: bool = struct.field(pytree_node=False, default=False)
+    mass_factor: float = struct.field(pytree_node=False, default=1.0)
+    inertia_factor: float = struct.field(pytree_node=False, default=1.0)
+    latency_steps: int = struct.field(pytree_node=False, default=0)
+    actuator_lag: float = struct.field(pytree_node=False, default=0.0)
     name: str = struct.field(pytree_node=False, default="custom")
 
     @property
     def needs_dynamics(self) -> bool:
-        """Forces and parameter changes only exist on the dynamic plant."""
-        return self.force or self.params
+        """Forces and mass or inertia changes only exist on the dynamic plant."""
+        return self.force or self.params or self.plant_change[2:] != (1.0, 1.0)
+
+    @property
+    def plant_change(self) -> tuple[int, float, float, float]:
+        """The static changes of the true plant, ``(latency_steps, actuator_lag,
+        mass_factor, inertia_factor)``: scenarios that share them can run in one compiled
+        rollout."""
+        return (
+            int(self.latency_steps),
+            float(self.actuator_lag),
+            float(self.mass_factor),
+            float(self.inertia_factor),
+        )
+
+
+#: The scenarios of section 5.4.
+SCENARIOS = ("nominal", "force", "params", "noise", "combined")
+#: Stress cells beyond the paper (module docstring; docs/EVALUATION.md, "Stress cells").
+STRESS_SCENARIOS = ("latency-2", "latency-5", "lag", "heavy")
+#: Every name :func:`scenario` knows.
+ALL_SCENARIOS = SCENARIOS + STRESS_SCENARIOS
+#: Stress values: command latency (samples), actuator lag time constant (s), and the
+#: heavy robot's mass and inertia factor.
+STRESS_LATENCIES = (2, 5)
+STRESS_LAG = 0.1
+STRESS_HEAVY = 1.3
+
+_NAMED = {
+    "nominal": {},
+    "force": {"force": True},
+    "params": {"params": True},
+    "noise": {"noise": True},
+    "combined": {"force": True, "params": True, "noise": True},
+    **{f"latency-{n}": {"latency_steps": n} for n in STRESS_LATENCIES},
+    "lag": {"actuator_lag": STRESS_LAG},
+    "heavy": {"mass_factor": STRESS_HEAVY, "inertia_factor": STRESS_HEAVY},
+}
+assert tuple(_NAMED) == ALL_SCENARIOS
 
 
 def scenario(name: str) -> Scenario:
-    """A named scenario of section 5.4: nominal, force, params, noise or combined."""
-    flags = {
-        "nominal": (False, False, False),
-        "force": (True, False, False),
-        "params": (False, True, False),
-        "noise": (False, False, True),
-        "combined": (True, True, True),
-    }
-    if name not in flags:
-        raise ValueError(f"unknown scenario {name!r}; choose from {', '.join(flags)}.")
-    force, params, noise = flags[name]
-    return Scenario(force=force, params=params, noise=noise, name=name)
+    """A named scenario: those of section 5.4 (:data:`SCENARIOS`) or a stress cell
+    (:data:`STRESS_SCENARIOS`)."""
+    if name not in _NAMED:
+        raise ValueError(f"unknown scenario {name!r}; choose from {', '.join(_NAMED)}.")
+    return Scenario(name=name, **_NAMED[name])
 
 
-SCENARIOS = ("nominal", "force", "params", "noise", "combined")
+def true_robot(scenario_: Scenario, robot: RobotParams) -> RobotParams:
+    """The robot the true plant runs as under ``scenario_``: its ``latency_steps`` added
+    to the robot's, its ``actuator_lag`` (when positive) as the robot's ``velocity_lag``.
+    The controllers never see it: they get no robot at all (``rollout.control_step``)."""
+    latency, lag = scenario_.plant_change[:2]
+    if latency == 0 and lag == 0:
+        return robot
+    return robot.replace(
+        latency_steps=robot.latency_steps + latency,
+        velocity_lag=lag if lag > 0 else robot.velocity_lag,
+    )
 
 
 def as_superset(scenario_: Scenario, template: Scenario) -> Scenario:
@@ -80,7 +145,8 @@ def as_superset(scenario_: Scenario, template: Scenario) -> Scenario:
     zero-magnitude one, which gives the same result (zero force, unit scales, zero
     noise; equal to float32 rounding, as XLA fuses the code differently). It takes the
     template's name too, so that every scenario shares one compiled rollout (the name
-    is static).
+    is static), but keeps its own :attr:`Scenario.plant_change` (static too: scenarios
+    that differ in it compile apart).
     """
     return scenario_.replace(
         force_magnitude=scenario_.force_magnitude if scenario_.force else 0.0,
@@ -123,18 +189,27 @@ def impulse_count(scenario_: Scenario, duration: float) -> int:
     return int(math.ceil(duration / float(scenario_.force_interval[0]))) + 1
 
 
+def _scale(scenario_: Scenario, factor: float, spread: Array, key: Array) -> Array:
+    """``factor (1 + spread u)``, ``u`` uniform in [-1, 1], under ``params``; else
+    ``factor``."""
+    if scenario_.params:
+        scale = 1.0 + spread * jax.random.uniform(key, (), minval=-1.0, maxval=1.0)
+    else:
+        scale = jnp.float32(1.0)
+    return scale if factor == 1.0 else jnp.float32(factor) * scale
+
+
 def draw(scenario_: Scenario, key: Array, duration: float) -> DisturbanceDraw:
     """Sample one robot's disturbances for an episode of ``duration`` seconds."""
     k_mass, k_inertia, k_gap, k_dir, k_off, k_noise = jax.random.split(key, 6)
     spread = jnp.asarray(scenario_.param_spread, jnp.float32)
-    unit = lambda k: jax.random.uniform(k, (), minval=-1.0, maxval=1.0)  # noqa: E731
     n = impulse_count(scenario_, duration)
     lo, hi = scenario_.force_interval
     gaps = jax.random.uniform(k_gap, (n,), minval=lo, maxval=hi)
     offset = jnp.asarray(scenario_.force_offset, jnp.float32)
     return DisturbanceDraw(
-        mass_scale=1.0 + spread * unit(k_mass) if scenario_.params else jnp.float32(1.0),
-        inertia_scale=1.0 + spread * unit(k_inertia) if scenario_.params else jnp.float32(1.0),
+        mass_scale=_scale(scenario_, scenario_.mass_factor, spread, k_mass),
+        inertia_scale=_scale(scenario_, scenario_.inertia_factor, spread, k_inertia),
         impulse_start=jnp.cumsum(gaps),
         impulse_direction=jax.random.uniform(k_dir, (n,), minval=-jnp.pi, maxval=jnp.pi),
         impulse_offset=offset * jax.random.uniform(k_off, (n,), minval=-1.0, maxval=1.0),

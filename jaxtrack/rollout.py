@@ -13,6 +13,9 @@ The simulation core (docs/DESIGN.md, "The hierarchy and the environment"): a res
 4. saturation, rate limit and latency (``robot.actuate``), shared by every controller;
 5. the plant advances one sample (kinematic, or dynamic under the scenario's load).
 
+Steps 4-5 run on ``disturbances.true_robot(scenario, robot)``: a stress scenario's latency
+or actuator lag changes the true actuators, never what a controller is given.
+
 What a run keeps (docs/EVALUATION.md, "Memory"): everything per step (``record``, a
 :class:`Rollout`: 60 bytes per robot-step, checked against a memory budget), the final
 states only, or the streaming metrics of ``jaxtrack.metrics`` accumulated in the scan
@@ -142,15 +145,27 @@ def resolve_scenario(scenario: str | dist.Scenario, plant: str) -> dist.Scenario
 
     Python floats would be weakly typed and compile apart, so every leaf becomes a float32
     array. Raises ``ValueError`` with one sentence for an unknown plant or scenario name,
-    or for forces and mass changes on the kinematic plant."""
+    for forces and mass changes on the kinematic plant, or for a negative latency, lag or
+    mass factor."""
     if plant not in PLANTS:
         raise ValueError(f"unknown plant {plant!r}; choose 'kinematic' or 'dynamic'.")
     if isinstance(scenario, str):
         scenario = dist.scenario(scenario)
     if not isinstance(scenario, dist.Scenario):
         raise ValueError(
-            "scenario must be a name (nominal, force, params, noise, combined) or a "
+            f"scenario must be a name ({', '.join(dist.ALL_SCENARIOS)}) or a "
             f"jaxtrack.disturbances.Scenario, got {type(scenario).__name__}."
+        )
+    latency, lag, mass, inertia = scenario.plant_change
+    if latency < 0 or not (math.isfinite(lag) and lag >= 0):
+        raise ValueError(
+            f"scenario {scenario.name!r} needs latency_steps >= 0 and a finite actuator_lag "
+            f">= 0, got {latency} and {lag}."
+        )
+    if not all(math.isfinite(x) and x > 0 for x in (mass, inertia)):
+        raise ValueError(
+            f"scenario {scenario.name!r} needs positive finite mass and inertia factors, got "
+            f"{mass} and {inertia}."
         )
     scenario = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), scenario)
     if scenario.needs_dynamics and plant != "dynamic":
@@ -176,6 +191,7 @@ def control_step(
     A non-finite pose, velocity or command sets ``diverged`` for good. The robot's own
     values may then turn NaN, but the other robots are untouched (separate lanes of the
     ``vmap``) and metrics and mean curves leave flagged robots out."""
+    robot = dist.true_robot(scenario, robot)
     t = state.step.astype(jnp.float32) * robot.ts
     error = tracking_error(state.plant.pose, ref)
     measured = dist.measure(scenario, state.disturbance, state.plant.pose, state.step)
@@ -218,7 +234,7 @@ def init_robot(
     k_dist, k_ctrl = jax.random.split(key)
     return RobotState(
         plant=plant_init(initial_pose(reference, offset)),
-        actuator=actuator_init(robot),
+        actuator=actuator_init(dist.true_robot(scenario, robot)),
         controller=controller.init(k_ctrl),
         disturbance=dist.draw(scenario, k_dist, duration),
         step=jnp.int32(0),

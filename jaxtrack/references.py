@@ -9,11 +9,12 @@ rates, the time scale ``k``) are arrays, so a batch of references of one family 
 (which autodiff gives as ``(dx ddy - dy ddx)/v_d^2``), ``dv_d`` and ``dw_d``.
 
 Built in: :func:`circle` (eq. 41), :func:`figure_eight` (eq. 42), :func:`line`,
-:func:`lemniscate`, :func:`random_smooth` and :func:`custom` for any jittable
-``t -> (x, y)``. :func:`training_reference` draws one reference of the training
-distribution (a mixture of the five families, always feasible; docs/TUNING.md).
-:func:`check_feasibility` compares the peaks with the robot's limits; the paper's
-references are not feasible for the Waffle Pi (docs/DESIGN.md, "References").
+:func:`lemniscate`, :func:`random_smooth`, :func:`rose` (never used in training or tuning)
+and :func:`custom` for any jittable ``t -> (x, y)``. :func:`training_reference` draws one
+reference of the training distribution (a mixture of the five families, always
+feasible; docs/TUNING.md). :func:`check_feasibility` compares the peaks with the robot's
+limits; the paper's references are not feasible for the Waffle Pi (docs/DESIGN.md,
+"References").
 """
 
 from __future__ import annotations
@@ -206,6 +207,33 @@ def lemniscate(size: float = 2.0, rate: float = 0.1, time_scale: float = 1.0) ->
     _check_positive(size=size, rate=rate, time_scale=time_scale)
     params = {"size": _f32(size), "rate": _f32(rate), "time_scale": _f32(time_scale)}
     return Reference(params, _lemniscate_curve, "lemniscate", 2 * math.pi / float(rate))
+
+
+#: Petals of :func:`rose` (odd: the curve closes after half a turn of its phase).
+ROSE_PETALS = 5
+
+
+def _rose_curve(p: dict, s: Array) -> tuple[Array, Array]:
+    phase = p["rate"] * s
+    radius = p["size"] * jnp.cos(ROSE_PETALS * phase)
+    return radius * jnp.cos(phase), radius * jnp.sin(phase)
+
+
+def rose(size: float = 1.0, rate: float = 0.2, time_scale: float = 1.0) -> Reference:
+    """Five-petal rose ``r = a cos(5 p)``, ``x = r cos p``, ``y = r sin p``,
+    ``p = rate k t`` (``a = size``, period ``pi/(rate k)``): the evaluation's reference
+    family that no controller was trained or tuned on (docs/EVALUATION.md, "Stress cells").
+
+    Five loops through the centre per period, each ending in a sharp tip. The speed
+    ``a rate k sqrt(1 + 24 sin^2 5p)`` swings 5:1, from ``a rate k`` at the tips to five
+    times that at the centre, while the curvature peaks (``26/a``) at the tips: the robot
+    turns hardest where it is slowest. At ``time_scale = 1`` (the base rate 0.2 of eq.
+    41-42) it needs 1.0 m/s, 3.85 x ``v_max``; the feasible variant (k = 0.234) runs at
+    0.047-0.234 m/s with turn rates up to 1.22 rad/s.
+    """
+    _check_positive(size=size, rate=rate, time_scale=time_scale)
+    params = {"size": _f32(size), "rate": _f32(rate), "time_scale": _f32(time_scale)}
+    return Reference(params, _rose_curve, "rose", math.pi / float(rate))
 
 
 #: Number of Fourier terms in the random smooth family.
@@ -445,7 +473,13 @@ def training_reference(
 
 
 #: Built-in references by name (constructors with the paper's defaults).
-BUILTIN = {"circle": circle, "figure_eight": figure_eight, "line": line, "lemniscate": lemniscate}
+BUILTIN = {
+    "circle": circle,
+    "figure_eight": figure_eight,
+    "line": line,
+    "lemniscate": lemniscate,
+    "rose": rose,
+}
 
 
 # --------------------------------------------------------------------------------------

@@ -281,3 +281,22 @@ def test_a_batch_of_training_references_runs_in_simulate(training_draws):
     chex.assert_shape(rollout.reference, (4, 50, 3))
     first = np.asarray(jax.vmap(R.sample, in_axes=(0, None))(batch, 0.0).pose).T
     np.testing.assert_allclose(rollout.reference[:, 0], first, rtol=1e-6, atol=1e-6)
+
+
+def test_rose_is_feasible_unseen_and_unlike_every_training_family(training_draws):
+    """The stress cells' unseen family (docs/EVALUATION.md, "Stress cells"): not a
+    training family, feasible in its evaluation variant, its speed from the closed form
+    ``a rate k sqrt(1 + 24 sin^2 5p)``, and a slowest-to-fastest speed ratio (1/5) below
+    that of every training draw."""
+    _, peaks, _ = training_draws
+    assert "rose" not in R.TRAINING_FAMILIES and "rose" in jt.evaluation.REFERENCES
+    rose = jt.evaluation.reference_variant("rose", "feasible", jt.RobotParams())
+    report = jt.check_feasibility(rose)
+    assert report.feasible and max(report.ratio_v, report.ratio_w) <= R.FEASIBLE_MARGIN + 1e-5
+    k = float(rose.time_scale)
+    phase = 0.2 * k * TIMES
+    speed = 0.2 * k * np.sqrt(1 + 24 * np.sin(5 * phase) ** 2)
+    s = _sample(rose, jnp.asarray(TIMES, jnp.float32))
+    np.testing.assert_allclose(s.v, speed, rtol=1e-4, atol=1e-6)
+    assert report.min_v / report.peak_v == pytest.approx(0.2, rel=1e-3)
+    assert np.min(peaks[:, 4] / peaks[:, 0]) > 0.25

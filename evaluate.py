@@ -9,6 +9,8 @@ docs/EVALUATION.md) and figures.
     python evaluate.py --controllers smc lqr --references circle --scenarios nominal noise \
         --robots 256 --duration 30 --json results/sweep.json --figures results/figures
     python evaluate.py --gain kanayama.kx=2.0 --gain smc.eta=0.05,0.5
+    python evaluate.py --references circle rose --variants feasible \
+        --scenarios nominal latency-2 latency-5 lag heavy
     python evaluate.py --controllers runs/hybrid-seed0 kanayama smc lqr nnfz hybrid-fixed \
         --variants feasible --baseline best
 """
@@ -42,11 +44,13 @@ class EvaluateConfig:
     """Controllers to evaluate: registry names (jaxtrack.controllers.REGISTRY) or run
     directories of train.py (e.g. runs/hybrid-seed0)."""
     references: tuple[str, ...] = ("circle", "figure_eight")
-    """Evaluation references: circle (eq. 41), figure_eight (eq. 42)."""
+    """Evaluation references: circle (eq. 41), figure_eight (eq. 42), and rose, a stress
+    cell that no controller was trained or tuned on (docs/EVALUATION.md, "Stress cells")."""
     variants: tuple[str, ...] = ("paper", "feasible")
     """paper: eq. 41-42 exactly (infeasible for the Waffle Pi); feasible: time-scaled."""
     scenarios: tuple[str, ...] = ("nominal", "force", "params", "noise", "combined")
-    """Disturbance scenarios of section 5.4."""
+    """Disturbance scenarios of section 5.4, and the stress cells latency-2, latency-5, lag
+    and heavy (docs/EVALUATION.md, "Stress cells")."""
     robots: int = 256
     """Robots per cell (random initial offsets: disc of 0.3 m, heading +-0.3 rad)."""
     duration: float = 60.0
@@ -167,7 +171,7 @@ def build_controllers(names: list[str], gains: dict[str, dict]):
 def run(config: EvaluateConfig) -> int:
     from jaxtrack import comparison, evaluation, plotting
     from jaxtrack.controllers import REGISTRY
-    from jaxtrack.disturbances import SCENARIOS
+    from jaxtrack.disturbances import ALL_SCENARIOS
     from jaxtrack.robot import RobotParams
 
     controllers = split_names(config.controllers)
@@ -178,7 +182,7 @@ def run(config: EvaluateConfig) -> int:
         evaluation.validate_names("controllers", named, tuple(REGISTRY))
     evaluation.validate_names("references", references, tuple(evaluation.REFERENCES))
     evaluation.validate_names("variants", variants, evaluation.VARIANTS)
-    evaluation.validate_names("scenarios", scenarios, SCENARIOS)
+    evaluation.validate_names("scenarios", scenarios, ALL_SCENARIOS)
     comparison.check_baseline(config.baseline, controllers)
     if config.robots < 1:
         raise ValueError(f"--robots must be a positive integer, got {config.robots}.")

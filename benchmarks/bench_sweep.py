@@ -86,7 +86,7 @@ def nnfz_batches(args) -> None:
         1024,
         args.nnfz_batches,
     )
-    names = tuple(ev.REFERENCES)
+    names = ev.PAPER_REFERENCES
     curve = ev.SwitchedCurve(tuple(ev.REFERENCES[r]().curve for r in names))
     member = ev.as_member(ev.reference_variant("circle", "feasible", robot), 0, curve, names)
     template = dist.union_flags([dist.scenario(s) for s in dist.SCENARIOS])

@@ -7,7 +7,9 @@ switching them off, to float32 rounding), and the two variants differ only in th
 scale (a pytree leaf). The metrics accumulate inside the scan (``jaxtrack.metrics``);
 only per-cell mean curves and a few traces come back. Every cell uses the same initial
 offsets and disturbance draws for every controller (a paired comparison): the cell key
-depends on (reference, variant, scenario) and the seed only.
+depends on (reference, variant, scenario) and the seed only. Stress scenarios whose true
+plant differs statically (latency, actuator lag, mass factors) run in one compiled rollout
+per distinct change.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from jaxtrack.references import (
     circle,
     feasible_variant,
     figure_eight,
+    rose,
     sample,
 )
 from jaxtrack.robot import RobotParams
@@ -50,8 +53,15 @@ from jaxtrack.rollout import (
     unpad_robots,
 )
 
-#: Evaluation references: the paper's eq. 41 and 42.
-REFERENCES: dict[str, Callable[[], Reference]] = {"circle": circle, "figure_eight": figure_eight}
+#: Evaluation references: the paper's eq. 41 and 42, and the unseen ``rose`` (a stress
+#: cell: no controller was trained or tuned on it; docs/EVALUATION.md, "Stress cells").
+REFERENCES: dict[str, Callable[[], Reference]] = {
+    "circle": circle,
+    "figure_eight": figure_eight,
+    "rose": rose,
+}
+#: The paper's references, the sweep's default.
+PAPER_REFERENCES = ("circle", "figure_eight")
 #: ``paper``: exact eq. 41-42 (infeasible); ``feasible``: time-scaled to 90 % of the limits.
 VARIANTS = ("paper", "feasible")
 #: Robots whose traces are kept per cell for the figures.
@@ -138,7 +148,13 @@ def reference_variant(name: str, variant: str, robot: RobotParams) -> Reference:
 
 
 def cell_key(seed: int, reference: str, variant: str, scenario: str) -> jax.Array:
-    """A key that depends on the cell, not on the controller (paired comparisons)."""
+    """A key that depends on the cell, not on the controller (paired comparisons).
+
+    A stress scenario (:data:`jaxtrack.disturbances.STRESS_SCENARIOS`) takes the nominal
+    cell's key: it has no random component, so its robots are the nominal cell's (same
+    offsets) and the difference between the two rows is the stress alone."""
+    if scenario in dist.STRESS_SCENARIOS:
+        scenario = "nominal"
     tag = zlib.crc32(f"{reference}/{variant}/{scenario}".encode())
     return jax.random.fold_in(jax.random.key(seed), tag)
 
@@ -207,7 +223,7 @@ def plan_batches(
 
 def sweep(
     controllers: Sequence[str] | dict[str, Controller],
-    references: Sequence[str] = tuple(REFERENCES),
+    references: Sequence[str] = PAPER_REFERENCES,
     variants: Sequence[str] = VARIANTS,
     scenarios: Sequence[str] = dist.SCENARIOS,
     robots: int = 256,
@@ -225,14 +241,17 @@ def sweep(
     scenarios through their zero-magnitude superset), the metrics accumulate in the scan
     carry, and only the per-cell mean curves and :data:`TRACE_ROBOTS` traces come back.
     A batch whose estimated memory exceeds ``max_memory_gb`` GiB is split; a single cell
-    above it is refused with one sentence."""
+    above it is refused with one sentence. The stress scenarios
+    (:data:`jaxtrack.disturbances.STRESS_SCENARIOS`) change the true plant statically:
+    each distinct change runs as its own compiled rollout, with the same controllers
+    (docs/EVALUATION.md, "Stress cells")."""
     robot = RobotParams() if robot is None else robot
     if not isinstance(controllers, dict):
         validate_names("controllers", controllers, tuple(REGISTRY))
         controllers = {name: REGISTRY[name]() for name in controllers}
     validate_names("references", references, tuple(REFERENCES))
     validate_names("variants", variants, VARIANTS)
-    validate_names("scenarios", scenarios, dist.SCENARIOS)
+    validate_names("scenarios", scenarios, dist.ALL_SCENARIOS)
     robots = positive_int(robots, "robots")
     duration = positive_seconds(duration, "duration")
     steps = int(round(duration / robot.ts))
@@ -248,51 +267,58 @@ def sweep(
     time_axis = np.arange(steps, dtype=np.float32) * np.float32(robot.ts)
     trace = min(TRACE_ROBOTS, robots)
     config = metrics.MetricConfig(float(robot.ts), steps)
+    # Scenarios that change the true plant statically (the stress cells' latency, lag and
+    # mass factors) cannot share a compiled rollout: one grid, and one program, per change.
+    grids: dict[tuple, list] = {}
+    for r in references:
+        for v in variants:
+            for s in chosen:
+                grids.setdefault(s.plant_change, []).append((r, v, s))
     plans = {}
     for cname, controller in controllers.items():
-        cell_bytes = max(
-            memory_estimate(
-                controller,
-                reference_variant(rname, variants[0], robot),
-                supersets[chosen[0].name],
-                robot,
-                robots,
-                steps,
-                "stream",
-                trace=trace,
-            )
-            for rname in references
-        )
-        check_memory(
-            cell_bytes, max_memory_gb, f"one sweep cell of {robots} robots for {steps} steps"
-        )
-        cell_count = len(references) * len(variants) * len(chosen)
-        state_bytes = cell_bytes // CARRY_COPIES
-        plans[cname] = plan_batches(cell_count, cell_bytes, max_memory_gb, state_bytes)
-    cells: list[Cell] = []
-    grid = [(r, v, s) for r in references for v in variants for s in chosen]
-    for cname, controller in controllers.items():
-        start = 0
-        for size in plans[cname]:
-            batch = grid[start : start + size]
-            start += size
-            if progress:
-                progress(f"{cname}: {len(batch)} cells x {robots} robots in one rollout")
-            cells.extend(
-                _run_cells(
+        for change, grid in grids.items():
+            cell_bytes = max(
+                memory_estimate(
                     controller,
-                    cname,
-                    batch,
+                    reference_variant(rname, variants[0], robot),
+                    supersets[grid[0][2].name],
+                    robot,
                     robots,
                     steps,
-                    seed,
-                    robot,
-                    supersets,
-                    trace,
-                    config,
-                    time_axis,
+                    "stream",
+                    trace=trace,
                 )
+                for rname in references
             )
+            check_memory(
+                cell_bytes, max_memory_gb, f"one sweep cell of {robots} robots for {steps} steps"
+            )
+            state_bytes = cell_bytes // CARRY_COPIES
+            plans[cname, change] = plan_batches(len(grid), cell_bytes, max_memory_gb, state_bytes)
+    cells: list[Cell] = []
+    for cname, controller in controllers.items():
+        for change, grid in grids.items():
+            start = 0
+            for size in plans[cname, change]:
+                batch = grid[start : start + size]
+                start += size
+                if progress:
+                    progress(f"{cname}: {len(batch)} cells x {robots} robots in one rollout")
+                cells.extend(
+                    _run_cells(
+                        controller,
+                        cname,
+                        batch,
+                        robots,
+                        steps,
+                        seed,
+                        robot,
+                        supersets,
+                        trace,
+                        config,
+                        time_axis,
+                    )
+                )
     result_config = {
         "controllers": list(controllers),
         "references": list(references),
@@ -459,7 +485,7 @@ def markdown_tables(result: SweepResult) -> str:
                 ]
                 paper = (
                     [f"{x:g}" for x in PAPER_TABLE6[scenario]]
-                    if rname == "figure_eight"
+                    if rname == "figure_eight" and scenario in PAPER_TABLE6
                     else ["—"] * 4
                 )
                 lines.append(f"| {scenario} | " + " | ".join(row + paper) + " |")

@@ -39,6 +39,11 @@ def error_line(capsys) -> str:
         (["--references", "spiral"], "unknown reference 'spiral'; choose from"),
         (["--variants", "exact"], "unknown variant 'exact'; choose from paper, feasible."),
         (["--scenarios", "storm"], "unknown scenario 'storm'; choose from"),
+        (
+            ["--scenarios", "latency-3"],
+            "unknown scenario 'latency-3'; choose from nominal, force, params, noise, "
+            "combined, latency-2, latency-5, lag, heavy.",
+        ),
         (["--robots", "0"], "--robots must be a positive integer, got 0"),
         (["--robots", "-3"], "--robots must be a positive integer, got -3"),
         (["--duration", "-5"], "--duration must be a positive number of seconds, got -5.0"),
@@ -205,6 +210,18 @@ def test_tiny_sweep_of_every_registered_controller_writes_json_and_figures(tmp_p
         f"circle_paper_nominal_{k}.png"
         for k in ("effort", "orientation_error", "position_error", "trajectories")
     ]
+
+
+def test_stress_cells_and_the_unseen_reference_are_accepted(capsys):
+    """docs/EVALUATION.md, "Stress cells": the stress scenarios and the rose reference run
+    in the same Table 6 as the paper's scenarios."""
+    argv = ["--controllers", "kanayama", "--references", "rose", "--variants", "feasible"]
+    argv += ["--scenarios", "nominal", "latency-5", "heavy", "--robots", "2", "--duration", "1"]
+    assert evaluate.main(argv) == 0
+    out = capsys.readouterr().out
+    table = out.split("### Table 6: RMSE (m) by scenario, rose, feasible variant")[1]
+    for scenario in ("nominal", "latency-5", "heavy"):
+        assert f"| {scenario} |" in table
 
 
 def test_unknown_flag_is_rejected_by_the_parser():

@@ -125,10 +125,13 @@ def floor_profile(robot: RobotParams, steps: int, mass_scale: float = 1.0) -> Ar
 
 
 def _mass_scales(scenario: dist.Scenario) -> np.ndarray:
+    """The true mass scales the budget is maximised over: the scenario's ``mass_factor``
+    (1.3 for ``heavy``), times the ``params`` range when that is on."""
+    factor = float(scenario.mass_factor)
     if not scenario.params:
-        return np.ones(1)
+        return np.full(1, factor)
     spread = float(scenario.param_spread)
-    return np.linspace(1.0 - spread, 1.0 + spread, MASS_GRID_POINTS)
+    return factor * np.linspace(1.0 - spread, 1.0 + spread, MASS_GRID_POINTS)
 
 
 def impulse_allowance(
@@ -170,7 +173,10 @@ def distance_budget(
     """``C_k`` (m, float64, shape ``(steps,)``): the most distance the plant can cover by
     sample ``k`` (``C_0 = 0``) under ``scenario``. ``noise`` changes what the controller
     sees, not what the robot can do, so it has the nominal budget; ``params`` takes the
-    largest over the mass range; ``force`` adds :func:`impulse_allowance`."""
+    largest over the mass range (``heavy``: at 1.3 x the mass); ``force`` adds
+    :func:`impulse_allowance`. A command latency and an actuator lag keep the nominal
+    budget: the delayed or lagged command is itself an admissible command sequence for the
+    nominal plant (docs/BOUNDS.md, "Stress cells")."""
     scenario = _scenario(scenario)
     _check_steps(steps)
     budget = np.zeros(steps)
@@ -405,11 +411,7 @@ def certified_floor(
         )
     if not np.all(np.isfinite(starts)):
         raise ValueError("start_positions must be finite.")
-    reasons = []
-    if float(robot.com_offset) != 0.0:
-        reasons.append("a centre of mass off the axle couples speed and turning")
-    if torque_demand(robot, steps, scenario) >= 0.5 * float(robot.torque_max):
-        reasons.append("the wheel torque demand comes near its limit")
+    reason = uncertified_reason(robot, steps, scenario)
     budget = distance_budget(robot, steps, scenario)
     time = jnp.arange(steps, dtype=jnp.float32) * robot.ts
     ref = np.asarray(jax.vmap(reference.position)(time), np.float64)
@@ -422,9 +424,38 @@ def certified_floor(
         rmse_floor=np.sqrt(np.maximum(f - gap, 0.0) / steps),
         relaxed_rmse=np.sqrt(f / steps),
         gap_rel=gap / np.maximum(f, 1e-300),
-        certified=not reasons,
-        reason="; ".join(reasons),
+        certified=not reason,
+        reason=reason,
     )
+
+
+def uncertified_reason(robot: RobotParams, steps: int, scenario: str | dist.Scenario) -> str:
+    """Why the relaxation does not hold for ``robot`` under ``scenario`` over ``steps``
+    samples, or ``""`` where it holds: a centre of mass off the axle couples speed and
+    turning, and a torque demand near the limit would break the linearity the budget
+    relies on (docs/BOUNDS.md, "The distance budget")."""
+    scenario = _scenario(scenario)
+    reasons = []
+    if float(robot.com_offset) != 0.0:
+        reasons.append("a centre of mass off the axle couples speed and turning")
+    if torque_demand(robot, steps, scenario) >= 0.5 * float(robot.torque_max):
+        reasons.append("the wheel torque demand comes near its limit")
+    return "; ".join(reasons)
+
+
+def floor_certified(
+    scenario: str | dist.Scenario, robot: RobotParams | None = None, duration: float = 60.0
+) -> bool:
+    """Whether :func:`certified_floor` is a certified bound for a cell of ``scenario``
+    (any name of :data:`jaxtrack.disturbances.ALL_SCENARIOS`, the stress cells included)
+    for ``duration`` seconds, without solving it: a report shows the floor only where
+    this is True. Every named scenario is certified for the default robot
+    (docs/BOUNDS.md, "Scenarios" and "Stress cells")."""
+    robot = RobotParams() if robot is None else robot
+    validate_robot(robot)
+    steps = int(round(duration / robot.ts))
+    _check_steps(steps)
+    return not uncertified_reason(robot, steps, scenario)
 
 
 def _scenario(scenario: str | dist.Scenario) -> dist.Scenario:

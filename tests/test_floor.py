@@ -38,11 +38,15 @@ def _admissible_polytope(robot, horizon):
     return a_ub, b_ub, [(-robot.v_max, robot.v_max)] * horizon
 
 
+def _displacement_map(mass_scale=1.0):
+    """The plant below the torque limit is linear in the applied command."""
+    jac = jax.jacfwd(lambda u: _applied_displacement(ROBOT, u, mass_scale))(jnp.zeros(LP_HORIZON))
+    return np.asarray(jac, np.float64)
+
+
 @pytest.fixture(scope="module")
 def displacement_map():
-    """The plant below the torque limit is linear in the applied command."""
-    jac = jax.jacfwd(lambda u: _applied_displacement(ROBOT, u))(jnp.zeros(LP_HORIZON))
-    return np.asarray(jac, np.float64)
+    return _displacement_map()
 
 
 def test_straight_run_arc_length_is_the_plants_displacement():
@@ -53,9 +57,13 @@ def test_straight_run_arc_length_is_the_plants_displacement():
     assert float(jnp.sum(arc)) > float(jnp.sum(commands)) * ROBOT.ts + 1e-3
 
 
-def test_lp_no_command_sequence_covers_more_than_the_budget(displacement_map):
-    """The ramp maximises the cumulative displacement along a line at every time."""
-    budget = floor.distance_budget(ROBOT, LP_HORIZON + 1)
+@pytest.mark.parametrize("scenario", ["nominal", "heavy"])
+def test_lp_no_command_sequence_covers_more_than_the_budget(displacement_map, scenario):
+    """The ramp maximises the cumulative displacement along a line at every time, also
+    for the heavy stress cell's 1.3 x mass under the nominal loop."""
+    budget = floor.distance_budget(ROBOT, LP_HORIZON + 1, scenario)
+    if scenario != "nominal":
+        displacement_map = _displacement_map(dist.scenario(scenario).mass_factor)
     cumulative = np.cumsum(displacement_map, axis=0)
     a_ub, b_ub, bounds = _admissible_polytope(ROBOT, LP_HORIZON)
     for k in range(0, LP_HORIZON, 7):
@@ -101,13 +109,15 @@ def test_lp_the_velocity_loop_never_reaches_the_torque_limit():
     assert worst < 0.5 * ROBOT.torque_max
 
 
-@pytest.mark.parametrize("scenario", ["nominal", "params", "force"])
+@pytest.mark.parametrize("scenario", ["nominal", "params", "force", "latency-5", "lag", "heavy"])
 def test_random_admissible_commands_stay_within_the_budget(scenario):
     """Property: random raw commands (turning, reversing, saturating) through actuate and
-    the dynamic plant never cover more distance than the budget by any sample."""
+    the dynamic plant never cover more distance than the budget by any sample; for the
+    stress cells, through their true plant (docs/BOUNDS.md, "Stress cells")."""
     steps, robots = 500, 48
     sc = dist.scenario(scenario)
     budget = floor.distance_budget(ROBOT, steps + 1, sc)
+    robot = dist.true_robot(sc, ROBOT)
     keys = jax.random.split(jax.random.key(3), robots)
 
     def run(key):
@@ -121,12 +131,12 @@ def test_random_admissible_commands_stay_within_the_budget(scenario):
         def body(carry, x):
             state, act = carry
             k, u_raw = x
-            u, act = actuate(ROBOT, act, u_raw)
+            u, act = actuate(robot, act, u_raw)
             load = dist.body_load(sc, draw, ROBOT, k * ROBOT.ts, state.theta)
-            new = dynamic_step(ROBOT, state, u, load)
+            new = dynamic_step(robot, state, u, load)
             return (new, act), jnp.hypot(new.x - state.x, new.y - state.y)
 
-        init = (plant_init(jnp.zeros(3)), actuator_init(ROBOT))
+        init = (plant_init(jnp.zeros(3)), actuator_init(robot))
         return jax.lax.scan(body, init, (jnp.arange(steps, dtype=jnp.float32), raw))[1]
 
     covered = np.cumsum(np.asarray(jax.jit(jax.vmap(run))(keys), np.float64), axis=1)
@@ -140,6 +150,29 @@ def test_budget_orders_the_scenarios():
     assert np.all(floor.distance_budget(ROBOT, steps, "params") >= nominal)
     force = floor.distance_budget(ROBOT, steps, "force")
     assert force[-1] > nominal[-1] + 0.01 and np.all(force[:190] == nominal[:190])
+    # Stress cells: latency and lag keep the nominal budget (docs/BOUNDS.md).
+    for name in ("latency-5", "lag"):
+        np.testing.assert_array_equal(floor.distance_budget(ROBOT, steps, name), nominal)
+    assert all(floor.floor_certified(name, duration=8.0) for name in dist.ALL_SCENARIOS)
+
+
+def test_the_lagged_plant_covers_less_than_the_nominal_budget():
+    """The fastest command ramp through the 0.1 s actuator lag stays within (and well
+    below, early on) the nominal budget the lag cell's floor uses."""
+    steps = 600
+    budget = floor.distance_budget(ROBOT, steps + 1)
+    lagged = dist.true_robot(dist.scenario("lag"), ROBOT)
+    load = jt.robot.nominal_load(ROBOT)
+
+    def body(state, u):
+        new = dynamic_step(lagged, state, jnp.stack([u, 0.0]), load)
+        return new, new.x - state.x
+
+    commands = floor.fastest_command(ROBOT, steps)
+    moved = jax.jit(lambda c: jax.lax.scan(body, plant_init(jnp.zeros(3)), c)[1])(commands)
+    covered = np.cumsum(np.asarray(moved, np.float64))
+    assert np.all(covered <= budget[1:] * (1 + 1e-6) + 1e-7)
+    assert covered[99] < budget[100] - 0.02
 
 
 def _scipy_relaxation(x0, ref, budget, v_scale):
@@ -209,7 +242,7 @@ def test_cell(feasible_references):
     return reference, offsets, np.asarray(starts)
 
 
-@pytest.mark.parametrize("scenario", ["nominal", "force"])
+@pytest.mark.parametrize("scenario", ["nominal", "force", "latency-5", "lag", "heavy"])
 def test_floor_is_below_every_controller_on_every_robot(test_cell, scenario):
     reference, offsets, starts = test_cell
     result = floor.certified_floor(reference, starts, duration=15.0, scenario=scenario)

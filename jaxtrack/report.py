@@ -70,6 +70,8 @@ def floor_cells(
     robot = RobotParams() if robot is None else robot
     config = result.config
     count = min(int(robots), int(config["robots"]))
+    steps = int(round(config["duration"] / robot.ts))
+    solved: dict[tuple, floor.FloorResult] = {}  # cells with the same robots and budget
     out = []
     for reference in config["references"]:
         for variant in config["variants"]:
@@ -79,9 +81,14 @@ def floor_cells(
                     config["seed"], reference, variant, scenario, config["robots"]
                 )
                 starts = jax.vmap(lambda o, p=path: initial_pose(p, o)[:2])(offsets[:count])
-                fr = floor.certified_floor(
-                    path, np.asarray(starts), robot, config["duration"], scenario, iterations
-                )
+                budget = np.asarray(floor.distance_budget(robot, steps, scenario))
+                same = (reference, variant, np.asarray(starts).tobytes(), budget.tobytes())
+                if same not in solved:
+                    solved[same] = floor.certified_floor(
+                        path, np.asarray(starts), robot, config["duration"], scenario, iterations
+                    )
+                reason = floor.uncertified_reason(robot, steps, scenario)  # per scenario
+                fr = solved[same].replace(certified=not reason, reason=reason)
                 out.append(
                     FloorCell(
                         reference,

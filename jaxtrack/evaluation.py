@@ -26,6 +26,7 @@ from jaxtrack import disturbances as dist
 from jaxtrack import metrics
 from jaxtrack.controllers import REGISTRY, registry
 from jaxtrack.controllers.base import Controller
+from jaxtrack.distributed import gather
 from jaxtrack.references import (
     Feasibility,
     Reference,
@@ -347,9 +348,11 @@ def _run_cells(
         metric_config=config,
         robots=n,
     )
-    per_robot_metrics = {k: np.asarray(v) for k, v in unpad_robots(stream.metrics, n).items()}
-    diverged = np.asarray(unpad_robots(final.diverged, n))
-    curves, traces = np.asarray(stream.mean_curves), np.asarray(stream.traces)
+    # On several processes each holds its devices' robots: gather them to every process.
+    per_robot_metrics, diverged, curves, traces = gather(
+        (stream.metrics, final.diverged, stream.mean_curves, stream.traces)
+    )
+    per_robot_metrics, diverged = unpad_robots((per_robot_metrics, diverged), n)
     out = []
     for g, (rname, variant, sc) in enumerate(batch):
         block = slice(g * robots, (g + 1) * robots)
@@ -494,8 +497,17 @@ def strict_json(x: Any) -> Any:
     return x
 
 
-def to_json(result: SweepResult) -> dict:
-    """The sweep as plain JSON (schema in docs/EVALUATION.md)."""
+def _per_robot_json(cell: Cell) -> dict:
+    """A cell's per-robot values as lists (float32 values are exact as JSON numbers)."""
+    return {
+        k: [bool(x) for x in v] if k == "diverged" else strict_json([float(x) for x in v])
+        for k, v in cell.per_robot.items()
+    }
+
+
+def to_json(result: SweepResult, per_robot: bool = False) -> dict:
+    """The sweep as plain JSON (schema in docs/EVALUATION.md); ``per_robot`` adds every
+    robot's metrics to each cell."""
     cells = [
         {
             "controller": c.controller,
@@ -508,6 +520,7 @@ def to_json(result: SweepResult) -> dict:
                 if k != "diverged"
             },
             "diverged": c.metrics["diverged"],
+            **({"per_robot": _per_robot_json(c)} if per_robot else {}),
         }
         for c in result.cells
     ]

@@ -406,15 +406,16 @@ def run_batch(
 
 
 def padded_robots(robots: int) -> int:
-    """``robots`` rounded up to a multiple of the local device count: the length of the
-    robot axis after :func:`shard_robots` (docs/DESIGN.md, "Scale")."""
-    devices = jax.local_device_count()
+    """``robots`` rounded up to a multiple of the device count (of all processes): the
+    length of the robot axis after :func:`shard_robots` (docs/DESIGN.md, "Scale")."""
+    devices = jax.device_count()
     return -(-robots // devices) * devices
 
 
 def shard_robots(tree: Any, robots: int) -> Any:
-    """Place the leading (robot) axis of every leaf across all local devices
-    (docs/DESIGN.md, "Scale").
+    """Place the leading (robot) axis of every leaf across all devices, those of every
+    process in a multi-process run (docs/DESIGN.md, "Scale"; docs/EVALUATION.md,
+    "Several processes").
 
     With one device the tree is returned as it is. Otherwise every leaf's robot axis is
     padded from ``robots`` to :func:`padded_robots` entries by repeating its last robot,
@@ -426,8 +427,10 @@ def shard_robots(tree: Any, robots: int) -> Any:
     data-parallel over robots, so ``jit`` partitions it and the robots need no
     communication (only mean curves sum across devices); on a CPU,
     ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` gives N devices, one per core.
+    Every process passes the same ``tree`` and holds its own devices' part of the result;
+    read a per-robot output back with :func:`jaxtrack.distributed.gather`.
     """
-    devices = jax.local_devices()
+    devices = jax.devices()
     if len(devices) < 2:
         return tree
     pad = padded_robots(robots) - robots
@@ -437,7 +440,12 @@ def shard_robots(tree: Any, robots: int) -> Any:
         )
     mesh = jax.sharding.Mesh(np.array(devices), ("robots",))
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("robots"))
-    return jax.device_put(tree, sharding)
+    if sharding.is_fully_addressable:
+        return jax.device_put(tree, sharding)
+    # Devices of other processes: each process places the robots of its own devices.
+    return jax.tree_util.tree_map(
+        lambda x: jax.make_array_from_callback(x.shape, sharding, lambda index: x[index]), tree
+    )
 
 
 def unpad_robots(tree: Any, robots: int) -> Any:

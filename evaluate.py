@@ -11,6 +11,10 @@ docs/EVALUATION.md) and figures.
     python evaluate.py --gain kanayama.kx=2.0 --gain smc.eta=0.05,0.5
     python evaluate.py --controllers runs/hybrid-seed0 kanayama smc lqr nnfz hybrid-fixed \
         --variants feasible --baseline best
+    python -m jaxtrack.launch --processes 2 -- evaluate.py --robots 1024   # 2 processes
+
+Several processes (docs/EVALUATION.md, "Several processes"): the robots are sharded over
+the devices of all of them and only process 0 prints and writes.
 """
 
 from __future__ import annotations
@@ -24,8 +28,11 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import tyro
+
+from jaxtrack import distributed
 
 #: Largest ``--seed``: with 32-bit JAX (this project's) a PRNG key keeps only 32 bits of
 #: the seed, so larger or negative seeds would silently repeat the keys of 0 .. 2**32 - 1.
@@ -62,12 +69,18 @@ class EvaluateConfig:
     """Gain overrides CONTROLLER.PARAM=VALUE[,VALUE...], e.g. smc.eta=0.05,0.5."""
     json: Path | None = None
     """Write the results as JSON here."""
+    per_robot: bool = False
+    """Also write every robot's metrics into the JSON (cells[].per_robot)."""
     figures: Path | None = None
     """Write figures (PNG) into this directory."""
     markdown: Path | None = None
     """Also write the tables as Markdown here."""
     overwrite: bool = False
     """Allow replacing existing output files."""
+    distributed: Annotated[distributed.DistributedConfig, tyro.conf.OmitArgPrefixes] = (
+        distributed.DistributedConfig()
+    )
+    """Joining a multi-process run (docs/EVALUATION.md, "Several processes")."""
 
 
 def split_names(values: tuple[str, ...]) -> list[str]:
@@ -192,14 +205,19 @@ def run(config: EvaluateConfig) -> int:
         )
     if not 0 <= config.seed <= MAX_SEED:
         raise ValueError(f"--seed must be an integer from 0 to {MAX_SEED}, got {config.seed}.")
-    check_output(config.json, config.overwrite)
-    check_output(config.markdown, config.overwrite)
-    check_output(config.figures, config.overwrite, directory=True)
+    main_process = distributed.is_main_process()  # the only one that prints and writes
+
+    def check_outputs() -> None:
+        check_output(config.json, config.overwrite)
+        check_output(config.markdown, config.overwrite)
+        check_output(config.figures, config.overwrite, directory=True)
+
+    distributed.agree(check_outputs)  # process 0 checks; the others stop with it
     built = build_controllers(controllers, parse_gains(list(config.gain), controllers))
 
     started = time.perf_counter()
     for reference in references:
-        if "paper" in variants:
+        if "paper" in variants and main_process:
             report = evaluation.check_feasibility(evaluation.REFERENCES[reference]())
             if not report.feasible:
                 print(
@@ -215,9 +233,15 @@ def run(config: EvaluateConfig) -> int:
         robots=config.robots,
         duration=config.duration,
         seed=config.seed,
-        progress=lambda cell: print(f"  running {cell}", file=sys.stderr, flush=True),
+        progress=(
+            (lambda cell: print(f"  running {cell}", file=sys.stderr, flush=True))
+            if main_process
+            else None
+        ),
     )
     wall = time.perf_counter() - started
+    if not main_process:
+        return 0
     tables = evaluation.markdown_tables(result)
     if config.baseline is not None:
         tables += "\n" + comparison.ratio_tables(result, config.baseline, named or None)
@@ -227,7 +251,7 @@ def run(config: EvaluateConfig) -> int:
         f"{wall:.1f} s wall (compilation included)."
     )
     if config.json:
-        payload = evaluation.to_json(result)
+        payload = evaluation.to_json(result, per_robot=config.per_robot)
         payload["wall_seconds"] = wall
         if config.baseline is not None:
             payload["ratios"] = {
@@ -258,6 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     config = tyro.cli(EvaluateConfig, args=argv, description=__doc__.split("\n\n")[0])
     use_all_cores()
     try:
+        distributed.join(config.distributed)  # before anything else uses JAX
         return run(config)
     except (ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)

@@ -18,9 +18,16 @@ import sys
 import tyro
 from tyro.constructors import ConstructorRegistry, StructConstructorSpec, StructTypeInfo
 
+from jaxtrack import distributed
 from jaxtrack.rl import CorruptCheckpointError, TD3Config
 from jaxtrack.training import DEFAULT_TD3, TrainConfig, prepare, run_plan
 
+#: Why train.py refuses a multi-process run (docs/RL.md, "Several devices").
+MULTI_PROCESS_MISSING = (
+    "its environments are split over this process's devices only, and its checkpoints, "
+    "resume and progress read the whole training state (environments, replay buffer) "
+    "from them"
+)
 #: TD3 fields that TrainConfig sets itself (--num-envs, --total-steps).
 _OWN_FIELDS = ("num_envs", "total_steps")
 
@@ -55,6 +62,7 @@ def _registry() -> ConstructorRegistry:
 
 def main(argv: list[str] | None = None) -> int:
     try:
+        distributed.single_process_only("train.py", MULTI_PROCESS_MISSING)
         config = tyro.cli(
             TrainConfig, args=argv, description=__doc__.split("\n\n")[0], registry=_registry()
         )

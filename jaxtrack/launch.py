@@ -5,10 +5,12 @@
 
 Every process gets the settings of :mod:`jaxtrack.distributed` in its environment
 (coordinator 127.0.0.1:PORT, a free port unless ``--port``; the process count, its id, the
-timeout and its CPU device count). Process 0's output is streamed as it is; the others'
-standard output is dropped (they print nothing of their own) and their standard error is
-shown with a ``[process i]`` prefix. The launcher waits for all of them, stops the rest
-when one fails or on Ctrl-C, and exits with the first failure's code (0 if none failed).
+timeout and its CPU device count). Process 0's output is streamed as it is (its standard
+error line by line); the others' standard output is dropped (they print nothing of their
+own) and their standard error is shown with a ``[process i]`` prefix. The launcher waits
+for all of them, stops the rest when one fails or on Ctrl-C, and exits with the failed
+process's code (the lowest id's if several failed at once; 130 on Ctrl-C; 0 if none
+failed).
 docs/EVALUATION.md, "Several processes". argparse rather than tyro: everything after
 ``--`` goes to the program unparsed.
 """
@@ -129,25 +131,25 @@ def launch(
     timeout: int = DEFAULT_TIMEOUT,
 ) -> int:
     """Run ``python command...`` as ``processes`` processes of one run; the exit code of
-    the first that fails, else 0."""
+    the process that failed (module docstring), else 0."""
     envs = environments(processes, devices, free_port() if port is None else port, timeout)
     procs: list[subprocess.Popen] = []
     relays: list[threading.Thread] = []
     try:
         for i, env in enumerate(envs):
-            quiet = i > 0
             proc = subprocess.Popen(
                 [sys.executable, *command],
                 env=env,
-                stdout=subprocess.DEVNULL if quiet else None,
-                stderr=subprocess.PIPE if quiet else None,
+                stdout=subprocess.DEVNULL if i else None,
+                stderr=subprocess.PIPE,
             )
             procs.append(proc)
-            if quiet:
-                assert proc.stderr is not None
-                relay = threading.Thread(target=_relay, args=(proc.stderr, f"[process {i}] "))
-                relay.start()
-                relays.append(relay)
+            # every stderr goes through us line by line, so that lines never interleave
+            prefix = f"[process {i}] " if i else ""
+            assert proc.stderr is not None
+            relay = threading.Thread(target=_relay, args=(proc.stderr, prefix), daemon=True)
+            relay.start()
+            relays.append(relay)
         while True:
             codes = [proc.poll() for proc in procs]
             failed = [code for code in codes if code not in (None, 0)]

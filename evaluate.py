@@ -175,13 +175,14 @@ def is_run(name: str) -> bool:
 
 def build_controllers(names: list[str], gains: dict[str, dict]):
     from jaxtrack.controllers import REGISTRY, trained
+    from jaxtrack.robot import RobotParams
 
     built = {}
     for name in names:
         if is_run(name):
             if name in gains:
                 raise ValueError(f"{name} is a trained run; its gains cannot be overridden.")
-            built[name] = trained(name)
+            built[name] = trained(name, RobotParams())  # the robot the sweep simulates
             continue
         try:
             built[name] = REGISTRY[name](**gains.get(name, {}))

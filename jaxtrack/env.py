@@ -35,7 +35,7 @@ from jaxtrack.controllers.policy import decision_observation, held_controller
 from jaxtrack.controllers.structures import Structure
 from jaxtrack.controllers.structures import structure as make_structure
 from jaxtrack.references import Reference, sample, training_reference
-from jaxtrack.robot import RobotParams
+from jaxtrack.robot import RobotParams, validate_robot
 from jaxtrack.rollout import RobotState, control_step, init_robot, random_offsets
 from jaxtrack.tracking import Measurement, ObservationScales, error_rates
 
@@ -109,8 +109,15 @@ class EnvConfig:
     """Observation scales of de (m/s, m/s, rad/s)."""
     integral_clip: float = 1.0
     """Anti-wind-up clip and scale of the error integral (m s, rad s)."""
+    robot: RobotParams = RobotParams()
+    """The simulated robot (Table 1's TurtleBot3 Waffle Pi by default; e.g.
+    --env.robot.mass 2.4 trains for another configuration, which evaluate.py then refuses,
+    as its baselines and cells are the default robot's)."""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.robot, RobotParams):
+            raise ValueError(f"robot must be a RobotParams, got {type(self.robot).__name__}.")
+        validate_robot(self.robot)
         for name in ("decision_interval",):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -187,8 +194,8 @@ class EnvConfig:
         return int(round(self.episode_seconds / self.decision_seconds))
 
     def robot_params(self) -> RobotParams:
-        """The simulated robot (Table 1 defaults)."""
-        return RobotParams()
+        """The simulated robot (``robot``)."""
+        return self.robot
 
     def scales(self) -> ObservationScales:
         """The observation scales of eq. 13."""
@@ -200,12 +207,18 @@ class EnvConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable settings."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in vars(self).items()}
+        d = {k: list(v) if isinstance(v, tuple) else v for k, v in vars(self).items()}
+        d["robot"] = dataclasses.asdict(self.robot)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> EnvConfig:
-        """Inverse of :meth:`to_dict`."""
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        """Inverse of :meth:`to_dict` (a run written before ``robot`` existed has the
+        default robot)."""
+        d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        if "robot" in d:
+            d["robot"] = RobotParams(**d["robot"])
+        return cls(**d)
 
 
 @struct.dataclass

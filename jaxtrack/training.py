@@ -53,6 +53,7 @@ from jaxtrack.evaluation import strict_json
 from jaxtrack.rl import CorruptCheckpointError, TD3Config, Trainer, make_train
 from jaxtrack.rl.checkpoint import Checkpointer
 from jaxtrack.rl.many import ManyTrainer, make_train_many
+from jaxtrack.robot import RobotParams
 
 #: Files of a run directory written by :func:`train` (``train_config.json`` marks a run).
 RUN_FILE = "train_config.json"
@@ -509,9 +510,27 @@ def export_model(run_dir: str | os.PathLike, out: str | os.PathLike) -> Path:
     return target
 
 
-def policy(run_dir: str | os.PathLike) -> Any:
-    """The trained policy of a run as a :class:`~jaxtrack.controllers.base.Controller`."""
+def check_robot(loaded: LoadedRun, robot: RobotParams) -> None:
+    """Refuse (one sentence) a run trained for another robot than ``robot``."""
+    trained_for = loaded.config.env.robot_params()
+    if trained_for != robot:
+        diff = [
+            f"{f.name} {getattr(trained_for, f.name)!r} vs {getattr(robot, f.name)!r}"
+            for f in dataclasses.fields(robot)
+            if getattr(trained_for, f.name) != getattr(robot, f.name)
+        ]
+        raise ValueError(
+            f"{loaded.run_dir} was trained for another robot configuration ({'; '.join(diff)}) "
+            "than the one simulated here; evaluate it on its own robot."
+        )
+
+
+def policy(run_dir: str | os.PathLike, robot: RobotParams | None = None) -> Any:
+    """The trained policy of a run as a :class:`~jaxtrack.controllers.base.Controller`;
+    with ``robot``, refused unless the run was trained for that robot."""
     loaded = load_run(run_dir)
+    if robot is not None:
+        check_robot(loaded, robot)
     controller = policy_from_params(loaded.config, loaded.actor_params)
     return controller
 
@@ -592,9 +611,11 @@ def compare_all(
     robots: int = 256,
     duration: float = 60.0,
     seed: int = 0,
+    robot: RobotParams | None = None,
 ) -> dict[str, list[dict]]:
     """:func:`compare` for several trained controllers (name -> controller) in one sweep:
-    the baselines are simulated once, on the same draws as every trained one."""
+    the baselines are simulated once, on the same draws as every trained one, on ``robot``
+    (default Table 1's)."""
     from jaxtrack.comparison import paired_ratio, per_robot, summary
     from jaxtrack.controllers import REGISTRY
     from jaxtrack.evaluation import sweep
@@ -611,6 +632,7 @@ def compare_all(
         robots=robots,
         duration=duration,
         seed=seed,
+        robot=robot,
     )
 
     cells = {(c.controller, c.reference, c.scenario): c for c in result.cells}
@@ -882,6 +904,7 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult | l
             config.eval_robots,
             config.eval_duration,
             config.eval_seed,
+            config.env.robot_params(),
         )
         final_s = time.perf_counter() - t0
     results = []

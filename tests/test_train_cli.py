@@ -425,3 +425,22 @@ def test_an_exported_model_loads_like_its_run_and_refuses_damage(tiny_run, tmp_p
     (foreign / "train_config.json").write_text(json.dumps(stored))
     with pytest.raises(ValueError, match="does not fit a 'td3' run"):
         training.load_run(foreign)
+
+
+def test_a_run_for_another_robot_is_refused_by_evaluate(tiny_run, tmp_path, capsys):
+    import evaluate
+
+    other = tmp_path / "heavier"
+    shutil.copytree(tiny_run[0], other)
+    stored = json.loads((other / "train_config.json").read_text())
+    assert stored["env"]["robot"]["mass"] == 1.8  # the run records the robot it trained for
+    stored["env"]["robot"]["mass"] = 2.4
+    (other / "train_config.json").write_text(json.dumps(stored))
+    assert training.load_run(other).config.env.robot_params().mass == 2.4
+    args = ["--controllers", str(other), "smc", "--robots", "2", "--duration", "1"]
+    assert evaluate.main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        f"error: {other} was trained for another robot configuration (mass 2.4 vs 1.8) than "
+        "the one simulated here; evaluate it on its own robot."
+    )

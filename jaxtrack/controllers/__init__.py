@@ -13,11 +13,12 @@ from jaxtrack.controllers.pd import pd
 from jaxtrack.controllers.smc import smc
 
 
-def trained(run_dir):
-    """A run of train.py as a :class:`Controller` (:func:`jaxtrack.training.policy`)."""
+def trained(run_dir, robot=None):
+    """A run of train.py as a :class:`Controller` (:func:`jaxtrack.training.policy`; with
+    ``robot``, refused unless the run was trained for it)."""
     from jaxtrack.training import policy as load
 
-    return load(run_dir)
+    return load(run_dir, robot)
 
 
 #: Controllers that ``evaluate.py`` can build by name, with their documented defaults

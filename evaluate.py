@@ -286,7 +286,7 @@ def run(config: EvaluateConfig, argv: list[str] | None = None) -> int:
         plotting.use_file_backend()
         plotting.sweep_figures(result, config.figures)
     if config.report:
-        write_report(config, result, named, controllers, argv or [], started)
+        write_report(config, result, built, named, argv or [], started)
     return 0
 
 
@@ -309,11 +309,13 @@ def paper_names(controllers: list[str]) -> dict[str, str]:
 
 
 def write_report(
-    config: EvaluateConfig, result, named, controllers, argv: list[str], started: float
+    config: EvaluateConfig, result, built: dict, named, argv: list[str], started: float
 ) -> None:
     """``--report``: the floor on the first robots, the figures, then the document (its
     wall time is the whole command's after the import, compilation included)."""
     from jaxtrack import comparison, plotting, report
+
+    controllers = list(built)
 
     floors = []
     if config.floor_robots:
@@ -322,6 +324,15 @@ def write_report(
     figures = report_figures(config.report)
     plotting.use_file_backend()
     written = plotting.sweep_figures(result, figures)
+    hybrids = [c for c, paper in paper_names(controllers).items() if paper == "Hybrid"]
+    if hybrids:  # the gains and weights the first hybrid run chose, per scenario
+        written += report.gain_figures(
+            built[hybrids[0]],
+            result.config["references"][0],
+            result.config["scenarios"],
+            result.config["duration"],
+            figures,
+        )
     text = report.results_markdown(
         result,
         command=" ".join(["python evaluate.py", *(shlex.quote(a) for a in argv)]),

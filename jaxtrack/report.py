@@ -202,10 +202,15 @@ def claims(
         verdict = (
             "holds" if low >= theirs else ("does not hold" if high < theirs else "partly holds")
         )
+        span = (
+            f"{low:+.1f} %"
+            if len(ours) == 1
+            else f"{low:+.1f} to {high:+.1f} % over {len(ours)} hybrid runs"
+        )
+        what = "control effort" if metric == "effort" else metric.upper()
         out.append(
-            f"The hybrid's {metric.upper() if metric != 'effort' else 'control effort'} is "
-            f"{theirs:.1f} % below SMC's on the {reference.replace('_', '-')} (paper, {where}): "
-            f"{verdict} here, {low:+.1f} to {high:+.1f} % over {len(ours)} hybrid run(s) "
+            f"The hybrid's {what} is {theirs:.1f} % below SMC's on the "
+            f"{reference.replace('_', '-')} (paper, {where}): {verdict} here, {span} "
             f"({variant} variant, {scenario})."
         )
     if hybrids:
@@ -247,6 +252,42 @@ def claims(
             f"certified floor on the {f['reference']}."
         )
     return out
+
+
+def gain_figures(
+    controller: Any,
+    reference: str,
+    scenarios: Sequence[str],
+    duration: float,
+    directory: Any,
+    robot: RobotParams | None = None,
+) -> list[Any]:
+    """PNG per scenario of section 5.4 in ``scenarios``: the gains and fusion weights a
+    hybrid ``controller`` chose over time along one rollout of the feasible ``reference``
+    (:func:`jaxtrack.inspection.trace`, :func:`jaxtrack.inspection_plots.gains_over_time`)."""
+    from pathlib import Path
+
+    import matplotlib.pyplot as plt
+
+    from jaxtrack import inspection
+    from jaxtrack.inspection_plots import gains_over_time
+
+    robot = RobotParams() if robot is None else robot
+    path = evaluation.reference_variant(reference, "feasible", robot)
+    table = inspection.scenarios()
+    written = []
+    for name in scenarios:
+        if name not in table:  # the stress cells change the plant, not the draws
+            continue
+        tr = inspection.trace(controller, path, table[name], duration, robots=1, robot=robot)
+        fig = gains_over_time(tr)
+        fig.suptitle(f"hybrid gains and fusion weights, {reference} (feasible), {name}")
+        fig.tight_layout()
+        target = Path(directory) / f"hybrid_gains_{reference}_{name}.png"
+        fig.savefig(target, dpi=90)
+        plt.close(fig)
+        written.append(target)
+    return written
 
 
 def results_markdown(

@@ -105,15 +105,20 @@ def _params(state):
     return (a.actor_params, a.critic_params, a.target_actor_params, a.target_critic_params)
 
 
-def test_leaf_hyperparameters_reproduce_the_old_constants_bitwise(single) -> None:
-    """make_train(config, env) gives the bits of the code before hyper-parameters were leaves."""
-    rows: list[dict] = []
-    state = single.train(
-        jax.random.key(reference.SEED), progress=False, callback=lambda s, r: rows.append(r)
-    )
-    expected = np.load(DATA / "reference_run.npz")
-    got = reference.reference_arrays(state, rows)
-    assert sorted(got) == sorted(expected.files)
+def test_leaf_hyperparameters_reproduce_the_old_constants_bitwise(tmp_path) -> None:
+    """make_train(config, env) gives the bits of the code before hyper-parameters were leaves.
+
+    Both runs hold XLA's CPU code generation to SSE4.2 (reference.PORTABLE_XLA_FLAGS: no FMA,
+    one vector width), so that the stored bits do not depend on the CPU that computed them;
+    without it, the old and the new code agree bitwise on one CPU but a file written on an
+    Intel Xeon differs from a run on an AMD EPYC in the last bits."""
+    out = tmp_path / "new.npz"
+    env = {**os.environ, "XLA_FLAGS": reference.PORTABLE_XLA_FLAGS}
+    env["PYTHONPATH"] = str(DATA.parent.parent.parent)
+    script = DATA / "make_reference_run.py"
+    subprocess.run([sys.executable, str(script), str(out)], env=env, check=True, timeout=600)
+    expected, got = np.load(DATA / "reference_run.npz"), np.load(out)
+    assert sorted(got.files) == sorted(expected.files)
     differing = [
         k for k in expected.files if not np.array_equal(got[k], expected[k], equal_nan=True)
     ]

@@ -3,9 +3,11 @@ hyper-parameters became pytree leaves (commit c99c537), for ``test_rl_many.py``'
 backwards-compatibility check.
 
 Run it with that commit's ``jaxtrack`` first on the path (``git worktree add OLD c99c537``,
-then, from this repository's root)::
+then, from this repository's root), with XLA's CPU code generation held to SSE4.2
+(:data:`PORTABLE_XLA_FLAGS`, so that the bits do not depend on the CPU)::
 
-    PYTHONPATH=OLD python tests/rl/data/make_reference_run.py tests/rl/data/reference_run.npz
+    XLA_FLAGS=--xla_cpu_max_isa=SSE4_2 PYTHONPATH=OLD \
+        python tests/rl/data/make_reference_run.py tests/rl/data/reference_run.npz
 
 It uses only the public API that both versions share (``TD3Config``, ``make_train``,
 ``Pendulum``; ``checkpoint_every`` is for the batch-resume test and does not change the
@@ -35,6 +37,9 @@ CONFIG = dict(
     checkpoint_every=2,
 )
 SEED = 3
+#: XLA flags of the reference run and of the test that reproduces it: no FMA and one vector
+#: width, whatever the CPU's instruction set.
+PORTABLE_XLA_FLAGS = "--xla_cpu_max_isa=SSE4_2"
 
 
 def reference_arrays(state, rows) -> dict[str, np.ndarray]:

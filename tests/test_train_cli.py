@@ -264,17 +264,19 @@ def test_seeds_trains_each_agent_as_its_own_run(tiny_run, seeds_run, tmp_path, c
         assert f"run: {group / f'seed-{s}'}" in stdout and f"td3-seed{s}/smc ratio" in stdout
     with pytest.raises(ValueError, match="holds 2 runs trained together .* e.g. .*seed-0"):
         training.load_run(group)
-    # a finished group resumes to the same agents (no chunk left to run)
+    # the group's own directory is what --resume and --overwrite check (the batch resume
+    # itself is tests/rl/test_rl_many.py's); nothing is written by a refused command
     copy = tmp_path / "group"
     shutil.copytree(group, copy)
+    before = fingerprint(copy)
     args = [*TINY, "--seeds", "2", "--batching", "loop", "--no-final-evaluation"]
-    assert train.main([*args, "--out", str(copy), "--resume"]) == 0, capsys.readouterr().err
-    chex.assert_trees_all_equal(
-        training.load_run(copy / "seed-1").actor_params, second.actor_params
-    )
     fails([*args, "--seeds", "3", "--out", str(copy), "--resume"], "seeds: 2 vs 3", capsys)
     fails([*args, "--out", str(copy)], "already holds a training run; pass --resume", capsys)
     fails([*TINY, "--out", str(copy), "--resume"], "holds no training run (no train_config", capsys)
+    assert fingerprint(copy) == before
+    stored = training.TrainConfig.from_dict(json.loads((copy / "train_group.json").read_text()))
+    plan = training.prepare(dataclasses.replace(stored, out=copy, resume=True))
+    assert plan.trainer.num_agents == 2 and plan.run_dir == copy  # every agent's checkpoint fits
 
 
 def test_seeds_that_the_devices_do_not_divide_are_refused(env_vars, tmp_path):

@@ -227,7 +227,8 @@ def claims(
         out.append(
             "The hybrid has the lowest RMSE of all controllers in every scenario (paper, "
             f"section 5): the lowest mean RMSE in {sum(best.values())} of {len(cells)} "
-            f"{variant} cells here, counting the {len(hybrids)} hybrid run(s) together."
+            f"{variant} cells here"
+            + (f", counting the {len(hybrids)} hybrid runs together." if len(hybrids) > 1 else ".")
         )
     nominal = [
         f
@@ -240,16 +241,19 @@ def claims(
         if not ratios:
             continue
         best_name = min(ratios, key=ratios.get)
-        room = 100 * (1 - 1 / ratios[best_name])
+        entry = f["ratio"][best_name]
+        room = 100 * (1 - 1 / entry["mean"])
+        claimed = [
+            paper_claim(r, m, t, c)
+            for r, m, t, c, _ in CLAIMS
+            if (r, m) == (f["reference"], "rmse")
+        ]
+        versus = f"; the paper claims {claimed[0]:.1f} % over SMC" if claimed else ""
         out.append(
-            f"No controller can be more than {room:.1f} % better in RMSE than the best fixed-gain "
-            f"baseline ({best_name}) on the {f['reference'].replace('_', '-')} ({variant}, "
-            f"{scenario}): it is {ratios[best_name]:.3f}x the certified floor on the floor's "
-            f"{f['robots']} robots, so the paper's 20 % improvements over SMC cannot be reached "
-            "against it."
-            if room < 20
-            else f"The best fixed-gain baseline ({best_name}) is {ratios[best_name]:.3f}x the "
-            f"certified floor on the {f['reference']}."
+            f"The best fixed-gain baseline on the {f['reference'].replace('_', '-')} ({variant}, "
+            f"{scenario}), {best_name}, is {comparison.ratio_text(entry)} times the certified "
+            f"floor on the floor's {f['robots']} robots (paired mean [95 % CI]): on them no "
+            f"controller can beat it by more than {room:.1f} % in RMSE on average{versus}."
         )
     return out
 

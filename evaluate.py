@@ -324,7 +324,8 @@ def write_report(
     figures = report_figures(config.report)
     plotting.use_file_backend()
     written = plotting.sweep_figures(result, figures)
-    hybrids = [c for c, paper in paper_names(controllers).items() if paper == "Hybrid"]
+    names = paper_names(controllers)
+    hybrids = [c for c, paper in names.items() if paper == "Hybrid"]
     if hybrids:  # the gains and weights the first hybrid run chose, per scenario
         written += report.gain_figures(
             built[hybrids[0]],
@@ -336,7 +337,7 @@ def write_report(
     text = report.results_markdown(
         result,
         command=" ".join(["python evaluate.py", *(shlex.quote(a) for a in argv)]),
-        paper_names=paper_names(controllers),
+        paper_names=names,
         baseline=config.baseline or comparison.BEST,
         pool=named or None,
         floors=floors,

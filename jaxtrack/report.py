@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -269,8 +270,6 @@ def gain_figures(
     """PNG per scenario of section 5.4 in ``scenarios``: the gains and fusion weights a
     hybrid ``controller`` chose over time along one rollout of the feasible ``reference``
     (:func:`jaxtrack.inspection.trace`, :func:`jaxtrack.inspection_plots.gains_over_time`)."""
-    from pathlib import Path
-
     import matplotlib.pyplot as plt
 
     from jaxtrack import inspection

@@ -5,7 +5,10 @@ skipped) refers to a path outside the repository: a design brief, a sibling fold
 machine it was written on, a home directory, or a Markdown link that climbs out of the
 checkout. Every relative Markdown link points to a file (and heading) that exists, and
 every citation of a docs/DESIGN.md section names a section that exists (the citation
-style is described at the top of docs/DESIGN.md).
+style is described at the top of docs/DESIGN.md). No test compares against
+floating-point results stored in the repository: such bits depend on the CPU (FMA, vector
+width) and the installed versions, so a test computes both sides of a comparison in its own
+process, and ``tests/`` tracks no array or pickle files.
 
 The patterns below are written so that this file does not match them itself.
 """
@@ -159,8 +162,31 @@ def link_problems(markdown: str, source: Path, root: Path) -> list[str]:
 # --------------------------------------------------------------------------------------
 
 
-def _tracked_text_files() -> dict[str, str]:
-    """``{path: text}`` of every tracked file that is text (binary files are skipped)."""
+#: Suffixes of files that store computed arrays (NumPy, pickles, msgpack, HDF5, tensors).
+STORED_ARRAY_SUFFIXES = (
+    ".npy",
+    ".npz",
+    ".pkl",
+    ".pickle",
+    ".msgpack",
+    ".h5",
+    ".hdf5",
+    ".safetensors",
+    ".pt",
+)
+
+
+def stored_results_under_tests(names: list[str]) -> list[str]:
+    """The tracked files under ``tests/`` that store computed arrays (module docstring)."""
+    return [
+        name
+        for name in names
+        if name.startswith("tests/") and name.lower().endswith(STORED_ARRAY_SUFFIXES)
+    ]
+
+
+def _tracked_names() -> list[str]:
+    """Every tracked file's path, relative to the repository root."""
     try:
         listing = subprocess.run(
             ["git", "-C", str(ROOT), "ls-files", "-z"],
@@ -170,8 +196,13 @@ def _tracked_text_files() -> dict[str, str]:
         ).stdout
     except (OSError, subprocess.CalledProcessError) as error:
         pytest.skip(f"not a git checkout, so there is no list of tracked files ({error}).")
+    return sorted(filter(None, listing.decode("utf-8").split("\0")))
+
+
+def _tracked_text_files() -> dict[str, str]:
+    """``{path: text}`` of every tracked file that is text (binary files are skipped)."""
     texts = {}
-    for name in sorted(filter(None, listing.decode("utf-8").split("\0"))):
+    for name in _tracked_names():
         path = ROOT / name
         if not path.is_file():
             continue  # deleted in the working tree, not yet committed
@@ -218,6 +249,16 @@ def test_no_tracked_file_refers_to_a_path_outside_the_repository(tracked):
     assert not found, (
         f"{len(details)} references outside the repository in {len(found)} files:\n"
         + "\n".join(summary + [""] + details)
+    )
+
+
+def test_no_test_compares_against_stored_floating_point_results():
+    stored = [
+        name for name in stored_results_under_tests(_tracked_names()) if (ROOT / name).exists()
+    ]
+    assert stored == [], (
+        "tests/ tracks stored computed arrays; compute both sides of the comparison in the "
+        f"test instead (module docstring): {stored}"
     )
 
 
@@ -299,6 +340,19 @@ def test_each_kind_of_outside_reference_is_caught():
         assert outside_references(line), line
     fine = "cite docs/DESIGN.md and eq. 31; SPECIAL cases; /homework/; a/home/b; 5 ~ 6"
     assert outside_references(fine) == []
+
+
+def test_stored_result_files_under_tests_are_caught():
+    names = [
+        "tests/rl/data/reference_run.npz",
+        "tests/data/weights.MSGPACK",
+        "tests/golden/trajectory.npy",
+        "tests/x/state.pkl",
+        "models/hybrid-seed0/actor.msgpack",  # shipped models are not test data
+        "tests/rl/test_rl_many.py",
+        "docs/results/sweep_1024.md",
+    ]
+    assert stored_results_under_tests(names) == names[:4]
 
 
 def test_broken_and_escaping_markdown_links_are_caught(tmp_path):

@@ -6,7 +6,6 @@ shared by the tests (compilation dominates their time).
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import shutil
@@ -14,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,16 +23,25 @@ from jaxtrack.rl import Pendulum, TD3Config, evaluate, make_train
 from jaxtrack.rl.hyperparams import TD3Hyperparams, hyperparams_batch
 from jaxtrack.rl.many import make_train_many
 
-DATA = Path(__file__).parent / "data"
-_spec = importlib.util.spec_from_file_location("make_reference_run", DATA / "make_reference_run.py")
-reference = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(reference)
-
-CONFIG = TD3Config(**reference.CONFIG)
+#: The tiny pendulum run of these tests (a few seconds per compiled program).
+BASE = dict(
+    num_envs=2,
+    total_steps=400,
+    batch_size=32,
+    buffer_size=500,
+    learning_starts=100,
+    hidden_sizes=(16, 16),
+    steps_per_chunk=50,
+    actor_lr=1e-3,
+    tau=0.01,
+    checkpoint_every=2,
+)
+SEED = 3
+CONFIG = TD3Config(**BASE)
 K = 3
 ACTOR_LR = [CONFIG.actor_lr, 3e-4, 3e-3]
 TAU = [CONFIG.tau, 0.005, 0.02]
-TORQUE = [2.0, 1.5, 2.5]  # agent 0: the reference run's defaults
+TORQUE = [2.0, 1.5, 2.5]  # agent 0: Pendulum's defaults
 SPEED_COST = [0.1, 0.2, 0.05]
 # Tolerance of a vmapped agent against its own single run: the critic's weight gradients
 # are contractions over the mini-batch that XLA's CPU backend lowers, with the agent axis,
@@ -47,7 +56,7 @@ def _envs() -> list[Pendulum]:
 
 
 def _keys() -> jax.Array:
-    first = jax.random.key_data(jax.random.key(reference.SEED))
+    first = jax.random.key_data(jax.random.key(SEED))
     rest = jax.random.key_data(jax.random.split(jax.random.key(11), K - 1))
     return jnp.concatenate([first[None], rest])
 
@@ -105,29 +114,55 @@ def _params(state):
     return (a.actor_params, a.critic_params, a.target_actor_params, a.target_critic_params)
 
 
-def test_leaf_hyperparameters_reproduce_the_old_constants_bitwise(tmp_path) -> None:
-    """make_train(config, env) gives the bits of the code before hyper-parameters were leaves.
+def _constant_chunk(trainer, hyperparams: TD3Hyperparams):
+    """The trainer's chunk with ``hyperparams`` closed over as compile-time constants.
 
-    Both runs hold XLA's CPU code generation to SSE4.2 (reference.PORTABLE_XLA_FLAGS: no FMA,
-    one vector width), so that the stored bits do not depend on the CPU that computed them;
-    without it, the old and the new code agree bitwise on one CPU but a file written on an
-    Intel Xeon differs from a run on an AMD EPYC in the last bits."""
-    out = tmp_path / "new.npz"
-    env = {**os.environ, "XLA_FLAGS": reference.PORTABLE_XLA_FLAGS}
-    env["PYTHONPATH"] = str(DATA.parent.parent.parent)
-    script = DATA / "make_reference_run.py"
-    subprocess.run([sys.executable, str(script), str(out)], env=env, check=True, timeout=600)
-    expected, got = np.load(DATA / "reference_run.npz"), np.load(out)
-    assert sorted(got.files) == sorted(expected.files)
-    differing = [
-        k for k in expected.files if not np.array_equal(got[k], expected[k], equal_nan=True)
-    ]
-    assert differing == []
+    This is the program of a TD3 whose settings are Python constants of the code (as they
+    were before they became leaves): XLA sees their values and may fold them."""
+    constants = jax.tree_util.tree_map(np.asarray, hyperparams)
+
+    def chunk(ts):
+        traced = ts.agent.hyperparams
+        out, metrics = trainer._run_chunk(ts.replace(agent=ts.agent.replace(hyperparams=constants)))
+        return out.replace(agent=out.agent.replace(hyperparams=traced)), metrics
+
+    return jax.jit(chunk)
+
+
+def _run_chunks(chunk, state, count: int):
+    rows = []
+    for _ in range(count):
+        state, metrics = chunk(state)
+        rows.append(metrics)
+    return state, rows
+
+
+def test_leaf_hyperparameters_give_the_bits_of_compile_time_constants(single) -> None:
+    """The leaf path (settings carried in the state) equals the constant path (the same
+    settings folded into the program) bitwise, both computed here, in one process.
+
+    Both sides run on this machine with this JAX, so the check does not depend on the CPU
+    or the installed versions (no stored bits)."""
+    chunks = CONFIG.total_steps // (CONFIG.num_envs * CONFIG.steps_per_chunk)
+    hp = TD3Hyperparams.from_config(CONFIG)
+    start = single.init(jax.random.key(SEED))
+    leaf_state, leaf_rows = _run_chunks(single.run_chunk, start, chunks)
+    constant = _constant_chunk(single, hp)
+    template = jax.eval_shape(single._init, jax.random.key(0))
+    # the constant program really holds the values: it is not the leaf program
+    assert constant.lower(template).as_text() != single.run_chunk.lower(template).as_text()
+    const_state, const_rows = _run_chunks(constant, start, chunks)
+    assert int(leaf_state.agent.critic_updates) > 100
+    chex.assert_trees_all_equal(leaf_state, const_state)
+    chex.assert_trees_all_equal(leaf_rows, const_rows)
+    # and the comparison can fail: another constant tau gives other bits
+    other, _ = _run_chunks(_constant_chunk(single, hp.replace(tau=jnp.float32(0.02))), start, 4)
+    assert _rel_err(other.agent.target_critic_params, leaf_state.agent.target_critic_params) > 0
 
 
 def test_configs_differing_in_hyperparameters_compile_to_one_program() -> None:
     """The chunk reads the searchable values from the state only, so its program is the same."""
-    other = TD3Config(**{**reference.CONFIG, "actor_lr": 5e-5, "tau": 0.3, "gamma": 0.5})
+    other = TD3Config(**{**BASE, "actor_lr": 5e-5, "tau": 0.3, "gamma": 0.5})
     texts = []
     for cfg in (CONFIG, other):
         trainer = make_train(cfg, Pendulum(max_torque=0.5))
@@ -135,7 +170,7 @@ def test_configs_differing_in_hyperparameters_compile_to_one_program() -> None:
         texts.append(jax.jit(trainer._run_chunk).lower(template).as_text())
     assert texts[0] == texts[1]
     # a static field does change it
-    sized = make_train(TD3Config(**{**reference.CONFIG, "batch_size": 16}), Pendulum())
+    sized = make_train(TD3Config(**{**BASE, "batch_size": 16}), Pendulum())
     template = jax.eval_shape(sized._init, jax.random.key(0))
     assert jax.jit(sized._run_chunk).lower(template).as_text() != texts[0]
 

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxtrack.metrics import mean_ci
+from jaxtrack.metrics import mean_ci, student_t_quantile
 
 #: ``--baseline`` value that compares each controller with the best OTHER controller of
 #: every cell (lowest mean RMSE over the robots none of them lost).
@@ -50,6 +50,101 @@ def paired_ratio(numerator: np.ndarray, denominator: np.ndarray) -> dict[str, fl
         )
     with np.errstate(divide="ignore", invalid="ignore"):
         return summary(numerator / denominator)
+
+
+def ratio_of_means(
+    numerator: np.ndarray, denominator: np.ndarray, level: float = 0.95
+) -> dict[str, float]:
+    """``mean(numerator) / mean(denominator)`` over the robots where both are finite (the
+    paper's statistic: its improvements are ratios of mean RMSE), with a paired
+    delta-method interval: the ratio's variance is ``var(numerator - R denominator) /
+    (n mean(denominator)^2)``, so a robot's two values are compared on the same draw.
+
+    Returns ``{"ratio", "low", "high", "n", "robots"}`` (``low`` and ``high`` NaN with
+    fewer than two robots)."""
+    numerator = np.asarray(numerator, np.float64)
+    denominator = np.asarray(denominator, np.float64)
+    if numerator.shape != denominator.shape:
+        raise ValueError(
+            f"paired values must have one entry per robot each, got {numerator.shape} "
+            f"and {denominator.shape}."
+        )
+    both = np.isfinite(numerator) & np.isfinite(denominator)
+    a, b = numerator[both], denominator[both]
+    n = int(a.size)
+    out = {"ratio": math.nan, "low": math.nan, "high": math.nan, "n": n}
+    out["robots"] = int(numerator.size)
+    if n == 0 or b.mean() <= 0:
+        return out
+    ratio = float(a.mean() / b.mean())
+    out["ratio"] = ratio
+    if n > 1:
+        spread = float(np.std(a - ratio * b, ddof=1)) / (math.sqrt(n) * float(b.mean()))
+        half = student_t_quantile(0.5 + level / 2, n - 1) * spread
+        out["low"], out["high"] = ratio - half, ratio + half
+    return out
+
+
+#: Words of :func:`verdict`, by where a ratio's interval lies relative to 1.
+VERDICTS = ("better than", "no different from", "worse than")
+#: The same verdicts in one or two words, for table cells.
+SHORT_VERDICTS = dict(zip(VERDICTS, ("better", "no different", "worse"), strict=True))
+
+
+def verdict_of(entry: dict[str, float]) -> str:
+    """One of :data:`VERDICTS` for a :func:`ratio_of_means` of an error (lower is better):
+    better when the whole interval is below 1, worse when it is above, else no different."""
+    if entry["high"] < 1.0:
+        return VERDICTS[0]
+    if entry["low"] > 1.0:
+        return VERDICTS[2]
+    return VERDICTS[1]
+
+
+def best_baseline(values: dict[str, np.ndarray], candidates: Sequence[str]) -> str | None:
+    """The candidate with the lowest mean of its finite ``values`` (the statistic of
+    :func:`ratio_of_means`), or None when none has a finite mean."""
+    means = {}
+    for c in candidates:
+        v = np.asarray(values[c], np.float64)
+        v = v[np.isfinite(v)]
+        if v.size:
+            means[c] = float(v.mean())
+    return min(means, key=means.get) if means else None
+
+
+def verdict(name: str, cells: Sequence[tuple[str, str, dict[str, float]]]) -> str:
+    """One sentence: how ``name`` compares with the best baseline of each cell.
+
+    ``cells`` holds ``(cell label, best baseline, ratio_of_means entry)`` per cell; the
+    sentence counts the cells where ``name`` is better, no different or worse (95 %
+    interval of the ratio of mean RMSE below, across or above 1) and gives each ratio."""
+    if not cells:
+        return f"{name}: no cell to compare."
+    words = [verdict_of(entry) for _, _, entry in cells]
+    parts = [f"{label} {interval_text(entry)} vs {against}" for label, against, entry in cells]
+    n = len(cells)
+    if len(set(words)) == 1:
+        where = f"in all {n} cells" if n > 1 else "in its cell"
+        lead = f"{words[0]} the best fixed-gain baseline {where}"
+    else:
+        tally = ", ".join(
+            f"{SHORT_VERDICTS[w]} in {words.count(w)}" for w in VERDICTS if w in words
+        )
+        lead = f"mixed against the best fixed-gain baseline, {tally} of {n} cells"
+    return (
+        f"Verdict: {name} is {lead} (ratio of mean RMSE with its 95 % CI; below 1 means a "
+        "lower error than the baseline): " + "; ".join(parts) + "."
+    )
+
+
+def interval_text(entry: dict[str, float]) -> str:
+    """``ratio [low, high]`` of a :func:`ratio_of_means` (``n/a`` without robots)."""
+    if not math.isfinite(entry["ratio"]):
+        return "n/a"
+    if not math.isfinite(entry["low"]):
+        return f"{entry['ratio']:.3f}"
+    return f"{entry['ratio']:.3f} [{entry['low']:.3f}, {entry['high']:.3f}]"
 
 
 def improvement(baseline: float, value: float) -> float:

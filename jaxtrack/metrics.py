@@ -21,6 +21,7 @@ over each sample, so for the control effort this is exact). Sums are compensated
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Mapping
 from functools import partial
@@ -330,9 +331,11 @@ def select(per_robot: Mapping[str, Array], names: Any) -> dict[str, Array]:
     return {**{name: per_robot[name] for name in names}, "diverged": per_robot["diverged"]}
 
 
+@functools.lru_cache(maxsize=1024)
 def student_t_quantile(p: float, dof: int) -> float:
     """Quantile of Student's t (bisection on the CDF via the regularised incomplete
-    beta function); ``dof`` >= 1."""
+    beta function); ``dof`` >= 1. Cached: a sweep asks for the same few quantiles for
+    every metric of every cell, and each costs 80 evaluations of the CDF."""
 
     def cdf(t: float) -> float:
         x = dof / (dof + t * t)

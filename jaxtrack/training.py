@@ -37,6 +37,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import tempfile
 import time
 import zlib
@@ -616,7 +617,7 @@ def compare_all(
     """:func:`compare` for several trained controllers (name -> controller) in one sweep:
     the baselines are simulated once, on the same draws as every trained one, on ``robot``
     (default Table 1's)."""
-    from jaxtrack.comparison import paired_ratio, per_robot, summary
+    from jaxtrack.comparison import best_baseline, paired_ratio, per_robot, ratio_of_means, summary
     from jaxtrack.controllers import REGISTRY
     from jaxtrack.evaluation import sweep
 
@@ -648,34 +649,70 @@ def compare_all(
                     "rmse": {name: summary(ours)},
                     "ratio": {},
                 }
+                theirs = {b: per_robot(cells[(b, reference, scenario)]) for b in baselines}
+                row["ratio_of_means"] = {}
                 for b in baselines:
-                    theirs = per_robot(cells[(b, reference, scenario)])
-                    row["rmse"][b] = summary(theirs)
-                    row["ratio"][b] = paired_ratio(ours, theirs)
-                means = {b: row["rmse"][b]["mean"] for b in baselines}
-                row["best_baseline"] = min(means, key=means.get) if means else None
+                    row["rmse"][b] = summary(theirs[b])
+                    row["ratio"][b] = paired_ratio(ours, theirs[b])
+                    row["ratio_of_means"][b] = ratio_of_means(ours, theirs[b])
+                # the lowest mean RMSE: the statistic of the verdict's ratio of means
+                row["best_baseline"] = best_baseline(theirs, baselines)
                 rows.append(row)
     return out
 
 
+def comparison_verdict(rows: list[dict], name: str) -> str:
+    """One sentence: ``name`` against the best baseline of each cell of :func:`compare`'s
+    rows, by the ratio of mean RMSE and its 95 % CI (:func:`jaxtrack.comparison.verdict`)."""
+    from jaxtrack.comparison import verdict
+
+    cells = [
+        (
+            f"{r['reference']}/{r['scenario']}",
+            r["best_baseline"],
+            r["ratio_of_means"][r["best_baseline"]],
+        )
+        for r in rows
+        if r.get("best_baseline") is not None
+    ]
+    return verdict(name, cells)
+
+
 def comparison_table(rows: list[dict], name: str) -> str:
-    """The comparison as Markdown: RMSE (mm) per controller, ratios with 95 % CI."""
-    from jaxtrack.comparison import ratio_text
+    """The comparison as Markdown, one row per cell: the RMSE (mm) of ``name`` and of the
+    best baseline of the cell (lowest mean RMSE), their ratio of mean RMSE with its 95 % CI
+    (the verdict's statistic) and, beside it, the mean per-robot ratio. Every baseline's
+    numbers are in ``summary.json``."""
+    from jaxtrack.comparison import SHORT_VERDICTS, interval_text, ratio_text, verdict_of
 
     if not rows:
         return ""
-    baselines = list(rows[0]["ratio"])
-    head = ["cell", f"{name} RMSE (mm)"] + [f"{b} RMSE (mm)" for b in baselines]
-    head += [f"{name}/{b} ratio [95 % CI]" for b in baselines]
+    head = [
+        "cell",
+        f"{name} RMSE (mm)",
+        "best baseline RMSE (mm)",
+        "ratio of mean RMSE [95 % CI]",
+        "mean per-robot ratio [95 % CI]",
+        "verdict",
+    ]
     lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
 
     def mm(e: dict) -> str:
         return "n/a" if not math.isfinite(e["mean"]) else f"{1000 * e['mean']:.2f}"
 
     for r in rows:
-        cells = [f"{r['reference']} feasible / {r['scenario']}", mm(r["rmse"][name])]
-        cells += [mm(r["rmse"][b]) for b in baselines]
-        cells += [ratio_text(r["ratio"][b]) for b in baselines]
+        best = r.get("best_baseline")
+        cells = [f"{r['reference']} / {r['scenario']}", mm(r["rmse"][name])]
+        if best is None:
+            cells += ["n/a"] * 4
+        else:
+            entry = r["ratio_of_means"][best]
+            cells += [
+                f"{mm(r['rmse'][best])} ({best})",
+                interval_text(entry),
+                ratio_text(r["ratio"][best]),
+                SHORT_VERDICTS[verdict_of(entry)],
+            ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -850,7 +887,24 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult | l
     # the structure's zero action (its fixed-gain controller), the start the agent must beat
     shapes = _template(plan.single, 0).agent.actor_params
     zero_actor = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+    def status(message: str) -> None:  # what the program is doing, while nothing else shows
+        if config.progress:
+            print(message, file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    status(
+        f"validating the zero action ({config.controller}'s fixed gains, the start the agent "
+        f"must beat) on {config.validation_references} references x "
+        f"{config.validation_duration:g} s (this compiles the validation rollout)..."
+    )
     zero_action = plan.validate(zero_actor)
+    status(
+        f"zero action: validation RMSE {1000 * zero_action['val_rmse']:.2f} mm "
+        f"({time.perf_counter() - t0:.0f} s); training "
+        + ("1 agent" if config.seeds == 1 else f"{config.seeds} agents")
+        + ", the first chunk compiles the training program"
+    )
 
     first_chunk: list[int] = []
 
@@ -898,6 +952,13 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult | l
     final_s = 0.0
     if config.final_evaluation:
         t0 = time.perf_counter()
+        cells = len(COMPARISON_REFERENCES) * len(COMPARISON_SCENARIOS)
+        status(
+            f"final comparison: {len(names)} trained + {len(config.baselines)} baseline "
+            f"controllers x {cells} cells x {config.eval_robots} robots x "
+            f"{config.eval_duration:g} s (this compiles and simulates every controller; "
+            "minutes at the default size)..."
+        )
         comparisons = compare_all(
             {n: policy_from_params(config, p) for n, p in zip(names, actors, strict=True)},
             config.baselines,
@@ -907,6 +968,7 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult | l
             config.env.robot_params(),
         )
         final_s = time.perf_counter() - t0
+        status(f"final comparison done in {final_s:.0f} s")
     results = []
     for agent, name, actor_params in zip(agents, names, actors, strict=True):
         agent_run = agent.run_dir
@@ -943,12 +1005,15 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult | l
             summary["timings"]["final_evaluation_s"] = final_s
             summary["comparison"] = comparisons[name]
             log(
-                f"\n{name} against the tuned baselines: feasible references, "
-                f"{config.eval_robots} robots x {config.eval_duration:g} s per cell, paired "
-                f"draws (seed {config.eval_seed}); ratio = per-robot RMSE ratio, mean "
-                "[95 % CI]:\n"
+                f"\n{name} against the best of the tuned baselines "
+                f"({', '.join(config.baselines)}) in each cell: feasible references, "
+                f"{config.eval_robots} robots x {config.eval_duration:g} s per cell, the same "
+                f"robots for every controller (seed {config.eval_seed}). A ratio below 1 means "
+                f"{name} tracks with a lower RMSE than the baseline:\n"
             )
             log(comparison_table(comparisons[name], name))
+            summary["verdict"] = comparison_verdict(comparisons[name], name)
+            log("\n" + summary["verdict"])
         write_json_atomic(agent_run / SUMMARY_FILE, strict_json(summary))
         log(
             f"\nrun: {agent_run}\nsummary: {agent_run / SUMMARY_FILE}\n"

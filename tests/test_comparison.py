@@ -83,3 +83,55 @@ def test_baseline_must_be_evaluated() -> None:
         comparison.check_baseline("x", ["a", "b"])
     comparison.check_baseline(None, ["a"])
     comparison.check_baseline("a", ["a", "b"])
+
+
+def test_ratio_of_means_by_hand_and_lost_robots() -> None:
+    a, b = np.array([1.0, 2.0, 3.0, np.nan]), np.array([1.0, 1.0, 2.0, 5.0])
+    out = comparison.ratio_of_means(a, b)
+    r = 2.0 / (4.0 / 3.0)  # means over the three robots both kept
+    d = a[:3] - r * b[:3]
+    half = 4.302653 * np.std(d, ddof=1) / (math.sqrt(3) * (4.0 / 3.0))
+    assert out["ratio"] == pytest.approx(r)
+    assert (out["low"], out["high"]) == pytest.approx((r - half, r + half), rel=1e-6)
+    assert (out["n"], out["robots"]) == (3, 4)
+
+
+def test_ratio_of_means_interval_covers_the_true_ratio() -> None:
+    """95 % intervals over 500 simulated paired samples of 64 skewed robots cover the true
+    ratio of means (0.9 by construction) in at least 93 % of them, and are not so wide that
+    they cover it always (an unpaired variance would)."""
+    rng = np.random.default_rng(7)
+    true, covered = 0.9, 0
+    for _ in range(500):
+        baseline = rng.lognormal(np.log(0.03), 0.5, 64)  # skewed, like per-robot RMSE
+        # paired: the same robot's difficulty, a mean-one multiplicative noise of its own
+        noise = rng.lognormal(-0.5 * 0.2**2, 0.2, 64)
+        entry = comparison.ratio_of_means(true * baseline * noise, baseline)
+        covered += entry["low"] <= true <= entry["high"]
+    assert 0.93 * 500 <= covered <= 0.98 * 500, covered
+
+
+def test_the_verdict_follows_the_interval() -> None:
+    def entry(low: float, high: float) -> dict:
+        return {"ratio": (low + high) / 2, "low": low, "high": high, "n": 8, "robots": 8}
+
+    better, same, worse = entry(0.90, 0.98), entry(0.97, 1.02), entry(1.01, 1.2)
+    assert [comparison.verdict_of(e) for e in (better, same, worse)] == list(comparison.VERDICTS)
+    one = comparison.verdict("hybrid", [("circle/nominal", "smc", same)])
+    assert one.startswith("Verdict: hybrid is no different from the best fixed-gain baseline")
+    assert "circle/nominal 0.995 [0.970, 1.020] vs smc" in one
+    mixed = comparison.verdict(
+        "hybrid", [("a", "smc", better), ("b", "lqr", worse), ("c", "smc", worse)]
+    )
+    assert "mixed against the best fixed-gain baseline, better in 1, worse in 2 of 3 cells" in mixed
+    assert comparison.verdict("x", [("a", "smc", worse)] * 2).startswith(
+        "Verdict: x is worse than the best fixed-gain baseline in all 2 cells"
+    )
+
+
+def test_best_baseline_is_the_lowest_mean_the_ratio_of_means_uses() -> None:
+    # per robot, b beats a on 3 of 4 robots, but a has the lower MEAN: a is the best by the
+    # statistic of the ratio of means
+    values = {"a": np.array([0.02, 0.02, 0.02, 0.02]), "b": np.array([0.01, 0.01, 0.01, 0.06])}
+    assert comparison.best_baseline(values, ["a", "b"]) == "a"
+    assert comparison.best_baseline({"a": np.array([np.nan])}, ["a"]) is None

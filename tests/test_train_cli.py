@@ -130,7 +130,15 @@ def test_tiny_run_writes_the_run_directory(tiny_run):
     for cell in summary["comparison"]:
         assert set(cell["rmse"]) == {"td3", "smc"} and set(cell["ratio"]) == {"smc"}
         assert cell["ratio"]["smc"]["n"] == 2
-    assert "td3/smc ratio [95 % CI]" in stdout
+        entry = cell["ratio_of_means"]["smc"]
+        assert entry["n"] == 2 and entry["ratio"] == pytest.approx(
+            cell["rmse"]["td3"]["mean"] / cell["rmse"]["smc"]["mean"], rel=1e-9
+        )
+        assert cell["best_baseline"] == "smc"
+    assert "ratio of mean RMSE [95 % CI]" in stdout and "A ratio below 1 means" in stdout
+    # the last line before where the run is: one sentence of verdict, also in summary.json
+    assert summary["verdict"].startswith("Verdict: td3 is ")
+    assert summary["verdict"] in stdout.splitlines()
     assert f"run: {run}" in stdout and f"summary: {run / 'summary.json'}" in stdout
 
 

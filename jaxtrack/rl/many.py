@@ -25,7 +25,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
-from tqdm.auto import tqdm
 
 from jaxtrack.rl.checkpoint import Checkpointer
 from jaxtrack.rl.config import TD3Config
@@ -39,6 +38,7 @@ from jaxtrack.rl.train import (
     _rewrite_metrics,
     check_resumed_env,
     metrics_row,
+    progress_bar,
 )
 
 AXIS = "agents"
@@ -272,12 +272,8 @@ class ManyTrainer:
                     Path(run_dir), names, state, hp, resume, ckpts, fields
                 )
             per_agent = cfg.steps_per_chunk * cfg.num_envs
-            bar = tqdm(
-                total=cfg.num_chunks * per_agent * self.num_agents,
-                initial=start_chunk * per_agent * self.num_agents,
-                unit="step",
-                disable=not progress,
-                dynamic_ncols=True,
+            bar = progress_bar(
+                cfg, self.num_agents, start_chunk, progress, run_dir if resume else None
             )
             t0 = time.perf_counter()
             try:
@@ -311,6 +307,8 @@ class ManyTrainer:
                     if ckpts and ((chunk + 1) % cfg.checkpoint_every == 0 or last):
                         for i, ckpt in enumerate(ckpts):
                             ckpt.save(chunk + 1, self.agent_state(state, i))
+                    if chunk == start_chunk:
+                        bar.set_description("training", refresh=False)
                     bar.update(per_agent * self.num_agents)
                     returns = np.array([r["mean_episode_return"] for r in rows])
                     if not np.all(np.isnan(returns)):

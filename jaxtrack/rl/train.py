@@ -15,6 +15,7 @@ import csv
 import json
 import math
 import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -354,13 +355,7 @@ class Trainer:
             wall_offset = _rewrite_metrics(metrics_path, start_chunk, fields)
             (run / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
 
-        bar = tqdm(
-            total=cfg.num_chunks * cfg.steps_per_chunk * cfg.num_envs,
-            initial=start_chunk * cfg.steps_per_chunk * cfg.num_envs,
-            unit="step",
-            disable=not progress,
-            dynamic_ncols=True,
-        )
+        bar = progress_bar(cfg, 1, start_chunk, progress, run_dir if resume else None)
         t0 = time.perf_counter()
         shown_return = "n/a"  # the newest chunk in which an episode ended
         try:
@@ -377,6 +372,8 @@ class Trainer:
                 last = chunk + 1 == cfg.num_chunks
                 if ckpt is not None and ((chunk + 1) % cfg.checkpoint_every == 0 or last):
                     ckpt.save(chunk + 1, state)
+                if chunk == start_chunk:
+                    bar.set_description("training", refresh=False)
                 bar.update(cfg.steps_per_chunk * cfg.num_envs)
                 ret = row["mean_episode_return"]
                 shown_return = shown_return if math.isnan(ret) else f"{ret:.1f}"
@@ -396,6 +393,40 @@ class Trainer:
     def __call__(self, key: jax.Array) -> TrainState:
         """``train(key)`` without a run directory (PureJaxRL's ``train``)."""
         return self.train(key, progress=False)
+
+
+def progress_bar(
+    cfg: TD3Config,
+    agents: int,
+    start_chunk: int,
+    progress: bool,
+    resumed: str | os.PathLike | None = None,
+) -> tqdm:
+    """The training progress bar over all agents' environment steps.
+
+    It reads "compiling" until the first chunk is back (that call compiles the chunk
+    program, a minute or more for the tracking environment), "training" after. With
+    ``resumed`` (the run directory of a ``resume=True`` call), it first says where the run
+    continues, or that no checkpoint was found and it starts afresh."""
+    per_chunk = cfg.steps_per_chunk * cfg.num_envs * agents
+    bar = tqdm(
+        total=cfg.num_chunks * per_chunk,
+        initial=start_chunk * per_chunk,
+        unit="step",
+        disable=not progress,
+        dynamic_ncols=True,
+        desc="compiling",
+    )
+    if progress and resumed is not None:
+        if start_chunk:
+            bar.write(
+                f"resumed {resumed} at chunk {start_chunk} of {cfg.num_chunks} "
+                f"({start_chunk * per_chunk} environment steps done)",
+                file=sys.stderr,
+            )
+        else:
+            bar.write(f"no checkpoint in {resumed} yet: starting it afresh", file=sys.stderr)
+    return bar
 
 
 def check_resumed_env(given: Any, stored: Any, run_dir: Path) -> None:

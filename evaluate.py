@@ -253,7 +253,13 @@ def run(config: EvaluateConfig, argv: list[str] | None = None) -> int:
         duration=config.duration,
         seed=config.seed,
         progress=(
-            (lambda cell: print(f"  running {cell}", file=sys.stderr, flush=True))
+            (
+                lambda line: print(
+                    f"  {line}; {time.perf_counter() - started:.0f} s elapsed",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            )
             if main_process
             else None
         ),
@@ -263,12 +269,18 @@ def run(config: EvaluateConfig, argv: list[str] | None = None) -> int:
         return 0
     tables = evaluation.markdown_tables(result)
     if config.baseline is not None:
-        tables += "\n" + comparison.ratio_tables(result, config.baseline, named or None)
+        tables += "\n" + comparison.READING + "\n\n"
+        tables += comparison.ratio_tables(result, config.baseline, named or None)
     print(tables)
     print(
         f"{len(result.cells)} cells x {config.robots} robots x {config.duration:g} s in "
         f"{wall:.1f} s wall (compilation included)."
     )
+    learned = [c for c in controllers if is_run(c)]
+    if learned and named:  # one sentence per trained controller, against the fixed gains
+        print()
+        for name in learned:
+            print(comparison.sweep_verdict(result, name, named))
     if config.json:
         payload = evaluation.to_json(result, per_robot=config.per_robot)
         payload["wall_seconds"] = wall

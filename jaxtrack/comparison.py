@@ -138,6 +138,38 @@ def verdict(name: str, cells: Sequence[tuple[str, str, dict[str, float]]]) -> st
     )
 
 
+def sweep_verdict(result: Any, name: str, pool: Sequence[str]) -> str:
+    """:func:`verdict` of controller ``name`` of a sweep against the best of ``pool`` (the
+    fixed-gain controllers of the sweep, by lowest mean RMSE) in every cell."""
+    cells = cells_by_key(result)
+    out = []
+    for reference in result.config["references"]:
+        for variant in result.config["variants"]:
+            for scenario in result.config["scenarios"]:
+                key = (reference, variant, scenario)
+                values = {c: per_robot(cells[(c, *key)]) for c in [name, *pool]}
+                best = best_baseline(values, [c for c in pool if c != name])
+                if best is not None:
+                    label = (
+                        f"{reference}/{scenario}"
+                        if len(result.config["variants"]) == 1
+                        else (f"{reference} {variant}/{scenario}")
+                    )
+                    out.append((label, best, ratio_of_means(values[name], values[best])))
+    return verdict(name, out)
+
+
+#: How to read the paired ratios; printed once above them.
+READING = (
+    "How to read the ratios: every controller of a cell meets the same robots (start "
+    "offsets, disturbance draws), so a ratio compares them on equal terms: the "
+    "controller's RMSE over the baseline's. Below 1 means a lower tracking error than the "
+    "baseline; a 95 % CI that excludes 1 is a difference larger than the spread over "
+    "robots. The tables give the mean of the per-robot ratios; the verdicts at the end "
+    "give the ratio of the mean RMSE, the statistic of the paper's improvements."
+)
+
+
 def interval_text(entry: dict[str, float]) -> str:
     """``ratio [low, high]`` of a :func:`ratio_of_means` (``n/a`` without robots)."""
     if not math.isfinite(entry["ratio"]):

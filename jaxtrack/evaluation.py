@@ -222,6 +222,22 @@ def plan_batches(
     return [size] * (cells // size)
 
 
+def progress_line(
+    index: int, total: int, controller: str, batch: Sequence[tuple], robots: int, steps: int
+) -> str:
+    """``[index/total] controller: reference variant scenario, ... (cells x robots x steps)``
+    for the ``index``-th of ``total`` compiled rollouts of a sweep (``batch`` holds its
+    ``(reference, variant, scenario)`` cells)."""
+    groups: dict[str, list[str]] = {}
+    for reference, variant, scenario in batch:
+        groups.setdefault(f"{reference} {variant}", []).append(scenario.name)
+    named = "; ".join(f"{k}: {', '.join(v)}" for k, v in groups.items())
+    return (
+        f"[{index}/{total}] {controller}: {named} ({len(batch)} cells x {robots} robots x "
+        f"{steps} steps)"
+    )
+
+
 def sweep(
     controllers: Sequence[str] | dict[str, Controller],
     references: Sequence[str] = PAPER_REFERENCES,
@@ -297,14 +313,17 @@ def sweep(
             state_bytes = cell_bytes // CARRY_COPIES
             plans[cname, change] = plan_batches(len(grid), cell_bytes, max_memory_gb, state_bytes)
     cells: list[Cell] = []
+    total = sum(len(p) for p in plans.values())
+    done = 0
     for cname, controller in controllers.items():
         for change, grid in grids.items():
             start = 0
             for size in plans[cname, change]:
                 batch = grid[start : start + size]
                 start += size
+                done += 1
                 if progress:
-                    progress(f"{cname}: {len(batch)} cells x {robots} robots in one rollout")
+                    progress(progress_line(done, total, cname, batch, robots, steps))
                 cells.extend(
                     _run_cells(
                         controller,
@@ -435,11 +454,21 @@ def _paper_cells(name: str, table: dict, columns: Sequence[str]) -> list[str]:
     return [f"{x:g}" for x in table[paper]]
 
 
+#: Printed under the first table with an overshoot column (docs/EVALUATION.md, "Metrics").
+OVERSHOOT_NOTE = (
+    "Overshoot is the largest lateral excursion past the reference, in % of the robot's "
+    "initial lateral error |e2(0)|: a robot that starts almost on the reference's line "
+    "divides by nearly zero, so a few robots make the mean and its CI huge (thousands of %, "
+    "above all in the paper variant, whose infeasible references the robots cannot follow)."
+)
+
+
 def markdown_tables(result: SweepResult) -> str:
     """Tables 4 and 5 (nominal scenario, one per variant) and Table 6 (RMSE by scenario),
     mean ± 95 % CI over robots, with the paper's numbers beside ours; then the Lyapunov
     decrease fraction by scenario (docs/EVALUATION.md, "Lyapunov check")."""
     lines: list[str] = []
+    explained = False  # the overshoot note, once
     controllers = result.config["controllers"]
     specs = [
         ("circle", "Table 4: circle (eq. 41)", TABLE4_COLUMNS, PAPER_TABLE4),
@@ -473,6 +502,9 @@ def markdown_tables(result: SweepResult) -> str:
                         + " | |"
                     )
             lines.append("")
+            if "overshoot" in columns and not explained:
+                lines.append(OVERSHOOT_NOTE + "\n")
+                explained = True
     for rname in result.config["references"]:
         for variant in result.config["variants"]:
             lines.append(f"### Table 6: RMSE (m) by scenario, {rname}, {variant} variant\n")

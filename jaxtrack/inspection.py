@@ -389,9 +389,9 @@ def rules_fired(tr: Trace, threshold: float = 0.05) -> np.ndarray:
 # The run to inspect
 # --------------------------------------------------------------------------------------
 
-#: Where the notebook looks for a trained hybrid, in order: a shipped policy, then the run
-#: that the README's main command (``python train.py --num-envs 512``) writes.
-DEFAULT_RUNS = ("models/hybrid-seed0", "runs/hybrid-seed0")
+#: Where the notebook looks for a trained hybrid, in order: the user's own run, which the
+#: README's main command (``python train.py --num-envs 512``) writes, then the shipped one.
+DEFAULT_RUNS = ("runs/hybrid-seed0", "models/hybrid-seed0")
 
 
 def small_train_config(out: Any, tiny: bool = False) -> Any:

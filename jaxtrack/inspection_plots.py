@@ -48,19 +48,21 @@ def _spans(ax: Any, t: np.ndarray, mask: np.ndarray, color: str, label: str) -> 
 def trajectory_figure(tr: Trace, baseline: Any, baseline_name: str, robot: int = 0) -> Any:
     """x-y path of one robot: the reference, the hybrid and ``baseline`` (a Rollout with
     the same draws)."""
-    fig, ax = plt.subplots(figsize=(6, 5))
+    fig, ax = plt.subplots(figsize=(8, 5))
     ref = _np(tr.rollout.reference[robot])
     ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1.2, label="reference")
-    for pose, name, color in (
-        (_np(tr.rollout.pose[robot]), "hybrid (learned)", "C0"),
-        (_np(baseline.pose[robot]), f"{baseline_name} (best fixed-gain)", "C1"),
+    # the baseline wide and light underneath, the hybrid thin on top: where the two paths
+    # coincide, both stay visible
+    for pose, name, color, width, alpha, z in (
+        (_np(baseline.pose[robot]), f"{baseline_name} (best fixed-gain)", "C1", 4.0, 0.45, 2),
+        (_np(tr.rollout.pose[robot]), "hybrid (learned)", "C0", 1.2, 1.0, 3),
     ):
-        ax.plot(pose[:, 0], pose[:, 1], color=color, lw=1.2, label=name)
-        ax.plot(pose[0, 0], pose[0, 1], "o", color=color, ms=5)
+        ax.plot(pose[:, 0], pose[:, 1], color=color, lw=width, alpha=alpha, zorder=z, label=name)
+        ax.plot(pose[0, 0], pose[0, 1], "o", color=color, ms=5, zorder=z)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.legend(loc="best", fontsize=8)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     ax.set_title("path over the reference (dots: start)")
     fig.tight_layout()
     return fig

@@ -193,3 +193,15 @@ def test_every_figure_is_labelled(setup):
             assert ax.get_ylabel(), (fig, ax.get_title())
         assert any(ax.get_xlabel() for ax in drawn), fig
         plt.close(fig)
+
+
+def test_the_users_own_run_comes_before_the_shipped_one(tmp_path, monkeypatch):
+    from jaxtrack.training import RUN_FILE
+
+    for where in ("models/hybrid-seed0", "runs/hybrid-seed0"):
+        (tmp_path / where).mkdir(parents=True)
+        (tmp_path / where / RUN_FILE).write_text("{}")
+    monkeypatch.chdir(tmp_path)
+    assert ins.run_to_inspect() == tmp_path / "runs" / "hybrid-seed0"
+    (tmp_path / "runs" / "hybrid-seed0" / RUN_FILE).unlink()
+    assert ins.run_to_inspect() == tmp_path / "models" / "hybrid-seed0"

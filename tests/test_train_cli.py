@@ -154,8 +154,18 @@ def test_load_run_gives_the_final_actor_and_evaluate_py_runs_it(tiny_run, tmp_pa
 
     out = tmp_path / "sweep.json"
     args = ["--controllers", str(run), "smc", "--references", "circle", "--variants", "feasible"]
-    args += ["--robots", "2", "--duration", "1", "--json", str(out)]
+    args += ["--robots", "2", "--duration", "1", "--json", str(out), "--baseline", "best"]
     assert evaluate.main(args) == 0, capsys.readouterr().err
+    printed = capsys.readouterr()
+    # progress names the cells and counts the compiled rollouts
+    assert f"[1/2] {run}: circle feasible: nominal, force, params, noise, combined (5 cells" in (
+        printed.err
+    )
+    assert "[2/2] smc: circle feasible:" in printed.err
+    # the ratios are explained once, and the output ends with the run's verdict
+    assert printed.out.count("How to read the ratios") == 1
+    last = printed.out.strip().splitlines()[-1]
+    assert last.startswith(f"Verdict: {run} is ") and "vs smc" in last
     cells = json.loads(out.read_text())["cells"]
     assert {c["controller"] for c in cells} == {str(run), "smc"}
     # evaluate.py's draws are the final comparison's: the same RMSE for the loaded run

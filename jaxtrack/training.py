@@ -888,9 +888,8 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult | l
     shapes = _template(plan.single, 0).agent.actor_params
     zero_actor = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
-    def status(message: str) -> None:  # what the program is doing, while nothing else shows
-        if config.progress:
-            print(message, file=sys.stderr, flush=True)
+    def status(message: str) -> None:  # what it is doing while nothing else shows; stderr
+        print(message, file=sys.stderr, flush=True)
 
     t0 = time.perf_counter()
     status(

@@ -213,6 +213,7 @@ def test_resume_after_kill_9_ends_with_the_uninterrupted_parameters(tiny_run, tm
     # it continued from the last checkpoint before the kill, not from scratch
     start = json.loads((out / "summary.json").read_text())["start_chunk"]
     assert 1 <= start <= done
+    assert f"resumed {out} at chunk {start} of {CHUNKS} " in resumed.stderr
     a, b = training.load_run(reference), training.load_run(out)
     assert a.step == b.step == CHUNKS
     chex.assert_trees_all_equal(a.actor_params, b.actor_params)

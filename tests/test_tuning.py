@@ -62,8 +62,11 @@ def test_search_screens_then_scores_the_finalists_and_the_defaults(monkeypatch):
     assert result.best == GOOD and result.best_score == pytest.approx(min(result.scores))
     assert result.chosen() == GOOD  # GOOD also are the shipped defaults, kept or not
     assert result.screen_scores[result.finalists[0]] == result.screen_scores.min()
-    # The shipped defaults are scored on the final draws too (not as a candidate).
-    assert math.isfinite(result.default_score) and result.default_lost >= 0
+    # The shipped defaults are scored on the final draws too (not as a candidate): they are
+    # GOOD, so they score what the best candidate scores on the same draws.
+    best = int(np.flatnonzero(result.scores == result.best_score)[0])
+    assert result.default_score == pytest.approx(result.best_score, rel=1e-6)
+    assert result.default_lost == int(result.lost[best])
     assert tuning.grid_edges("kanayama", result.best) == [
         "kx[0]=2 (high)",
         "ky[0]=32 (high)",

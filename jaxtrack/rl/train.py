@@ -406,8 +406,9 @@ def progress_bar(
 
     It reads "compiling" until the first chunk is back (that call compiles the chunk
     program, a minute or more for the tracking environment), "training" after. With
-    ``resumed`` (the run directory of a ``resume=True`` call), it first says where the run
-    continues, or that no checkpoint was found and it starts afresh."""
+    ``resumed`` (the run directory of a ``resume=True`` call), it first says on stderr,
+    bar or no bar, where the run continues, or that no checkpoint was found and it starts
+    afresh."""
     per_chunk = cfg.steps_per_chunk * cfg.num_envs * agents
     bar = tqdm(
         total=cfg.num_chunks * per_chunk,
@@ -417,7 +418,7 @@ def progress_bar(
         dynamic_ncols=True,
         desc="compiling",
     )
-    if progress and resumed is not None:
+    if resumed is not None:  # on stderr with or without the bar
         if start_chunk:
             bar.write(
                 f"resumed {resumed} at chunk {start_chunk} of {cfg.num_chunks} "

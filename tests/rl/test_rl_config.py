@@ -64,11 +64,16 @@ def test_bad_config_is_one_clear_sentence(kwargs: dict, message: str) -> None:
 
 
 def test_edges_that_are_allowed() -> None:
-    TD3Config(tau=1.0, policy_delay=1, buffer_size=256, batch_size=256, learning_starts=0)
+    edge = TD3Config(tau=1.0, policy_delay=1, buffer_size=256, batch_size=256, learning_starts=0)
+    assert (edge.tau, edge.policy_delay, edge.buffer_size) == (1.0, 1, 256)
     # learning_starts below batch_size: learning simply waits for batch_size transitions
     # (docs/RL.md, "Algorithm"); the run may also be exactly one chunk and one batch
-    TD3Config(total_steps=256, batch_size=256, learning_starts=0, steps_per_chunk=256)
-    TD3Config(total_steps=1001, learning_starts=1000, steps_per_chunk=1000)
+    one = TD3Config(total_steps=256, batch_size=256, learning_starts=0, steps_per_chunk=256)
+    assert one.num_chunks == 1
+    # a last, partial chunk is run whole: ceil(1001 / 1000) chunks
+    assert TD3Config(total_steps=1001, learning_starts=1000, steps_per_chunk=1000).num_chunks == 2
+    four = TD3Config(total_steps=1000, num_envs=4, steps_per_chunk=10, learning_starts=100)
+    assert four.num_chunks == 25
 
 
 def test_numpy_numbers_are_accepted_as_plain_python_numbers() -> None:

@@ -38,9 +38,8 @@ def per_robot(cell: Any, metric: str = "rmse") -> np.ndarray:
     return np.where(np.asarray(cell.per_robot["diverged"]), np.nan, values)
 
 
-def paired_ratio(numerator: np.ndarray, denominator: np.ndarray) -> dict[str, float]:
-    """Mean and 95 % CI (Student t) of ``numerator[i] / denominator[i]`` over the robots
-    where both are finite."""
+def _paired(numerator: np.ndarray, denominator: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Both as float64, refused unless they hold one value per robot each."""
     numerator = np.asarray(numerator, np.float64)
     denominator = np.asarray(denominator, np.float64)
     if numerator.shape != denominator.shape:
@@ -48,6 +47,13 @@ def paired_ratio(numerator: np.ndarray, denominator: np.ndarray) -> dict[str, fl
             f"paired values must have one entry per robot each, got {numerator.shape} "
             f"and {denominator.shape}."
         )
+    return numerator, denominator
+
+
+def paired_ratio(numerator: np.ndarray, denominator: np.ndarray) -> dict[str, float]:
+    """Mean and 95 % CI (Student t) of ``numerator[i] / denominator[i]`` over the robots
+    where both are finite."""
+    numerator, denominator = _paired(numerator, denominator)
     with np.errstate(divide="ignore", invalid="ignore"):
         return summary(numerator / denominator)
 
@@ -62,13 +68,7 @@ def ratio_of_means(
 
     Returns ``{"ratio", "low", "high", "n", "robots"}`` (``low`` and ``high`` NaN with
     fewer than two robots)."""
-    numerator = np.asarray(numerator, np.float64)
-    denominator = np.asarray(denominator, np.float64)
-    if numerator.shape != denominator.shape:
-        raise ValueError(
-            f"paired values must have one entry per robot each, got {numerator.shape} "
-            f"and {denominator.shape}."
-        )
+    numerator, denominator = _paired(numerator, denominator)
     both = np.isfinite(numerator) & np.isfinite(denominator)
     a, b = numerator[both], denominator[both]
     n = int(a.size)

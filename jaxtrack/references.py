@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jaxtrack.robot import RobotParams
+from jaxtrack.robot import RobotParams, validate_robot
 
 Array = jax.Array
 Curve = Callable[[dict, Array], tuple[Array, Array]]
@@ -66,7 +66,9 @@ class Reference:
         return self.base_period / float(self.params["time_scale"])
 
     def with_time_scale(self, time_scale: float) -> Reference:
-        """The same curve traversed ``time_scale`` times as fast."""
+        """The same curve traversed ``time_scale`` times as fast; the time scale must be a
+        positive finite number (the constructors' rule; a traced value is not checked)."""
+        _check_positive(time_scale=time_scale)
         return self.replace(params={**self.params, "time_scale": _f32(time_scale)})
 
 
@@ -116,9 +118,15 @@ def _f32(value: float | Array) -> Array:
 
 
 def _check_positive(**values: float) -> None:
+    """One sentence unless every concrete value is a positive finite number (arrays are
+    checked element by element; traced values are left to the trace)."""
     for name, value in values.items():
-        if isinstance(value, jax.Array) and not isinstance(value, jax.core.Tracer):
-            value = float(value)
+        if isinstance(value, jax.core.Tracer):
+            continue
+        if isinstance(value, jax.Array | np.ndarray | np.generic):
+            array = np.asarray(value, np.float64)
+            bad = array[~(np.isfinite(array) & (array > 0))]
+            value = float(bad.flat[0]) if bad.size else None
         if isinstance(value, float | int) and not (math.isfinite(value) and value > 0):
             raise ValueError(
                 f"reference parameter {name} must be a positive finite number, got {value}."
@@ -293,6 +301,28 @@ def _check_curve(fn: Callable[[Array], tuple[Array, Array]]) -> None:
         )
 
 
+#: Times (s, at the reference's time scale) at which :func:`custom` evaluates a curve
+#: to refuse one that is not finite: a few dozen points over the first minute (or one
+#: period), cheap next to any simulation.
+FINITE_CHECK_SAMPLES = 25
+FINITE_CHECK_SPAN = 60.0
+
+
+def _check_finite(fn: Callable[[Array], tuple[Array, Array]], span: float) -> None:
+    """One sentence if ``fn`` gives a NaN or infinite position at one of
+    :data:`FINITE_CHECK_SAMPLES` phases in ``[0, span]`` (checked on concrete values)."""
+    phases = jnp.linspace(0.0, span, FINITE_CHECK_SAMPLES, dtype=jnp.float32)
+    xy = np.stack([np.asarray(v, np.float64) for v in jax.tree.leaves(jax.vmap(fn)(phases))])
+    xy = xy.reshape(-1, FINITE_CHECK_SAMPLES)  # (2, samples) for a pair or a (2,) array
+    bad = ~np.all(np.isfinite(xy), axis=0)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(
+            f"custom reference curve must be finite; at t = {float(phases[i]):g} s it "
+            f"returned (x, y) = ({xy[0, i]:g}, {xy[1, i]:g})."
+        )
+
+
 def custom(
     fn: Callable[[Array], tuple[Array, Array]],
     name: str = "custom",
@@ -300,11 +330,18 @@ def custom(
     time_scale: float = 1.0,
 ) -> Reference:
     """Wrap any jittable ``t -> (x, y)``; heading, speeds, rates and the feasibility check
-    come for free. ``period`` (s, at ``time_scale = 1``) is optional."""
+    come for free. ``period`` (s, at ``time_scale = 1``) is optional.
+
+    Refused with one sentence: a curve that is not a jittable map of a scalar ``t`` to
+    two scalars, and one whose position is NaN or infinite at any of
+    :data:`FINITE_CHECK_SAMPLES` times over ``[0, period]`` (or the first
+    :data:`FINITE_CHECK_SPAN` s) of the curve's own time."""
     if not callable(fn):
         raise ValueError(f"custom reference needs a callable t -> (x, y), got {type(fn).__name__}.")
     _check_curve(fn)
     _check_positive(time_scale=time_scale)
+    span = period if isinstance(period, int | float) and 0 < period < math.inf else None
+    _check_finite(fn, float(span or FINITE_CHECK_SPAN))
     return Reference({"time_scale": _f32(time_scale)}, lambda p, s: fn(s), name, period)
 
 
@@ -522,6 +559,25 @@ class Feasibility:
 
 _sample_times = jax.jit(jax.vmap(sample, in_axes=(None, 0)))
 
+#: The sampled quantities in the order :func:`check_feasibility` reports the first
+#: one that is not finite.
+_SAMPLED = ("x", "y", "theta", "v", "w", "dv", "dw")
+
+
+def _check_sampled_finite(s: ReferenceSample, times: Array) -> None:
+    """One sentence naming the first quantity and time at which the samples are NaN or
+    infinite."""
+    values = np.stack([np.asarray(getattr(s, name)) for name in _SAMPLED])
+    finite = np.isfinite(values)
+    if finite.all():
+        return
+    i = int(np.argmax(~finite.all(axis=0)))
+    j = int(np.argmax(~finite[:, i]))
+    raise ValueError(
+        f"check_feasibility: the reference is not finite; its {_SAMPLED[j]} is "
+        f"{values[j, i]} at t = {float(times[i]):g} s."
+    )
+
 
 def check_feasibility(
     reference: Reference,
@@ -532,14 +588,33 @@ def check_feasibility(
 ) -> Feasibility:
     """Peak ``v_d, |w_d|, |dv_d|, |dw_d|`` over one period (or ``duration`` seconds,
     default 120 s for aperiodic curves) against the robot's limits, and the largest time
-    scale within ``margin`` of every limit."""
+    scale within ``margin`` of every limit.
+
+    Refused with one sentence: ``reference`` not a :class:`Reference` (a name such as
+    ``"circle"`` is for evaluate.py), ``robot`` not a valid :class:`RobotParams`
+    (:func:`~jaxtrack.robot.validate_robot`), and a reference whose position, heading,
+    speeds or their rates are NaN or infinite at a sampled time."""
+    if not isinstance(reference, Reference):
+        shown = (
+            f"the string {reference!r}" if isinstance(reference, str) else type(reference).__name__
+        )
+        raise ValueError(
+            "check_feasibility needs a Reference such as jt.references.circle() (names such "
+            f"as 'circle' are for evaluate.py --references), got {shown}."
+        )
     robot = RobotParams() if robot is None else robot
+    if not isinstance(robot, RobotParams):
+        raise ValueError(
+            f"check_feasibility needs robot to be a RobotParams, got {type(robot).__name__}."
+        )
+    validate_robot(robot)
     if duration is None:
         duration = reference.period() or 120.0
     if not (duration > 0 and samples >= 2):
         raise ValueError("check_feasibility needs a positive duration and at least 2 samples.")
     times = jnp.linspace(0.0, duration, samples, dtype=jnp.float32)
     s = _sample_times(reference, times)
+    _check_sampled_finite(s, times)
     peak_v, peak_w = float(jnp.max(s.v)), float(jnp.max(jnp.abs(s.w)))
     peak_dv, peak_dw = float(jnp.max(jnp.abs(s.dv))), float(jnp.max(jnp.abs(s.dw)))
     ratios = np.array(

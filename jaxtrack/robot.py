@@ -20,10 +20,13 @@ Everything here is per robot (scalars); batching is by ``jax.vmap`` outside.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 Array = jax.Array
@@ -62,6 +65,17 @@ class RobotParams:
     latency_steps: int = struct.field(pytree_node=False, default=0)
     velocity_lag: float = struct.field(pytree_node=False, default=0.0)
 
+    def __post_init__(self) -> None:
+        """Refuse an out-of-range Python or NumPy value with one sentence naming the field
+        (:func:`validate_robot`'s rule: mass, inertia, wheel radius and separation, the
+        limits, ``ts``, ``torque_max`` and ``loop_bandwidth`` positive; ``b_v``, ``b_w``
+        and ``velocity_lag`` finite and >= 0). JAX arrays and tracers (the leaves under
+        ``jit``, ``vmap`` or ``tree_map``) are left to :func:`validate_robot`."""
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if _concrete_number(value):
+                _check_field(f.name, value)
+
     @property
     def half_track(self) -> float:
         """``L`` of the reduced eq. 4: half the wheel separation (m)."""
@@ -72,32 +86,59 @@ class RobotParams:
         return self.replace(v_max=math.inf, w_max=math.inf, a_max=math.inf, alpha_max=math.inf)
 
 
+#: Fields that must be positive (``inf`` allowed: :meth:`RobotParams.unlimited`).
+POSITIVE_FIELDS = (
+    "mass",
+    "wheel_radius",
+    "wheel_separation",
+    "v_max",
+    "w_max",
+    "a_max",
+    "alpha_max",
+    "ts",
+    "inertia",
+    "torque_max",
+    "loop_bandwidth",
+)
+#: Fields that must be finite and >= 0.
+NONNEGATIVE_FIELDS = ("b_v", "b_w", "velocity_lag")
+
+
+def _check_field(name: str, value: Any) -> None:
+    """The one rule per field of :class:`RobotParams`: one sentence naming the field
+    when a value (a number or every element of an array) is out of range."""
+    if name == "latency_steps":
+        if int(value) < 0:
+            raise ValueError(f"latency_steps must be >= 0, got {value}.")
+        return
+    array = np.asarray(value, np.float64)
+    if name in POSITIVE_FIELDS:
+        bad, rule = ~(array > 0), "must be positive"
+    elif name in NONNEGATIVE_FIELDS:
+        bad, rule = ~((array >= 0) & np.isfinite(array)), "must be finite and >= 0"
+    else:  # com_offset
+        bad, rule = ~np.isfinite(array), "must be finite"
+    if bad.any():
+        shown = float(array[bad].flat[0]) if array.ndim else float(array)
+        raise ValueError(f"robot parameter {name} {rule}, got {shown}.")
+
+
+def _concrete_number(value: Any) -> bool:
+    """A Python or NumPy number or array (not a JAX array or tracer, nor the sentinels
+    that pytree utilities put in the leaves)."""
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, int | float | np.integer | np.floating):
+        return True
+    return isinstance(value, np.ndarray) and np.issubdtype(value.dtype, np.number)
+
+
 def validate_robot(robot: RobotParams) -> None:
-    """Raise ``ValueError`` with one sentence when a robot parameter is out of range."""
-    for name in (
-        "mass",
-        "wheel_radius",
-        "wheel_separation",
-        "v_max",
-        "w_max",
-        "a_max",
-        "alpha_max",
-        "ts",
-        "inertia",
-        "torque_max",
-        "loop_bandwidth",
-    ):
-        value = float(getattr(robot, name))
-        if not (value > 0) or math.isnan(value):
-            raise ValueError(f"robot parameter {name} must be positive, got {value}.")
-    for name in ("b_v", "b_w", "velocity_lag"):
-        value = float(getattr(robot, name))
-        if not (value >= 0) or math.isnan(value) or math.isinf(value):
-            raise ValueError(f"robot parameter {name} must be finite and >= 0, got {value}.")
-    if not math.isfinite(float(robot.com_offset)):
-        raise ValueError(f"robot parameter com_offset must be finite, got {robot.com_offset}.")
-    if int(robot.latency_steps) < 0:
-        raise ValueError(f"latency_steps must be >= 0, got {robot.latency_steps}.")
+    """Raise ``ValueError`` with one sentence when a robot parameter is out of range
+    (concrete values of any kind, JAX arrays included; :class:`RobotParams` checks the
+    Python and NumPy ones when it is built)."""
+    for name in (*POSITIVE_FIELDS, *NONNEGATIVE_FIELDS, "com_offset", "latency_steps"):
+        _check_field(name, getattr(robot, name))
 
 
 def wrap_angle(angle: Array) -> Array:

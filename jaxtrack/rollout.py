@@ -243,7 +243,10 @@ def init_robot(
 
 
 def _batched_axes(tree: Any, batched: bool) -> Any:
-    return jax.tree_util.tree_map(lambda _: 0 if batched else None, tree)
+    """``vmap`` axes of ``tree``: a prefix (0 or None) for all of its leaves, so no tree of
+    axis numbers is built in the shape of a :class:`RobotParams` (which checks its values)."""
+    del tree
+    return 0 if batched else None
 
 
 def _time_major_to_robot_major(tree: Any) -> Any:

@@ -5,6 +5,7 @@ import subprocess
 import sys
 from types import SimpleNamespace
 
+import jax
 import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
@@ -89,3 +90,92 @@ def test_importing_plotting_keeps_the_backend_and_use_file_backend_switches_it()
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True
     )
     assert [name.lower() for name in proc.stdout.split()] == ["svg", "agg"]
+
+
+def one_sentence(info) -> str:
+    message = str(info.value)
+    assert "\n" not in message and message.endswith("."), message
+    return message
+
+
+@pytest.mark.parametrize(
+    "curve, message",
+    [
+        (lambda t: (jnp.nan * t, t), "at t = 0 s it returned (x, y) = (nan, 0)."),
+        (lambda t: (t, 1 / (t - 30.0)), "at t = 30 s it returned (x, y) = (30, inf)."),
+    ],
+    ids=["nan-from-the-start", "inf-later"],
+)
+def test_custom_curve_that_is_not_finite_is_refused_when_built(curve, message):
+    with pytest.raises(ValueError, match="^custom reference curve must be finite; ") as info:
+        jt.references.custom(curve)
+    assert message in one_sentence(info)
+
+
+def test_check_feasibility_names_where_the_reference_is_not_finite():
+    """NaN after custom's check span (its first 60 s), found by check_feasibility."""
+    late = jt.references.custom(lambda t: (0.1 * t, jnp.where(t >= 90.0, jnp.nan, 0.0 * t)))
+    with pytest.raises(ValueError, match=r"not finite; its y is nan at t = 90 s\.$") as info:
+        jt.check_feasibility(late, duration=100.0, samples=101)
+    one_sentence(info)
+
+
+@pytest.mark.parametrize("scale", [0, -1, float("nan"), float("inf")])
+def test_with_time_scale_follows_the_constructors_rule(scale):
+    with pytest.raises(ValueError, match="time_scale must be a positive finite number") as info:
+        jt.references.circle().with_time_scale(scale)
+    one_sentence(info)
+    with pytest.raises(ValueError, match="time_scale must be a positive finite number"):
+        jt.references.circle(time_scale=scale)
+
+
+@pytest.mark.parametrize(
+    "reference, robot, message",
+    [
+        ("circle", None, "check_feasibility needs a Reference such as jt.references.circle()"),
+        (None, {"v_max": 0.26}, "check_feasibility needs robot to be a RobotParams, got dict."),
+        (None, jt.RobotParams(v_max=jnp.float32(-1)), "v_max must be positive, got -1.0."),
+    ],
+    ids=["a-name", "a-dict-robot", "negative-v_max-array"],
+)
+def test_check_feasibility_refuses_what_is_not_a_reference_or_a_robot(reference, robot, message):
+    reference = jt.references.circle() if reference is None else reference
+    with pytest.raises(ValueError, match="^check_feasibility needs |^robot parameter ") as info:
+        jt.check_feasibility(reference, robot, samples=11)
+    assert message in one_sentence(info)
+
+
+@pytest.mark.parametrize(
+    "field, value, rule",
+    [
+        ("v_max", -1, "must be positive, got -1.0."),
+        ("v_max", 0, "must be positive, got 0.0."),
+        ("w_max", 0.0, "must be positive"),
+        ("a_max", -0.5, "must be positive"),
+        ("alpha_max", float("nan"), "must be positive, got nan."),
+        ("mass", 0.0, "must be positive"),
+        ("inertia", -0.03, "must be positive"),
+        ("wheel_radius", 0, "must be positive"),
+        ("wheel_separation", np.float32(-0.2), "must be positive"),
+        ("torque_max", np.array([1.0, 0.0]), "must be positive, got 0.0."),
+        ("b_v", float("inf"), "must be finite and >= 0, got inf."),
+    ],
+)
+def test_robot_params_refuse_a_value_out_of_range_naming_the_field(field, value, rule):
+    with pytest.raises(ValueError, match=f"^robot parameter {field} must be ") as info:
+        jt.RobotParams(**{field: value})
+    assert rule in one_sentence(info)
+
+
+def test_robot_params_still_work_as_a_pytree_under_jit_vmap_and_tree_map():
+    """Tracers, JAX arrays and the sentinels of vmap's axis handling are not checked."""
+    robot = jt.RobotParams()
+    masses = jax.vmap(lambda m: robot.replace(mass=m).mass)(jnp.array([1.0, 2.0]))
+    np.testing.assert_array_equal(masses, [1.0, 2.0])
+    doubled = jax.jit(lambda r: jax.tree.map(lambda x: 2 * x, r))(robot)
+    assert float(doubled.v_max) == pytest.approx(0.52)
+    batched = jax.tree.map(lambda x: jnp.full((2,), x), robot)
+    out = jax.vmap(lambda r: r.v_max * r.mass, in_axes=(0,))(batched)
+    np.testing.assert_allclose(out, [0.26 * 1.8] * 2, rtol=1e-6)
+    assert jax.grad(lambda r: r.mass**2)(robot).v_max == 0.0
+    assert robot.unlimited().v_max == float("inf")

@@ -364,8 +364,31 @@ def mean_ci(values: np.ndarray, level: float = 0.95) -> tuple[float, float, int]
 
 def aggregate(per_robot: Mapping[str, Array], level: float = 0.95) -> dict[str, dict]:
     """``{name: {"mean", "ci95", "n"}}`` over the robots that did not diverge, plus
-    ``diverged`` (count)."""
-    keep = ~np.asarray(per_robot["diverged"])
+    ``diverged`` (count).
+
+    ``per_robot`` is the output of :func:`summarize` (or :func:`select` of it): refused
+    with one sentence if it is not a mapping, lacks ``diverged`` or holds no metric."""
+    if not isinstance(per_robot, Mapping):
+        raise ValueError(
+            "aggregate needs the per-robot dict of metrics.summarize(rollout), got "
+            f"{type(per_robot).__name__}."
+        )
+    missing = [
+        *(["'diverged'"] if "diverged" not in per_robot else []),
+        *(["a metric such as 'rmse'"] if not set(per_robot) - {"diverged"} else []),
+    ]
+    if missing:
+        raise ValueError(
+            f"aggregate needs the per-robot dict of metrics.summarize(rollout); it is missing "
+            f"{' and '.join(missing)} (got keys {sorted(per_robot)})."
+        )
+    keep = ~np.asarray(per_robot["diverged"], bool)
+    for name, values in per_robot.items():
+        if np.shape(values)[:1] != keep.shape:
+            raise ValueError(
+                f"aggregate needs one value per robot in every entry; {name!r} has shape "
+                f"{np.shape(values)}, but 'diverged' has {keep.shape}."
+            )
     out: dict[str, dict] = {}
     for name, values in per_robot.items():
         if name == "diverged":

@@ -179,3 +179,26 @@ def test_robot_params_still_work_as_a_pytree_under_jit_vmap_and_tree_map():
     np.testing.assert_allclose(out, [0.26 * 1.8] * 2, rtol=1e-6)
     assert jax.grad(lambda r: r.mass**2)(robot).v_max == 0.0
     assert robot.unlimited().v_max == float("inf")
+
+
+@pytest.mark.parametrize(
+    "per_robot, message",
+    [
+        ({}, "it is missing 'diverged' and a metric such as 'rmse' (got keys [])."),
+        ({"rmse": np.ones(2)}, "it is missing 'diverged' (got keys ['rmse'])."),
+        ({"diverged": np.zeros(2, bool)}, "it is missing a metric such as 'rmse'"),
+        ({"rmse": np.ones(3), "diverged": np.zeros(2, bool)}, "'rmse' has shape (3,)"),
+        ([("rmse", 1.0)], "the per-robot dict of metrics.summarize(rollout), got list."),
+    ],
+    ids=["empty", "no-diverged", "no-metric", "lengths", "a-list"],
+)
+def test_aggregate_names_what_its_input_lacks(per_robot, message):
+    with pytest.raises(ValueError, match="^aggregate needs ") as info:
+        jt.metrics.aggregate(per_robot)
+    assert message in one_sentence(info)
+
+
+def test_aggregate_of_a_summary_subset_still_works():
+    out = jt.metrics.aggregate({"rmse": np.array([1.0, 3.0, 9.0]), "diverged": [0, 0, 1]})
+    assert out["rmse"]["mean"] == 2.0 and out["rmse"]["n"] == 2
+    assert out["diverged"] == {"count": 1, "robots": 3}

@@ -202,3 +202,43 @@ def test_aggregate_of_a_summary_subset_still_works():
     out = jt.metrics.aggregate({"rmse": np.array([1.0, 3.0, 9.0]), "diverged": [0, 0, 1]})
     assert out["rmse"]["mean"] == 2.0 and out["rmse"]["n"] == 2
     assert out["diverged"] == {"count": 1, "robots": 3}
+
+
+@pytest.mark.parametrize(
+    "build, message",
+    [
+        (lambda: jt.controllers.kanayama(kx="abc"), "kanayama: kx must be a number >= 0"),
+        (lambda: jt.controllers.kanayama(ky=None), "kanayama: ky must be a number > 0"),
+        (lambda: jt.controllers.pd(kd="x"), "pd: kd must be 3 numbers (or one for all) >= 0"),
+        (lambda: jt.controllers.smc(lam="fast"), "smc: lam must be 2 numbers"),
+        (lambda: jt.controllers.lqr(r=("a", 1)), "lqr: r must be 2 numbers"),
+        (lambda: jt.controllers.hybrid_fixed(kd="x"), "hybrid-fixed: kd must be 3 numbers"),
+        (lambda: jt.controllers.hybrid_fixed(logits="x"), "hybrid-fixed: logits must be 3"),
+    ],
+    ids=["kanayama", "kanayama-none", "pd", "smc", "lqr", "hybrid-fixed", "hybrid-logits"],
+)
+def test_a_gain_that_is_not_a_number_is_named_with_its_controller(build, message):
+    with pytest.raises(ValueError, match="^[a-z-]+: [a-z]+ must be ") as info:
+        build()
+    assert message in one_sentence(info) and "got " in str(info.value)
+
+
+@pytest.mark.parametrize(
+    "build, message",
+    [
+        (lambda: jt.controllers.smc(eta=1e30), "at most (26, 182) (m/s, rad/s), got 1e+30."),
+        (lambda: jt.controllers.kanayama(kx=2001.0), "at most 2000 (1/s), got 2001."),
+        (lambda: jt.controllers.pd(kp=(1.0, 4e4, 1.0)), "at most 32000, got 40000."),
+        (lambda: jt.controllers.lqr(q=1e7), "at most 1e+06, got 1e+07."),
+    ],
+    ids=["smc-eta", "kanayama-kx", "pd-kp", "lqr-q"],
+)
+def test_a_gain_above_its_documented_range_is_refused(build, message):
+    with pytest.raises(ValueError, match=r"must be .* and at most ") as info:
+        build()
+    assert message in one_sentence(info)
+
+
+def test_the_paper_and_tuned_gains_lie_inside_the_ranges():
+    assert jt.controllers.smc(literal=True).params.eta.tolist() == [10.0, 15.0]
+    assert float(jt.controllers.kanayama(kx=2000.0).params.kx) == 2000.0

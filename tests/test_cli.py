@@ -74,7 +74,12 @@ def error_line(capsys) -> str:
             ["--controllers", str(ROOT / "docs"), "smc"],
             "docs is not a training run (it has no train_config.json).",
         ),
-        (["--gain", "smc.eta=0.1,-1"], "gain eta must be finite and >= 0"),
+        (["--gain", "smc.eta=0.1,-1"], "smc: eta must be 2 numbers (or one for all) >= 0"),
+        (
+            ["--gain", "smc.eta=1e30"],
+            "smc: eta must be 2 numbers (or one for all) >= 0 and at most (26, 182) (m/s, "
+            "rad/s), got 1e+30.",
+        ),
         pytest.param(
             ["--json", "/proc/self/out.json"],
             "cannot write to /proc/self: /proc/self exists but does not accept new files",

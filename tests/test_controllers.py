@@ -155,11 +155,17 @@ def test_pd_law_and_fusion_match_hand_computation():
 @pytest.mark.parametrize(
     "build, message",
     [
-        (lambda: jt.controllers.kanayama(kx=float("nan")), "gain kx must be finite"),
-        (lambda: jt.controllers.kanayama(ky=0.0), "gain ky must be finite and > 0"),
-        (lambda: jt.controllers.smc(eta=(0.1, -1.0)), "gain eta must be finite and >= 0"),
-        (lambda: jt.controllers.smc(lam=(1.0, 2.0, 3.0)), "gain lam must have 2 values"),
-        (lambda: jt.controllers.lqr(q=(1.0, float("inf"), 1.0)), "gain q must be finite"),
+        (
+            lambda: jt.controllers.kanayama(kx=float("nan")),
+            "kanayama: kx must be a number >= 0 and at most 2000",
+        ),
+        (lambda: jt.controllers.kanayama(ky=0.0), "kanayama: ky must be a number > 0"),
+        (lambda: jt.controllers.smc(eta=(0.1, -1.0)), "smc: eta must be 2 numbers"),
+        (
+            lambda: jt.controllers.smc(lam=(1.0, 2.0, 3.0)),
+            r"smc: lam must be 2 numbers .* got shape \(3,\)",
+        ),
+        (lambda: jt.controllers.lqr(q=(1.0, float("inf"), 1.0)), "lqr: q must be 3 numbers"),
     ],
 )
 def test_bad_gains_fail_with_one_sentence(build, message):

@@ -58,7 +58,7 @@ def test_one_fusion_weight_reproduces_that_controller(circle, which):
 def test_hybrid_fixed_is_registered_and_validates():
     assert jt.controllers.REGISTRY["hybrid-fixed"] is hybrid_fixed
     assert hybrid_fixed().name == "hybrid-fixed"
-    with pytest.raises(ValueError, match="gain kp must be finite and >= 0"):
+    with pytest.raises(ValueError, match="hybrid-fixed: kp must be 3 numbers"):
         hybrid_fixed(kp=(1.0, -2.0, 1.0))
     with pytest.raises(ValueError, match="logits must have 3 values"):
         hybrid_fixed(logits=(0.0, 1.0))

@@ -28,10 +28,10 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxtrack.controllers.anfis import NNFZParams, nnfz, nnfz_apply, nnfz_init
-from jaxtrack.controllers.base import Controller, gain_array
+from jaxtrack.controllers.base import Controller
 from jaxtrack.controllers.fusion import fuse
-from jaxtrack.controllers.pd import PDGains, pd_command
-from jaxtrack.controllers.smc import SMCGains, smc, smc_command
+from jaxtrack.controllers.pd import PDGains, pd_command, pd_gain
+from jaxtrack.controllers.smc import SMCGains, smc, smc_command, smc_gain
 from jaxtrack.references import ReferenceSample
 from jaxtrack.tracking import Measurement, error_rates, tracking_error
 
@@ -117,8 +117,15 @@ def hybrid_gains(
     eta: Sequence[float] | Array = DEFAULT_GAINS["eta"],
     logits: Sequence[float] | Array = DEFAULT_GAINS["logits"],
 ) -> HybridGains:
-    """Validated :class:`HybridGains` (gains finite and >= 0, logits finite)."""
-    logit_array = jnp.asarray(logits, jnp.float32)
+    """Validated :class:`HybridGains`: ``kp``, ``kd`` in the admissible ranges of
+    :func:`~jaxtrack.controllers.pd.pd`, ``lam``, ``eta`` in those of
+    :func:`~jaxtrack.controllers.smc.smc`, logits finite."""
+    try:
+        logit_array = jnp.asarray(logits, jnp.float32)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"hybrid-fixed: logits must be 3 finite numbers, got {logits!r}."
+        ) from None
     if logit_array.shape != (3,):
         raise ValueError(f"logits must have 3 values, got shape {tuple(logit_array.shape)}.")
     if not isinstance(logit_array, jax.core.Tracer) and not bool(
@@ -126,10 +133,10 @@ def hybrid_gains(
     ):
         raise ValueError(f"logits must be finite, got {[float(x) for x in logit_array]}.")
     return HybridGains(
-        kp=gain_array("kp", kp, 3),
-        kd=gain_array("kd", kd, 3),
-        lam=gain_array("lam", lam, 2),
-        eta=gain_array("eta", eta, 2),
+        kp=pd_gain("kp", kp, controller="hybrid-fixed"),
+        kd=pd_gain("kd", kd, controller="hybrid-fixed"),
+        lam=smc_gain("lam", lam, controller="hybrid-fixed"),
+        eta=smc_gain("eta", eta, controller="hybrid-fixed"),
         logits=logit_array,
     )
 
@@ -141,7 +148,7 @@ def hybrid_layers(
 ) -> HybridLayers:
     """The fixed layers: ``nnfz_controller`` (default ``nnfz()`` pre-trained on the SMC
     teacher with ``gains``' ``lambda, eta`` and ``phi``) and ``phi``."""
-    phi_array = gain_array("phi", phi, 2, positive=True)
+    phi_array = smc_gain("phi", phi, positive=True, controller="hybrid-fixed")
     if nnfz_controller is None:
         teacher = smc(lam=gains.lam, eta=gains.eta, phi=phi_array)
         nnfz_controller = nnfz(teacher=teacher)

@@ -12,7 +12,12 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxtrack.controllers.base import Controller, gain_array, stateless_init
+from jaxtrack.controllers.base import (
+    GAIN_CEILING_FACTOR,
+    Controller,
+    gain_array,
+    stateless_init,
+)
 from jaxtrack.references import ReferenceSample
 from jaxtrack.tracking import Measurement, feed_forward, tracking_error
 
@@ -49,6 +54,9 @@ def _apply(
 
 #: Defaults from the vectorised gain search (docs/TUNING.md, ``python -m jaxtrack.tuning``).
 DEFAULT_GAINS = {"kx": 2.0, "ky": 32.0, "ktheta": 8.0}
+#: Upper ends of the admissible gains: :data:`~jaxtrack.controllers.base.GAIN_CEILING_FACTOR`
+#: (1000) x the tuned defaults.
+GAIN_CEILINGS = {name: GAIN_CEILING_FACTOR * value for name, value in DEFAULT_GAINS.items()}
 
 
 def kanayama(
@@ -56,10 +64,19 @@ def kanayama(
     ky: float = DEFAULT_GAINS["ky"],
     ktheta: float = DEFAULT_GAINS["ktheta"],
 ) -> Controller:
-    """Kanayama's controller; ``kx`` (1/s), ``ky`` (1/m^2), ``ktheta`` (1/m)."""
+    """Kanayama's controller; ``kx`` (1/s), ``ky`` (1/m^2), ``ktheta`` (1/m).
+
+    Admissible: ``0 <= kx <= 2000``, ``0 < ky <= 32000`` (``ky`` divides the Lyapunov
+    function), ``0 <= ktheta <= 8000``: up to 1000 x the tuned gains, beyond which the
+    command saturates on sub-millimetre errors (:data:`GAIN_CEILINGS`,
+    :data:`~jaxtrack.controllers.base.GAIN_CEILING_FACTOR`). Anything else (NaN, a
+    string, a negative value) is refused with one sentence naming the gain."""
+    check = lambda name, value, **kw: gain_array(  # noqa: E731
+        name, value, controller="kanayama", high=GAIN_CEILINGS[name], **kw
+    )
     gains = KanayamaGains(
-        kx=gain_array("kx", kx),
-        ky=gain_array("ky", ky, positive=True),
-        ktheta=gain_array("ktheta", ktheta),
+        kx=check("kx", kx, unit="1/s"),
+        ky=check("ky", ky, positive=True, unit="1/m^2"),
+        ktheta=check("ktheta", ktheta, unit="1/m"),
     )
     return Controller(gains, stateless_init, _apply, "kanayama")

@@ -155,6 +155,10 @@ def _apply(params: LQRParams, state, measurement: Measurement, ref: ReferenceSam
 
 #: Defaults from the vectorised gain search (docs/TUNING.md, ``python -m jaxtrack.tuning``).
 DEFAULT_WEIGHTS = {"q": (4.0, 4.0, 2**-11), "r": (1.0, 2**-5)}
+#: Upper end of the admissible weights. Only their ratios matter, and the float32
+#: Riccati solve keeps about 7 significant digits, so a weight above 1e6 (a ratio of
+#: 1e6 to the unit ``r1``) is beyond what it resolves.
+WEIGHT_CEILING = 1e6
 
 
 def lqr(
@@ -166,11 +170,17 @@ def lqr(
 ) -> Controller:
     """Scheduled discrete LQR with diagonal weights ``q`` (on e1, e2, e3) and ``r``
     (on dv, dw), discretised at the robot's ``Ts``; ``schedule`` is ``"table"``
-    (interpolated, default) or ``"exact"`` (Riccati solve every sample)."""
+    (interpolated, default) or ``"exact"`` (Riccati solve every sample).
+
+    Admissible weights: positive and at most :data:`WEIGHT_CEILING` (1e6); anything else
+    is refused with one sentence naming the weight."""
     robot = RobotParams() if robot is None else robot
     if schedule not in ("table", "exact"):
         raise ValueError(f"unknown LQR schedule {schedule!r}; use 'table' or 'exact'.")
-    q, r = gain_array("q", q, 3, positive=True), gain_array("r", r, 2, positive=True)
+    q, r = (
+        gain_array(name, value, size, positive=True, controller="lqr", high=WEIGHT_CEILING)
+        for name, value, size in (("q", q, 3), ("r", r, 2))
+    )
     ts, v_floor = float(robot.ts), float(v_floor)
     table = gain_table(q, r, ts=ts, v_floor=v_floor) if schedule == "table" else jnp.zeros(())
     params = LQRParams(q=q, r=r, table=table, ts=ts, v_floor=v_floor, schedule=schedule)

@@ -11,7 +11,12 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxtrack.controllers.base import Controller, gain_array, stateless_init
+from jaxtrack.controllers.base import (
+    GAIN_CEILING_FACTOR,
+    Controller,
+    gain_array,
+    stateless_init,
+)
 from jaxtrack.references import ReferenceSample
 from jaxtrack.tracking import Measurement, error_rates, feed_forward, tracking_error
 
@@ -38,7 +43,26 @@ def _apply(gains: PDGains, state, measurement: Measurement, ref: ReferenceSample
     return pd_command(gains, error, error_rates(error, measurement.velocity, ref), ref), state
 
 
+#: Scales of the PD gains: the largest tuned ``Kp`` (``Kp2 = 32`` of ``hybrid-fixed``,
+#: docs/HYBRID.md) and, for the derivative gains whose default is 0, 1 (the error rate,
+#: of the order of the reference speed, fed through once).
+GAIN_SCALES = {"kp": 32.0, "kd": 1.0}
+#: Upper ends of the admissible gains: 1000 x the scales
+#: (:data:`~jaxtrack.controllers.base.GAIN_CEILING_FACTOR`).
+GAIN_CEILINGS = {name: GAIN_CEILING_FACTOR * value for name, value in GAIN_SCALES.items()}
+
+
+def pd_gain(name: str, value, controller: str = "pd"):
+    """``kp`` or ``kd`` validated (three values in ``[0, GAIN_CEILINGS[name]]``)."""
+    return gain_array(name, value, 3, controller=controller, high=GAIN_CEILINGS[name])
+
+
 def pd(kp=(1.0, 2.0, 2.0), kd=(0.0, 0.0, 0.0)) -> Controller:
-    """PD controller; ``kp = (Kp1, Kp2, Kp3)``, ``kd = (Kd1, Kd2, Kd3)``."""
-    gains = PDGains(kp=gain_array("kp", kp, 3), kd=gain_array("kd", kd, 3))
+    """PD controller; ``kp = (Kp1, Kp2, Kp3)``, ``kd = (Kd1, Kd2, Kd3)``.
+
+    Admissible: each ``Kp`` in ``[0, 32000]`` and each ``Kd`` in ``[0, 1000]``, 1000 x
+    :data:`GAIN_SCALES` (beyond, the command saturates on sub-millimetre errors;
+    :data:`~jaxtrack.controllers.base.GAIN_CEILING_FACTOR`); anything else is refused
+    with one sentence naming the gain."""
+    gains = PDGains(kp=pd_gain("kp", kp), kd=pd_gain("kd", kd))
     return Controller(gains, stateless_init, _apply, "pd")

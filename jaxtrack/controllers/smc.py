@@ -28,7 +28,12 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxtrack.controllers.base import Controller, gain_array, stateless_init
+from jaxtrack.controllers.base import (
+    GAIN_CEILING_FACTOR,
+    Controller,
+    gain_array,
+    stateless_init,
+)
 from jaxtrack.references import ReferenceSample
 from jaxtrack.tracking import Measurement, error_rates, feed_forward, tracking_error
 
@@ -99,17 +104,49 @@ def _apply_literal(gains, state, measurement: Measurement, ref: ReferenceSample)
 DEFAULT_GAINS = {"lam": (2.0, 1.0), "eta": (0.0, 2.0), "phi": (0.2, 0.2)}
 #: Table 2's values, for the paper-literal form.
 PAPER_GAINS = {"lam": (5.0, 8.0), "eta": (10.0, 15.0), "phi": (0.1, 0.1)}
+#: Upper ends of the admissible gains. ``lam`` and ``phi``: 1000 x the largest tuned or
+#: Table 2 value (:data:`~jaxtrack.controllers.base.GAIN_CEILING_FACTOR`). ``eta`` is in
+#: actuator units: at most 100 x the Waffle Pi's limits ``(v_max, w_max) = (0.26 m/s,
+#: 1.82 rad/s)``, which keeps Table 2's ``eta = (10, 15)`` (38 x and 8 x) admissible; a
+#: larger switching gain saturates the command whatever the sliding surface.
+GAIN_CEILINGS = {
+    "lam": GAIN_CEILING_FACTOR * 8.0,
+    "eta": (26.0, 182.0),
+    "phi": GAIN_CEILING_FACTOR * 0.2,
+}
+UNITS = {"lam": "1/s, rad/(m s)", "eta": "m/s, rad/s", "phi": "m/s"}
+
+
+def smc_gain(name: str, value, positive: bool = False, controller: str = "smc"):
+    """``lam``, ``eta`` or ``phi`` validated (two values in the admissible range)."""
+    return gain_array(
+        name,
+        value,
+        2,
+        positive=positive,
+        controller=controller,
+        high=GAIN_CEILINGS[name],
+        unit=UNITS[name],
+    )
 
 
 def smc(lam=None, eta=None, phi=None, literal: bool = False) -> Controller:
     """Sliding-mode controller. ``lam`` (1/s, rad/(m s)), ``eta`` (m/s, rad/s) and ``phi``
     (m/s) are pairs for the (v, w) channels. Defaults: the tuned gains for the corrected
-    law, Table 2's for ``literal=True``."""
+    law, Table 2's for ``literal=True``.
+
+    Admissible (:data:`GAIN_CEILINGS`): ``lam`` in ``[0, 8000]``, ``eta`` in
+    ``[0, 26] m/s x [0, 182] rad/s`` (100 x the actuator limits), ``phi`` in
+    ``(0, 200]`` (it divides ``s``); anything else is refused with one sentence naming
+    the gain."""
     defaults = PAPER_GAINS if literal else DEFAULT_GAINS
+    name = "smc_literal" if literal else "smc"
     gains = SMCGains(
-        lam=gain_array("lam", defaults["lam"] if lam is None else lam, 2),
-        eta=gain_array("eta", defaults["eta"] if eta is None else eta, 2),
-        phi=gain_array("phi", defaults["phi"] if phi is None else phi, 2, positive=True),
+        lam=smc_gain("lam", defaults["lam"] if lam is None else lam, controller=name),
+        eta=smc_gain("eta", defaults["eta"] if eta is None else eta, controller=name),
+        phi=smc_gain(
+            "phi", defaults["phi"] if phi is None else phi, positive=True, controller=name
+        ),
     )
     if literal:
         return Controller(gains, stateless_init, _apply_literal, "smc_literal")

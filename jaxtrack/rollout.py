@@ -55,6 +55,7 @@ from jaxtrack.robot import (
     validate_robot,
     wrap_angle,
 )
+from jaxtrack.seeds import is_int_seed, seed_key
 from jaxtrack.tracking import Measurement, tracking_error
 
 Array = jax.Array
@@ -584,14 +585,13 @@ def positive_seconds(value: Any, name: str) -> float:
 
 
 def as_key(key: Any) -> Array:
-    """``None`` (seed 0), an integer seed, or a JAX key; one sentence for anything else."""
+    """``None`` (seed 0), an integer seed from 0 to :data:`~jaxtrack.seeds.MAX_SEED` (the
+    rule of ``evaluate.py --seed``, :func:`jaxtrack.seeds.seed_key`), or a JAX key; one
+    sentence for anything else."""
     if key is None:
         return jax.random.key(0)
-    if isinstance(key, numbers.Integral) and not isinstance(key, bool):
-        try:
-            return jax.random.key(int(key))
-        except (OverflowError, TypeError, ValueError):
-            raise ValueError(f"key {key} is out of range for a seed.") from None
+    if is_int_seed(key):
+        return seed_key(key, "key")
     dtype = getattr(key, "dtype", None)
     if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key) and key.shape == ():
         return key
@@ -736,9 +736,10 @@ def simulate(
     ``initial_offset`` is the start pose minus the reference's start pose in the world
     frame: ``(dx, dy, dtheta)`` for every robot, an array ``(robots, 3)``, or ``None`` for
     the evaluation's random draws (disc of 0.3 m, +-0.3 rad) from ``key`` (a JAX key or an
-    integer seed; ``None`` is seed 0). Each robot draws its own disturbances from ``key``;
-    the same key gives the same draws whatever the controller (paired comparisons) and
-    bitwise-identical results.
+    integer seed from 0 to 2^32 - 1, as ``evaluate.py --seed``; a negative seed is refused
+    since it would alias another; ``None`` is seed 0). Each robot draws its own
+    disturbances from ``key``; the same key gives the same draws whatever the controller
+    (paired comparisons) and bitwise-identical results.
 
     ``batched_*`` marks a controller, reference or scenario whose leaves carry a leading
     robot axis (a gain search, a training family). ``robot_keys`` (shape ``(robots,)``)

@@ -242,3 +242,66 @@ def test_a_gain_above_its_documented_range_is_refused(build, message):
 def test_the_paper_and_tuned_gains_lie_inside_the_ranges():
     assert jt.controllers.smc(literal=True).params.eta.tolist() == [10.0, 15.0]
     assert float(jt.controllers.kanayama(kx=2000.0).params.kx) == 2000.0
+
+
+@pytest.mark.parametrize("run_dir", [None, 3, ["runs/a"]], ids=["none", "an-int", "a-list"])
+def test_trained_wants_a_path_to_a_run_directory(run_dir):
+    with pytest.raises(TypeError, match="^run_dir must be a path to a run directory of train.py"):
+        jt.controllers.trained(run_dir)
+
+
+@pytest.fixture(scope="module")
+def tiny_trainer():
+    """A 2-env Pendulum trainer with 16-16 networks: nothing here trains."""
+    from jaxtrack.rl import Pendulum, TD3Config, make_train
+
+    config = TD3Config(
+        num_envs=2,
+        total_steps=40,
+        batch_size=8,
+        buffer_size=64,
+        learning_starts=20,
+        hidden_sizes=(16, 16),
+        steps_per_chunk=10,
+        checkpoint_every=1,
+        keep_checkpoints=1,
+        updates_per_step=1,
+    )
+    return make_train(config, Pendulum(max_episode_steps=10))
+
+
+def test_trainer_takes_an_integer_seed_as_simulate_does(tiny_trainer):
+    from_int = tiny_trainer.init(7)
+    from_key = tiny_trainer.init(jax.random.key(7))
+    for a, b in zip(jax.tree.leaves(from_int), jax.tree.leaves(from_key), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("seed", [-1, 2**32, True], ids=["negative", "too-large", "a-bool"])
+def test_trainer_refuses_a_seed_outside_the_seed_rule(tiny_trainer, seed):
+    with pytest.raises(ValueError, match="^key must be an integer ") as info:
+        tiny_trainer.train(seed, progress=False)
+    if seed is True:  # a bool is not a seed
+        assert one_sentence(info).endswith("or a key from jax.random.key, got bool.")
+    else:
+        assert one_sentence(info) == f"key must be an integer from 0 to 4294967295, got {seed}."
+
+
+def test_simulate_refuses_a_negative_seed_with_the_seed_rule():
+    from jaxtrack.seeds import seed_key
+
+    with pytest.raises(
+        ValueError, match=r"^key must be an integer from 0 to 4294967295, got -1\.$"
+    ):
+        jt.simulate(jt.controllers.pd(), jt.references.circle(), duration=0.02, key=-1)
+    with pytest.raises(ValueError, match=r"^--seed must be an integer from 0 to 4294967295"):
+        seed_key(-1, "--seed")  # the sentence evaluate.py gives for --seed -1
+
+
+def test_train_into_a_file_says_it_is_a_file(tiny_trainer, tmp_path):
+    target = tmp_path / "notes.txt"
+    target.write_text("not a run")
+    with pytest.raises(ValueError, match=r"^run_dir .*notes\.txt is a file, not a directory\.$"):
+        tiny_trainer.train(0, run_dir=target, progress=False)
+    with pytest.raises(ValueError, match=r"is a file, not a directory \(its parent .*notes\.txt"):
+        tiny_trainer.train(0, run_dir=target / "run", progress=False)

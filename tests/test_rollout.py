@@ -133,7 +133,11 @@ def test_nan_state_is_flagged_and_left_out_of_the_averages(feasible_references):
         (dict(initial_offset=(0.1, 0.2)), r"initial_offset must be \(dx, dy, dtheta\) or"),
         (dict(initial_offset="left"), r"initial_offset must be \(dx, dy, dtheta\) or"),
         (dict(key="seed"), "key must be an integer seed or a key from jax.random.key"),
-        (dict(key=2**70), "out of range for a seed"),
+        (
+            dict(key=2**70),
+            r"^key must be an integer from 0 to 4294967295, got 1180591620717411303424\.$",
+        ),
+        (dict(key=-1), r"^key must be an integer from 0 to 4294967295, got -1\.$"),
         (dict(controller=None), "controller must be a jaxtrack Controller"),
         (dict(reference="circle"), "reference must be a Reference .* got the string 'circle'"),
     ],

@@ -2,6 +2,8 @@
 ``init(params, key) -> state`` and
 ``apply(params, state, measurement, reference_sample) -> (u, state)``."""
 
+import os
+
 from jaxtrack.controllers import registry
 from jaxtrack.controllers.anfis import nnfz
 from jaxtrack.controllers.base import Controller
@@ -15,7 +17,13 @@ from jaxtrack.controllers.smc import smc
 
 def trained(run_dir, robot=None):
     """A run of train.py as a :class:`Controller` (:func:`jaxtrack.training.policy`; with
-    ``robot``, refused unless the run was trained for it)."""
+    ``robot``, refused unless the run was trained for it). ``run_dir`` must be a path
+    (``str`` or ``os.PathLike``); anything else is refused with one sentence."""
+    if not isinstance(run_dir, str | os.PathLike):
+        raise TypeError(
+            "run_dir must be a path to a run directory of train.py (a str or os.PathLike, "
+            f"e.g. 'runs/hybrid'), got {type(run_dir).__name__}."
+        )
     from jaxtrack.training import policy as load
 
     return load(run_dir, robot)

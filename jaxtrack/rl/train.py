@@ -35,6 +35,7 @@ from jaxtrack.rl.networks import actor_from_params
 from jaxtrack.rl.protocol import check_environment
 from jaxtrack.rl.td3 import TD3, AgentState, exploration_std
 from jaxtrack.rl.wrappers import BatchedAutoReset, BatchState, as_raw_key
+from jaxtrack.seeds import MAX_SEED, is_int_seed, seed_key
 
 METRIC_FIELDS = (
     "chunk",
@@ -162,7 +163,17 @@ class Trainer:
         hyperparams: TD3Hyperparams | None = None,
         env_model: Any = None,
     ) -> TrainState:
-        """A fresh state, placed on ``self.shardings`` (jitted; see :meth:`_init`)."""
+        """A fresh state, placed on ``self.shardings`` (jitted; see :meth:`_init`).
+
+        ``key``: a JAX key (typed or raw) or an integer seed from 0 to 2^32 - 1 (the rule
+        of ``simulate`` and ``evaluate.py --seed``, :func:`jaxtrack.seeds.seed_key`)."""
+        if is_int_seed(key):
+            key = seed_key(key, "key")
+        elif not isinstance(key, jax.Array | np.ndarray):
+            raise ValueError(
+                f"key must be an integer seed from 0 to {MAX_SEED} or a key from "
+                f"jax.random.key, got {type(key).__name__}."
+            )
         # arguments that live elsewhere (e.g. one agent's env_model from a ManyTrainer)
         # are copied to this trainer's devices first
         args = jax.device_put((key, hyperparams, env_model), self._replicated)
@@ -308,6 +319,8 @@ class Trainer:
     ) -> TrainState:
         """Run all ``config.num_chunks`` chunks and return the final :class:`TrainState`.
 
+        ``key`` as for :meth:`init` (a JAX key or an integer seed from 0 to 2^32 - 1).
+
         ``hyperparams`` and ``env_model`` (a pytree environment) replace the config's values
         and the trainer's environment without compiling again (docs/RL.md, "Many agents").
 
@@ -315,7 +328,8 @@ class Trainer:
         checkpoint every ``checkpoint_every`` chunks (and after the last). ``resume=True``
         restores the newest valid checkpoint there (all of the state, so the run continues
         bit for bit) or starts afresh if there is none; without it an existing run in
-        ``run_dir`` is an error. ``callback(state, row)`` runs after every chunk; if it
+        ``run_dir`` is an error, and so is a ``run_dir`` that is a file (refused before
+        anything is compiled). ``callback(state, row)`` runs after every chunk; if it
         returns True, training stops early (``state`` is valid only during the call: its
         buffers are donated to the next chunk). ``extra_metrics(state, row)`` runs before
         the row is written and returns more columns for it (names in ``extra_fields``,
@@ -326,6 +340,8 @@ class Trainer:
         if hyperparams is not None:  # validated; checkpoints record the values used
             cfg = hyperparams.agent_config(cfg)
         fields = METRIC_FIELDS + tuple(extra_fields)
+        if run_dir is not None:  # before any compilation
+            check_run_dir(run_dir)
         state = self.init(key, hyperparams, env_model)
         start_chunk = 0
         wall_offset = 0.0
@@ -396,6 +412,18 @@ class Trainer:
     def __call__(self, key: jax.Array) -> TrainState:
         """``train(key)`` without a run directory (PureJaxRL's ``train``)."""
         return self.train(key, progress=False)
+
+
+def check_run_dir(run_dir: Any) -> None:
+    """One sentence unless ``run_dir`` is a path whose existing part is a directory (it
+    is created if missing)."""
+    if not isinstance(run_dir, str | os.PathLike):
+        raise ValueError(f"run_dir must be a path to a directory, got {type(run_dir).__name__}.")
+    run = Path(run_dir)
+    existing = next((p for p in (run, *run.parents) if p.exists()), None)
+    if existing is not None and not existing.is_dir():
+        where = "" if existing == run else f" (its parent {existing} is a file)"
+        raise ValueError(f"run_dir {run} is a file, not a directory{where}.")
 
 
 def check_resumed_env(given: Any, stored: Any, run_dir: Path) -> None:

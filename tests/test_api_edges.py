@@ -224,6 +224,20 @@ def test_a_gain_that_is_not_a_number_is_named_with_its_controller(build, message
 
 
 @pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"forgetting": "abc"}, "forgetting must be in (0, 1], got 'abc'."),
+        ({"teacher": "smc"}, "teacher must be the corrected SMC (smc()), got str."),
+    ],
+    ids=["forgetting", "teacher"],
+)
+def test_nnfz_arguments_that_are_not_numbers_or_an_smc_are_one_sentence(kwargs, message):
+    with pytest.raises(ValueError) as info:
+        jt.controllers.nnfz(pretrain=False, **kwargs)
+    assert one_sentence(info) == message
+
+
+@pytest.mark.parametrize(
     "build, message",
     [
         (lambda: jt.controllers.smc(eta=1e30), "at most (26, 182) (m/s, rad/s), got 1e+30."),

@@ -89,7 +89,8 @@ def gain_array(
     every controller constructor's gains.
 
     The admissible range: finite numbers, ``>= 0`` (``> 0`` with ``positive``), at most
-    ``high`` (one bound, or one per component), ``size`` values (a scalar is broadcast).
+    ``high`` (one bound, or one per component), ``size`` values (a scalar is broadcast;
+    without ``size`` any shape, e.g. a batch of gains, each value checked).
     Anything else is refused with one sentence naming ``controller`` and the gain, e.g.
     ``"kanayama: kx must be a number >= 0 and at most 2000 (1/s), got 'abc'."``. Traced
     values are not checked (a gain search or an agent sets them inside a trace).
@@ -124,8 +125,6 @@ def gain_array(
             values = np.full((size,), values)
         if values.shape != (size,):
             raise ValueError(f"{prefix} must be {allowed}, got shape {values.shape}.")
-    elif values.ndim != 0:
-        raise ValueError(f"{prefix} must be {allowed}, got shape {values.shape}.")
     bad = ~np.isfinite(values) | (values < 0) | (values > highs)
     if positive:
         bad |= values == 0

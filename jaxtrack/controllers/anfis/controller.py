@@ -205,7 +205,10 @@ def nnfz(
         )
     if teacher is None:
         teacher = smc()
-    if teacher.name != "smc" or not isinstance(teacher.params, SMCGains):
+    if not isinstance(teacher, Controller) or teacher.name != "smc":
+        shown = repr(teacher.name) if isinstance(teacher, Controller) else type(teacher).__name__
+        raise ValueError(f"teacher must be the corrected SMC (smc()), got {shown}.")
+    if not isinstance(teacher.params, SMCGains):
         raise ValueError(f"teacher must be the corrected SMC (smc()), got {teacher.name!r}.")
     gains = tuple(
         tuple(float(v) for v in np.ravel(g))

@@ -5,6 +5,7 @@ import subprocess
 import sys
 from types import SimpleNamespace
 
+import jax
 import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
@@ -89,3 +90,232 @@ def test_importing_plotting_keeps_the_backend_and_use_file_backend_switches_it()
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True
     )
     assert [name.lower() for name in proc.stdout.split()] == ["svg", "agg"]
+
+
+def one_sentence(info) -> str:
+    message = str(info.value)
+    assert "\n" not in message and message.endswith("."), message
+    return message
+
+
+@pytest.mark.parametrize(
+    "curve, message",
+    [
+        (lambda t: (jnp.nan * t, t), "at t = 0 s it returned (x, y) = (nan, 0)."),
+        (lambda t: (t, 1 / (t - 30.0)), "at t = 30 s it returned (x, y) = (30, inf)."),
+    ],
+    ids=["nan-from-the-start", "inf-later"],
+)
+def test_custom_curve_that_is_not_finite_is_refused_when_built(curve, message):
+    with pytest.raises(ValueError, match="^custom reference curve must be finite; ") as info:
+        jt.references.custom(curve)
+    assert message in one_sentence(info)
+
+
+def test_check_feasibility_names_where_the_reference_is_not_finite():
+    """NaN after custom's check span (its first 60 s), found by check_feasibility."""
+    late = jt.references.custom(lambda t: (0.1 * t, jnp.where(t >= 90.0, jnp.nan, 0.0 * t)))
+    with pytest.raises(ValueError, match=r"not finite; its y is nan at t = 90 s\.$") as info:
+        jt.check_feasibility(late, duration=100.0, samples=101)
+    one_sentence(info)
+
+
+@pytest.mark.parametrize("scale", [0, -1, float("nan"), float("inf")])
+def test_with_time_scale_follows_the_constructors_rule(scale):
+    with pytest.raises(ValueError, match="time_scale must be a positive finite number") as info:
+        jt.references.circle().with_time_scale(scale)
+    one_sentence(info)
+    with pytest.raises(ValueError, match="time_scale must be a positive finite number"):
+        jt.references.circle(time_scale=scale)
+
+
+@pytest.mark.parametrize(
+    "reference, robot, message",
+    [
+        ("circle", None, "check_feasibility needs a Reference such as jt.references.circle()"),
+        (None, {"v_max": 0.26}, "check_feasibility needs robot to be a RobotParams, got dict."),
+        (None, jt.RobotParams(v_max=jnp.float32(-1)), "v_max must be positive, got -1.0."),
+    ],
+    ids=["a-name", "a-dict-robot", "negative-v_max-array"],
+)
+def test_check_feasibility_refuses_what_is_not_a_reference_or_a_robot(reference, robot, message):
+    reference = jt.references.circle() if reference is None else reference
+    with pytest.raises(ValueError, match="^check_feasibility needs |^robot parameter ") as info:
+        jt.check_feasibility(reference, robot, samples=11)
+    assert message in one_sentence(info)
+
+
+@pytest.mark.parametrize(
+    "field, value, rule",
+    [
+        ("v_max", -1, "must be positive, got -1.0."),
+        ("v_max", 0, "must be positive, got 0.0."),
+        ("w_max", 0.0, "must be positive"),
+        ("a_max", -0.5, "must be positive"),
+        ("alpha_max", float("nan"), "must be positive, got nan."),
+        ("mass", 0.0, "must be positive"),
+        ("inertia", -0.03, "must be positive"),
+        ("wheel_radius", 0, "must be positive"),
+        ("wheel_separation", np.float32(-0.2), "must be positive"),
+        ("torque_max", np.array([1.0, 0.0]), "must be positive, got 0.0."),
+        ("b_v", float("inf"), "must be finite and >= 0, got inf."),
+    ],
+)
+def test_robot_params_refuse_a_value_out_of_range_naming_the_field(field, value, rule):
+    with pytest.raises(ValueError, match=f"^robot parameter {field} must be ") as info:
+        jt.RobotParams(**{field: value})
+    assert rule in one_sentence(info)
+
+
+def test_robot_params_still_work_as_a_pytree_under_jit_vmap_and_tree_map():
+    """Tracers, JAX arrays and the sentinels of vmap's axis handling are not checked."""
+    robot = jt.RobotParams()
+    masses = jax.vmap(lambda m: robot.replace(mass=m).mass)(jnp.array([1.0, 2.0]))
+    np.testing.assert_array_equal(masses, [1.0, 2.0])
+    doubled = jax.jit(lambda r: jax.tree.map(lambda x: 2 * x, r))(robot)
+    assert float(doubled.v_max) == pytest.approx(0.52)
+    batched = jax.tree.map(lambda x: jnp.full((2,), x), robot)
+    out = jax.vmap(lambda r: r.v_max * r.mass, in_axes=(0,))(batched)
+    np.testing.assert_allclose(out, [0.26 * 1.8] * 2, rtol=1e-6)
+    assert jax.grad(lambda r: r.mass**2)(robot).v_max == 0.0
+    assert robot.unlimited().v_max == float("inf")
+
+
+@pytest.mark.parametrize(
+    "per_robot, message",
+    [
+        ({}, "it is missing 'diverged' and a metric such as 'rmse' (got keys [])."),
+        ({"rmse": np.ones(2)}, "it is missing 'diverged' (got keys ['rmse'])."),
+        ({"diverged": np.zeros(2, bool)}, "it is missing a metric such as 'rmse'"),
+        ({"rmse": np.ones(3), "diverged": np.zeros(2, bool)}, "'rmse' has shape (3,)"),
+        ([("rmse", 1.0)], "the per-robot dict of metrics.summarize(rollout), got list."),
+    ],
+    ids=["empty", "no-diverged", "no-metric", "lengths", "a-list"],
+)
+def test_aggregate_names_what_its_input_lacks(per_robot, message):
+    with pytest.raises(ValueError, match="^aggregate needs ") as info:
+        jt.metrics.aggregate(per_robot)
+    assert message in one_sentence(info)
+
+
+def test_aggregate_of_a_summary_subset_still_works():
+    out = jt.metrics.aggregate({"rmse": np.array([1.0, 3.0, 9.0]), "diverged": [0, 0, 1]})
+    assert out["rmse"]["mean"] == 2.0 and out["rmse"]["n"] == 2
+    assert out["diverged"] == {"count": 1, "robots": 3}
+
+
+@pytest.mark.parametrize(
+    "build, message",
+    [
+        (lambda: jt.controllers.kanayama(kx="abc"), "kanayama: kx must be a number >= 0"),
+        (lambda: jt.controllers.kanayama(ky=None), "kanayama: ky must be a number > 0"),
+        (lambda: jt.controllers.pd(kd="x"), "pd: kd must be 3 numbers (or one for all) >= 0"),
+        (lambda: jt.controllers.smc(lam="fast"), "smc: lam must be 2 numbers"),
+        (lambda: jt.controllers.lqr(r=("a", 1)), "lqr: r must be 2 numbers"),
+        (lambda: jt.controllers.hybrid_fixed(kd="x"), "hybrid-fixed: kd must be 3 numbers"),
+        (lambda: jt.controllers.hybrid_fixed(logits="x"), "hybrid-fixed: logits must be 3"),
+    ],
+    ids=["kanayama", "kanayama-none", "pd", "smc", "lqr", "hybrid-fixed", "hybrid-logits"],
+)
+def test_a_gain_that_is_not_a_number_is_named_with_its_controller(build, message):
+    with pytest.raises(ValueError, match="^[a-z-]+: [a-z]+ must be ") as info:
+        build()
+    assert message in one_sentence(info) and "got " in str(info.value)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"forgetting": "abc"}, "forgetting must be in (0, 1], got 'abc'."),
+        ({"teacher": "smc"}, "teacher must be the corrected SMC (smc()), got str."),
+    ],
+    ids=["forgetting", "teacher"],
+)
+def test_nnfz_arguments_that_are_not_numbers_or_an_smc_are_one_sentence(kwargs, message):
+    with pytest.raises(ValueError) as info:
+        jt.controllers.nnfz(pretrain=False, **kwargs)
+    assert one_sentence(info) == message
+
+
+@pytest.mark.parametrize(
+    "build, message",
+    [
+        (lambda: jt.controllers.smc(eta=1e30), "at most (26, 182) (m/s, rad/s), got 1e+30."),
+        (lambda: jt.controllers.kanayama(kx=2001.0), "at most 2000 (1/s), got 2001."),
+        (lambda: jt.controllers.pd(kp=(1.0, 4e4, 1.0)), "at most 32000, got 40000."),
+        (lambda: jt.controllers.lqr(q=1e7), "at most 1e+06, got 1e+07."),
+    ],
+    ids=["smc-eta", "kanayama-kx", "pd-kp", "lqr-q"],
+)
+def test_a_gain_above_its_documented_range_is_refused(build, message):
+    with pytest.raises(ValueError, match=r"must be .* and at most ") as info:
+        build()
+    assert message in one_sentence(info)
+
+
+def test_the_paper_and_tuned_gains_lie_inside_the_ranges():
+    assert jt.controllers.smc(literal=True).params.eta.tolist() == [10.0, 15.0]
+    assert float(jt.controllers.kanayama(kx=2000.0).params.kx) == 2000.0
+
+
+@pytest.mark.parametrize("run_dir", [None, 3, ["runs/a"]], ids=["none", "an-int", "a-list"])
+def test_trained_wants_a_path_to_a_run_directory(run_dir):
+    with pytest.raises(TypeError, match="^run_dir must be a path to a run directory of train.py"):
+        jt.controllers.trained(run_dir)
+
+
+@pytest.fixture(scope="module")
+def tiny_trainer():
+    """A 2-env Pendulum trainer with 16-16 networks: nothing here trains."""
+    from jaxtrack.rl import Pendulum, TD3Config, make_train
+
+    config = TD3Config(
+        num_envs=2,
+        total_steps=40,
+        batch_size=8,
+        buffer_size=64,
+        learning_starts=20,
+        hidden_sizes=(16, 16),
+        steps_per_chunk=10,
+        checkpoint_every=1,
+        keep_checkpoints=1,
+        updates_per_step=1,
+    )
+    return make_train(config, Pendulum(max_episode_steps=10))
+
+
+def test_trainer_takes_an_integer_seed_as_simulate_does(tiny_trainer):
+    from_int = tiny_trainer.init(7)
+    from_key = tiny_trainer.init(jax.random.key(7))
+    for a, b in zip(jax.tree.leaves(from_int), jax.tree.leaves(from_key), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("seed", [-1, 2**32, True], ids=["negative", "too-large", "a-bool"])
+def test_trainer_refuses_a_seed_outside_the_seed_rule(tiny_trainer, seed):
+    with pytest.raises(ValueError, match="^key must be an integer ") as info:
+        tiny_trainer.train(seed, progress=False)
+    if seed is True:  # a bool is not a seed
+        assert one_sentence(info).endswith("or a key from jax.random.key, got bool.")
+    else:
+        assert one_sentence(info) == f"key must be an integer from 0 to 4294967295, got {seed}."
+
+
+def test_simulate_refuses_a_negative_seed_with_the_seed_rule():
+    from jaxtrack.seeds import seed_key
+
+    with pytest.raises(
+        ValueError, match=r"^key must be an integer from 0 to 4294967295, got -1\.$"
+    ):
+        jt.simulate(jt.controllers.pd(), jt.references.circle(), duration=0.02, key=-1)
+    with pytest.raises(ValueError, match=r"^--seed must be an integer from 0 to 4294967295"):
+        seed_key(-1, "--seed")  # the sentence evaluate.py gives for --seed -1
+
+
+def test_train_into_a_file_says_it_is_a_file(tiny_trainer, tmp_path):
+    target = tmp_path / "notes.txt"
+    target.write_text("not a run")
+    with pytest.raises(ValueError, match=r"^run_dir .*notes\.txt is a file, not a directory\.$"):
+        tiny_trainer.train(0, run_dir=target, progress=False)
+    with pytest.raises(ValueError, match=r"is a file, not a directory \(its parent .*notes\.txt"):
+        tiny_trainer.train(0, run_dir=target / "run", progress=False)

@@ -280,7 +280,8 @@ def test_seeds_trains_each_agent_as_its_own_run(tiny_run, seeds_run, tmp_path, c
     assert summaries[1]["group"] == {"run_dir": str(group), "seeds": 2, "batching": "loop"}
     assert (group / "seed-1" / "learning_curve.png").is_file()
     for s in (0, 1):
-        assert f"run: {group / f'seed-{s}'}" in stdout and f"td3-seed{s}/smc ratio" in stdout
+        assert f"run: {group / f'seed-{s}'}" in stdout
+        assert f"\nVerdict: td3-seed{s} is " in stdout
     with pytest.raises(ValueError, match="holds 2 runs trained together .* e.g. .*seed-0"):
         training.load_run(group)
     # the group's own directory is what --resume and --overwrite check (the batch resume

@@ -89,6 +89,11 @@ RUNTIME_FIELDS = (
     "baselines",
 )
 
+#: Largest ``--seed`` (and ``--eval-seed``), evaluate.py's ``MAX_SEED``: with 32-bit JAX a
+#: PRNG key keeps only 32 bits of the seed, so a larger or negative seed would silently
+#: repeat the keys of 0 .. 2**32 - 1.
+MAX_SEED = 2**32 - 1
+
 #: TD3 defaults for this project's 2-core CPU: a run of
 #: ``python train.py --num-envs 512`` finishes in at most 10 minutes wall, compilation
 #: and the final comparison included. ``num_envs`` and ``total_steps`` are placeholders:
@@ -258,6 +263,12 @@ def _positive_int(name: str, value: Any) -> None:
         raise ValueError(f"{name} must be a positive integer, got {value!r}.")
 
 
+def _seed(name: str, value: Any) -> None:
+    """evaluate.py's rule and sentence for its --seed."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_SEED:
+        raise ValueError(f"{name} must be an integer from 0 to {MAX_SEED}, got {value}.")
+
+
 def check_config(config: TrainConfig) -> TD3Config:
     """Raise ``ValueError`` (one sentence) for a bad config; return the engine's config."""
     if not isinstance(config, TrainConfig):
@@ -269,6 +280,13 @@ def check_config(config: TrainConfig) -> TD3Config:
         )
     _positive_int("--num-envs", config.num_envs)
     _positive_int("--seeds", config.seeds)
+    _seed("--seed", config.seed)
+    if config.seed + config.seeds - 1 > MAX_SEED:
+        raise ValueError(
+            f"--seed {config.seed} with --seeds {config.seeds} reaches seed "
+            f"{config.seed + config.seeds - 1}; the last seed must be at most {MAX_SEED}."
+        )
+    _seed("--eval-seed", config.eval_seed)
     from jaxtrack.rl.many import BATCHING
 
     if config.batching not in BATCHING:
@@ -311,6 +329,32 @@ def _is_empty(path: Path) -> bool:
     return not path.exists() or (path.is_dir() and not any(path.iterdir()))
 
 
+def check_creatable(run: Path) -> None:
+    """Refuse (one sentence naming the path) a run directory that cannot be created or
+    written: a file on the way, a directory without write permission, a read-only file
+    system. Asks the system (``os.access``) and then tries, with a probe directory in the
+    deepest existing directory that is removed again, so nothing is left behind."""
+    existing = next(p for p in (run, *run.absolute().parents) if p.exists())
+    if not existing.is_dir():
+        raise ValueError(
+            f"cannot create --out {run}: {existing} is a file, not a directory; choose "
+            "another --out."
+        )
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(
+            f"cannot create --out {run}: {existing} is not writable (permission or a "
+            "read-only file system); choose another --out."
+        )
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".jaxtrack-probe-", dir=existing))
+    except OSError as error:
+        reason = error.strerror or str(error)
+        raise ValueError(
+            f"cannot create --out {run}: {existing} refuses new files ({reason}); choose "
+            "another --out."
+        ) from None
+
+
 def check_run_dir(config: TrainConfig) -> Path:
     """Check ``config.run_dir`` against resume/overwrite before any work (one sentence).
 
@@ -318,11 +362,13 @@ def check_run_dir(config: TrainConfig) -> Path:
     * a run (it has train_config.json): continued with ``--resume`` (same configuration
       only), replaced with ``--overwrite``, refused otherwise;
     * anything else (a file, a directory of other files): refused, even with
-      ``--overwrite``, so that nothing a user wrote is deleted.
+      ``--overwrite``, so that nothing a user wrote is deleted;
+    * a directory that cannot be created or written (:func:`check_creatable`): refused.
     """
     run = config.run_dir
     if run.exists() and not run.is_dir():
         raise ValueError(f"--out {run} is a file, not a run directory; choose a directory.")
+    check_creatable(run)
     marker = RUN_FILE if config.seeds == 1 else GROUP_FILE
     is_run = (run / RUN_FILE).is_file() or (run / GROUP_FILE).is_file()
     if config.resume:
@@ -685,11 +731,20 @@ def comparison_table(rows: list[dict], name: str) -> str:
 # --------------------------------------------------------------------------------------
 
 
+def new_file_mode() -> int:
+    """The mode ``open(path, "w")`` gives a new file: 0o666 less the process's umask."""
+    umask = os.umask(0o022)  # reading the umask means setting it; put it back at once
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def write_json_atomic(path: Path, payload: Any) -> None:
-    """Write JSON via a temporary file and a rename (a crash never leaves half a file)."""
+    """Write JSON via a temporary file and a rename (a crash never leaves half a file),
+    with the mode of any other file the run writes (tempfile's own is 0600)."""
     with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
         json.dump(payload, f, indent=2, default=_json_default)
         f.write("\n")
+        os.fchmod(f.fileno(), new_file_mode())
     os.replace(f.name, path)
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import errno
 import hashlib
 import json
 import os
@@ -446,3 +447,86 @@ def test_a_run_for_another_robot_is_refused_by_evaluate(tiny_run, tmp_path, caps
         f"error: {other} was trained for another robot configuration (mass 2.4 vs 1.8) than "
         "the one simulated here; evaluate it on its own robot."
     )
+
+
+# --------------------------------------------------------------------------------------
+# CLI-level failures: one sentence before any JAX work, or what a user would expect
+# --------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def no_jax_work(monkeypatch):
+    """Fails the test if train.py gets as far as building the environment (JAX setup)."""
+
+    def too_far(*args, **kwargs):
+        raise AssertionError("the check came after the JAX setup")
+
+    monkeypatch.setattr(training, "make_env", too_far)
+
+
+def test_an_out_that_cannot_be_created_is_refused_before_jax(
+    tmp_path, capsys, monkeypatch, no_jax_work
+):
+    """Tests run as root, for whom a chmod 0o555 directory blocks nothing, so: a path under
+    a regular file, which the system refuses to root too (ENOTDIR), and a read-only file
+    system or missing permission, simulated at each of the two places the check asks the
+    system (``os.access``, then a probe directory), with the errno a read-only mount gives."""
+    (tmp_path / "afile").write_text("not a directory")
+    out = tmp_path / "afile" / "run"
+    fails(
+        [*TINY, "--out", str(out)],
+        f"cannot create --out {out}: {tmp_path / 'afile'} is a file, not a directory",
+        capsys,
+    )
+    monkeypatch.setattr(training.os, "access", lambda path, mode: False)
+    out = tmp_path / "ro" / "run"
+    fails(
+        [*TINY, "--out", str(out)], f"cannot create --out {out}: {tmp_path} is not writable", capsys
+    )
+    monkeypatch.undo()
+    monkeypatch.setattr(training, "make_env", lambda *a: pytest.fail("after the JAX setup"))
+
+    def read_only(*args, **kwargs):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS))
+
+    monkeypatch.setattr(training.tempfile, "mkdtemp", read_only)
+    fails(
+        [*TINY, "--out", str(out)],
+        f"cannot create --out {out}: {tmp_path} refuses new files (Read-only file system)",
+        capsys,
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]  # no probe left behind
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--seed", "-1"], "--seed must be an integer from 0 to 4294967295, got -1."),
+        (["--seed", "4294967296"], "--seed must be an integer from 0 to 4294967295, got"),
+        (["--seed", "4294967295", "--seeds", "2"], "the last seed must be at most 4294967295."),
+        (["--eval-seed", "-2"], "--eval-seed must be an integer from 0 to 4294967295, got -2."),
+    ],
+)
+def test_seeds_follow_evaluate_py_rule(argv, message, capsys, tmp_path, no_jax_work):
+    import evaluate
+
+    assert training.MAX_SEED == evaluate.MAX_SEED
+    fails([*argv, "--out", str(tmp_path / "new")], message, capsys)
+    assert not (tmp_path / "new").exists()
+
+
+def test_json_files_have_the_mode_of_the_other_files(tiny_run, tmp_path):
+    """summary.json and train_config.json are written through a temporary file (0600 by
+    tempfile): they get 0o666 less the umask, as metrics.csv and learning_curve.png."""
+    run = tiny_run[0]
+    umask = os.umask(0)
+    os.umask(umask)
+    mode = 0o666 & ~umask
+    for name in ("summary.json", "train_config.json", "metrics.csv", "learning_curve.png"):
+        assert (run / name).stat().st_mode & 0o777 == mode, name
+    os.umask(0o027)  # another umask, in this process: export writes with it
+    try:
+        training.write_json_atomic(tmp_path / "x.json", {"a": 1})
+    finally:
+        os.umask(umask)
+    assert (tmp_path / "x.json").stat().st_mode & 0o777 == 0o640

@@ -10,7 +10,8 @@ error line by line); the others' standard output is dropped (they print nothing 
 own) and their standard error is shown with a ``[process i]`` prefix. The launcher waits
 for all of them, stops the rest when one fails or on Ctrl-C, and exits with the failed
 process's code (the lowest id's if several failed at once; 130 on Ctrl-C; 0 if none
-failed).
+failed). More processes than the machine holds (:func:`check_capacity`: cores and memory)
+are refused before any starts.
 docs/EVALUATION.md, "Several processes". argparse rather than tyro: everything after
 ``--`` goes to the program unparsed.
 """
@@ -35,6 +36,15 @@ from jaxtrack.distributed import DEFAULT_TIMEOUT, ENVIRONMENT
 TERMINATE_GRACE = 5.0
 
 
+#: XLA CPU devices (threads that each want a core) the processes may have together, per
+#: core: up to 4 per core the processes still make progress when tried on one machine
+#: (the tests start 3 processes of 2 devices on 2 cores); beyond, they only contend.
+DEVICES_PER_CORE = 4
+#: Memory one JAX process needs, bytes: a tiny ``evaluate.py`` (2 robots, 1 s, smc)
+#: peaked at 506 MiB resident on this project's machine (``/usr/bin/time -v``).
+PROCESS_MEMORY = 512 * 2**20
+
+
 class LaunchError(ValueError):
     """Launcher input that does not fit."""
 
@@ -55,6 +65,47 @@ def environments(processes: int, devices: int, port: int, timeout: int) -> list[
         ENVIRONMENT["local_devices"]: str(devices),
     }
     return [{**os.environ, **shared, ENVIRONMENT["process_id"]: str(i)} for i in range(processes)]
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available for new processes (``MemAvailable`` of /proc/meminfo,
+    else free pages from ``os.sysconf``), or ``None`` where neither says."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def check_capacity(
+    processes: int, devices: int, cores: int | None = None, memory: int | None = None
+) -> None:
+    """Refuse (``LaunchError``, one sentence) more processes than this machine holds:
+    ``processes x devices`` at most :data:`DEVICES_PER_CORE` per core, and
+    :data:`PROCESS_MEMORY` for each within the available memory. ``cores`` and ``memory``
+    default to this machine's (``os.cpu_count()``, :func:`available_memory`)."""
+    cores = (os.cpu_count() or 1) if cores is None else cores
+    most = DEVICES_PER_CORE * cores
+    if processes * devices > most:
+        raise LaunchError(
+            f"--processes {processes} x --devices-per-process {devices} = "
+            f"{processes * devices} CPU devices is more than this machine's {cores} cores "
+            f"hold (at most {DEVICES_PER_CORE} per core, {most} in all); start fewer."
+        )
+    memory = available_memory() if memory is None else memory
+    if memory is not None and processes * PROCESS_MEMORY > memory:
+        fit = memory // PROCESS_MEMORY
+        raise LaunchError(
+            f"{processes} processes need about {processes * PROCESS_MEMORY / 2**30:.1f} GiB "
+            f"({PROCESS_MEMORY // 2**20} MiB each) but only {memory / 2**30:.1f} GiB of "
+            f"memory is available; start at most {fit}."
+        )
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -86,6 +137,7 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
         raise LaunchError(
             f"--devices-per-process must be at least 1, got {args.devices_per_process}."
         )
+    check_capacity(args.processes, args.devices_per_process)
     if args.port is not None and not 1 <= args.port <= 65535:
         raise LaunchError(f"--port must be from 1 to 65535, got {args.port}.")
     if args.timeout < 1:

@@ -299,3 +299,24 @@ def test_when_process_0_refuses_its_output_every_process_stops(tmp_path):
     assert f"error: {sentence}" in lines
     assert f"[process 1] error: process 0 stopped the run: {sentence}" in lines, lines
     assert out.read_text() == "keep me" and list(tmp_path.iterdir()) == [out]
+
+
+def test_launcher_refuses_more_processes_than_the_machine_holds(capsys, monkeypatch):
+    """64 processes on a 2-core machine (this project's) are refused before any starts;
+    the cap is checked alone for what fits, so no process is started here."""
+    monkeypatch.chdir(ROOT)
+    monkeypatch.setattr(launch.os, "cpu_count", lambda: 2)
+    started = []
+    monkeypatch.setattr(launch.subprocess, "Popen", lambda *a, **k: started.append(a))
+    assert launch.main(["--processes", "64", "--", "evaluate.py"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "error: --processes 64 x --devices-per-process 1 = 64 CPU devices is more than this "
+        "machine's 2 cores hold (at most 4 per core, 8 in all); start fewer."
+    ]
+    assert started == []
+    with pytest.raises(launch.LaunchError, match=r"^40 processes need about 20.0 GiB \(512 MiB"):
+        launch.check_capacity(40, 1, cores=64, memory=10 * 2**30)
+    launch.check_capacity(2, 1, cores=2, memory=4 * 2**30)  # accepted
+    launch.check_capacity(3, 2, cores=2, memory=4 * 2**30)  # the launcher test's 3 x 2
+    launch.check_capacity(2, 1)  # and on this machine

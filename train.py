@@ -20,6 +20,7 @@ from tyro.constructors import ConstructorRegistry, StructConstructorSpec, Struct
 
 from jaxtrack import distributed
 from jaxtrack.rl import CorruptCheckpointError, TD3Config
+from jaxtrack.rl.train import DamagedMetricsError
 from jaxtrack.training import DEFAULT_TD3, TrainConfig, prepare, run_plan
 
 #: Why train.py refuses a multi-process run (docs/RL.md, "Several devices").
@@ -72,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         run_plan(plan)
-    except CorruptCheckpointError as error:  # every checkpoint of the run is damaged
+    # every checkpoint of the run is damaged, or metrics.csv lacks rows the checkpoint has
+    except (CorruptCheckpointError, DamagedMetricsError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     return 0

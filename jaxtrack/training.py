@@ -36,6 +36,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -51,7 +52,7 @@ import numpy as np
 from jaxtrack.env import EnvConfig, TrackingEnv
 from jaxtrack.evaluation import strict_json
 from jaxtrack.rl import CorruptCheckpointError, TD3Config, Trainer, make_train
-from jaxtrack.rl.checkpoint import Checkpointer
+from jaxtrack.rl.checkpoint import Checkpointer, quiet_orbax
 from jaxtrack.rl.many import ManyTrainer, make_train_many
 from jaxtrack.robot import RobotParams
 
@@ -440,6 +441,53 @@ def _template(trainer: Trainer, seed: int) -> Any:
     return jax.eval_shape(trainer.init, jax.random.key_data(jax.random.key(seed)))
 
 
+def no_checkpoint(run: Path) -> str:
+    """Why ``run`` holds no checkpoint step, and what to do (one sentence, no period)."""
+    aside = run / "corrupt_checkpoints"
+    quarantined = sorted(p.name for p in aside.iterdir()) if aside.is_dir() else []
+    if quarantined:
+        return (
+            f"{run} holds no checkpoint: every one was found corrupt and quarantined as "
+            f"{', '.join(str(aside / q) for q in quarantined)}; start it again with train.py "
+            "--overwrite or train into another --out"
+        )
+    return (
+        f"{run} holds no checkpoint (the run stopped before its first one); start it again "
+        "with train.py --overwrite"
+    )
+
+
+def check_resumable(run: Path) -> int:
+    """Before any JAX or orbax work: the newest checkpoint step whose files match their
+    manifest, and ``metrics.csv`` complete up to it (:func:`jaxtrack.rl.train.metrics_damage`).
+    ``ValueError`` (one sentence) if there is no checkpoint, every one is damaged (nothing
+    is moved then), or metrics.csv is damaged."""
+    from jaxtrack.rl.checkpoint import verify_step
+    from jaxtrack.rl.train import metrics_damage
+
+    directory = run / "checkpoints"
+    names = [p.name for p in directory.iterdir()] if directory.is_dir() else []
+    steps = sorted(int(n) for n in names if n.isdigit() and (directory / n).is_dir())
+    if not steps:
+        raise ValueError(no_checkpoint(run) + ".")
+    problems = []
+    for step in reversed(steps):
+        try:
+            verify_step(directory / str(step))
+        except CorruptCheckpointError as e:
+            problems.append(f"step {step}: {e}")
+            continue
+        damage = metrics_damage(run / "metrics.csv", step)
+        if damage is not None:
+            raise ValueError(damage + ".")
+        return step
+    raise ValueError(
+        f"every checkpoint in {directory} is truncated or corrupt ({'; '.join(problems)}); "
+        "nothing was moved: start the run again with train.py --overwrite or train into "
+        "another --out."
+    )
+
+
 def check_checkpoint_shapes(run: Path, trainer: Trainer, seed: int, controller: str) -> int:
     """The newest checkpoint step; ``ValueError`` if there is none or its arrays do not fit
     ``trainer`` (a checkpoint of another structure, network or robot configuration).
@@ -454,13 +502,15 @@ def check_checkpoint_shapes(run: Path, trainer: Trainer, seed: int, controller: 
     finally:
         ckpt.close()
     if not steps:
-        raise ValueError(
-            f"{run} holds no checkpoint (the run stopped before its first one); start it "
-            "again with --overwrite."
-        )
+        raise ValueError(no_checkpoint(run) + ".")
     step_dir = ckpt.step_dir(steps[-1])
     try:
-        meta = ocp.StandardCheckpointer().metadata(step_dir / "state").item_metadata
+        # the handler's metadata: the step's _CHECKPOINT_METADATA is the manager's, one
+        # level up, where a StandardCheckpointer would warn that it misses it
+        handler = ocp.StandardCheckpointHandler()
+        with quiet_orbax():
+            meta = handler.metadata(step_dir / "state")
+        handler.close()
         stored = {k: tuple(v.shape) for k, v in dict(meta).items()}
     except Exception:  # unreadable: the engine's restore sets it aside and says so
         return steps[-1]
@@ -485,6 +535,8 @@ def load_run(run_dir: str | os.PathLike, *, controller: str | None = None) -> Lo
     by the engine (with a warning) and the previous one used (docs/RL.md).
     """
     run = Path(run_dir)
+    if run.exists() and not run.is_dir():
+        raise ValueError(f"{run} is a file, not a run directory.")
     if not run.is_dir():
         raise ValueError(f"{run} is not a run directory (it does not exist).")
     if (run / GROUP_FILE).is_file():
@@ -498,10 +550,29 @@ def load_run(run_dir: str | os.PathLike, *, controller: str | None = None) -> Lo
     config = _stored_config(run)
     if controller is not None and controller != config.controller:
         raise ValueError(f"{run} holds a {config.controller!r} run, not a {controller!r} one.")
-    check_config(dataclasses.replace(config, resume=False, overwrite=False))
+    try:
+        check_config(dataclasses.replace(config, resume=False, overwrite=False))
+    except ValueError as e:  # in the file's words: the user passed no such flag
+        field = re.sub(r"--([\w.-]+)", lambda m: m[1].replace("-", "_"), str(e), count=1)
+        raise ValueError(f"{run / RUN_FILE}: {field}") from None
+    model = not (run / "checkpoints").exists() and (
+        (run / ACTOR_FILE).exists() or "exported_from" in json.loads((run / RUN_FILE).read_text())
+    )
+    actor = b""
+    if model:  # file checks before the JAX setup below
+        try:
+            actor = (run / ACTOR_FILE).read_bytes()
+        except FileNotFoundError:
+            raise ValueError(
+                f"{run} is an exported model without its {ACTOR_FILE}; export it again "
+                f"(python -m jaxtrack.export RUN {run})."
+            ) from None
+        except OSError as e:
+            raise ValueError(f"{run / ACTOR_FILE} cannot be read ({e.strerror or e}).") from None
+        _check_msgpack(run, actor)
     trainer = make_train(config.td3_config(), make_env(config))
-    if (run / ACTOR_FILE).is_file() and not (run / "checkpoints").exists():
-        return _load_model(run, config, trainer)
+    if model:
+        return _load_model(run, config, trainer, actor)
     check_checkpoint_shapes(run, trainer, config.seed, config.controller)
     ckpt = Checkpointer(run, trainer.config)
     try:
@@ -516,14 +587,24 @@ def load_run(run_dir: str | os.PathLike, *, controller: str | None = None) -> Lo
     return LoadedRun(run, config, jax.tree_util.tree_map(jnp.asarray, state.actor_params), step)
 
 
-def _load_model(run: Path, config: TrainConfig, trainer: Trainer) -> LoadedRun:
-    """An exported model: the actor parameters of :data:`ACTOR_FILE`, checked against the
-    shapes of the run's configuration."""
+def _check_msgpack(run: Path, data: bytes) -> None:
+    """Refuse an actor file that is not msgpack at all (truncated, foreign), before JAX."""
+    from flax import serialization
+
+    try:
+        serialization.msgpack_restore(data)
+    except Exception as e:  # msgpack's errors of a damaged or foreign file
+        raise ValueError(f"{run / ACTOR_FILE} is not a readable actor of this run ({e}).") from None
+
+
+def _load_model(run: Path, config: TrainConfig, trainer: Trainer, data: bytes) -> LoadedRun:
+    """An exported model: the actor parameters of :data:`ACTOR_FILE` (its bytes ``data``),
+    checked against the shapes of the run's configuration."""
     from flax import serialization
 
     template = _template(trainer, config.seed).agent.actor_params
     try:
-        params = serialization.from_bytes(template, (run / ACTOR_FILE).read_bytes())
+        params = serialization.from_bytes(template, data)
     except Exception as e:  # msgpack or structure errors of a damaged or foreign file
         raise ValueError(f"{run / ACTOR_FILE} is not a readable actor of this run ({e}).") from None
     shapes = jax.tree_util.tree_map(lambda x: (tuple(x.shape), str(x.dtype)), params)
@@ -537,6 +618,21 @@ def _load_model(run: Path, config: TrainConfig, trainer: Trainer) -> LoadedRun:
     return LoadedRun(run, config, jax.tree_util.tree_map(jnp.asarray, params), int(step))
 
 
+def check_export_target(target: Path) -> None:
+    """Refuse (one sentence) an export target that is a file, is not empty or cannot be
+    created; only file-system checks, so it runs before the run is loaded."""
+    if target.exists() and not target.is_dir():
+        raise ValueError(f"{target} is a file; choose a new directory for the model.")
+    if not _is_empty(target):
+        raise ValueError(f"{target} is not empty; choose a new directory for the model.")
+    try:
+        check_creatable(target)
+    except ValueError as e:
+        raise ValueError(
+            str(e).replace("--out ", "", 1).replace("another --out", "another directory")
+        ) from None
+
+
 def export_model(run_dir: str | os.PathLike, out: str | os.PathLike) -> Path:
     """Write the small, loadable form of a run into ``out``: its ``train_config.json``
     (with the chunk it came from) and the actor parameters (:data:`ACTOR_FILE`), not the
@@ -544,10 +640,9 @@ def export_model(run_dir: str | os.PathLike, out: str | os.PathLike) -> Path:
     notebook take the result like the run itself. ``out`` must be new or empty."""
     from flax import serialization
 
-    loaded = load_run(run_dir)
     target = Path(out)
-    if not _is_empty(target):
-        raise ValueError(f"{target} is not empty; choose a new directory for the model.")
+    check_export_target(target)
+    loaded = load_run(run_dir)
     target.mkdir(parents=True, exist_ok=True)
     payload = {**loaded.config.to_dict(), "out": None, "exported_from_chunk": loaded.step}
     payload["exported_from"] = str(Path(run_dir))
@@ -841,11 +936,17 @@ def prepare(config: TrainConfig) -> Plan:
     """Every check of :func:`train` before anything is written or deleted.
 
     Raises ``ValueError`` (one sentence) for a bad option, an occupied ``--out`` without
-    ``--resume``/``--overwrite``, a ``--resume`` with nothing to resume, a checkpoint
-    that does not fit the run's structure, or ``--seeds`` that the devices do not divide.
+    ``--resume``/``--overwrite``, a ``--resume`` with nothing to resume (no checkpoint,
+    or every one damaged) or with a damaged ``metrics.csv`` (:func:`check_resumable`,
+    before any JAX work), a checkpoint that does not fit the run's structure, or
+    ``--seeds`` that the devices do not divide.
     """
     td3 = check_config(config)
     run = check_run_dir(config)
+    if config.resume:  # checks of files only, before the JAX setup below
+        for agent in config.agent_configs():
+            if config.seeds == 1 or (agent.run_dir / "checkpoints").is_dir():
+                check_resumable(agent.run_dir)
     env = make_env(config)
     if config.seeds == 1:
         trainer: Trainer | ManyTrainer = make_train(td3, env)
@@ -863,10 +964,7 @@ def prepare(config: TrainConfig) -> Plan:
         if config.resume:  # agents without a checkpoint yet start afresh with the others
             agents = [a for a in config.agent_configs() if (a.run_dir / "checkpoints").is_dir()]
             if not agents:
-                raise ValueError(
-                    f"{run} holds no checkpoint (the run stopped before its first one); "
-                    "start it again with --overwrite."
-                )
+                raise ValueError(no_checkpoint(run) + ".")
             for a in agents:
                 check_checkpoint_shapes(a.run_dir, trainer.trainer, a.seed, a.controller)
     return Plan(config, run, trainer, make_validator(config))

@@ -530,3 +530,154 @@ def test_json_files_have_the_mode_of_the_other_files(tiny_run, tmp_path):
     finally:
         os.umask(umask)
     assert (tmp_path / "x.json").stat().st_mode & 0o777 == 0o640
+
+
+def cut_metrics(run: Path, keep_rows: int) -> None:
+    """metrics.csv cut in the middle of row ``keep_rows + 1`` (as by a full disk or a
+    copy that stopped)."""
+    lines = (run / "metrics.csv").read_text().splitlines(keepends=True)
+    row = lines[1 + keep_rows]
+    (run / "metrics.csv").write_text("".join(lines[: 1 + keep_rows]) + row[: len(row) // 3])
+
+
+def test_resume_with_a_cut_metrics_csv_is_refused_and_changes_nothing(
+    tiny_run, tmp_path, capsys, no_jax_work
+):
+    """A finished run (checkpoint at chunk 12) whose metrics.csv ends in the middle of row
+    8: the rows of chunks 8-12 are in no checkpoint, so the resume is refused before any
+    JAX work and summary.json keeps its true final row."""
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run[0], run)
+    cut_metrics(run, 7)
+    before = fingerprint(run)
+    fails(
+        [*TINY, "--out", str(run), "--resume"],
+        f"{run / 'metrics.csv'} is damaged (row 8 is cut short): it has complete rows for "
+        f"chunks 1-7 only but the checkpoint resumes after chunk {CHUNKS}, and the rows of "
+        f"chunks 8-{CHUNKS} cannot be rebuilt from a checkpoint; nothing was changed: put "
+        "back an intact metrics.csv, or train the run again into a new --out.",
+        capsys,
+    )
+    assert fingerprint(run) == before
+    assert json.loads((run / "summary.json").read_text())["final"]["env_steps"] == CHUNKS * 40
+
+
+def test_a_row_cut_after_the_checkpoint_is_dropped_and_one_before_it_refused(tiny_run, tmp_path):
+    """The engine's own guard (jaxtrack.rl.train): a kill while writing the row of a chunk
+    after the resumed checkpoint is repaired (the row is written again), a cut row that the
+    checkpoint already holds raises DamagedMetricsError and leaves the file as it was."""
+    from jaxtrack.rl import train as engine
+
+    fields = engine.METRIC_FIELDS + training.VALIDATION_FIELDS
+    path = tmp_path / "metrics.csv"
+    shutil.copy(tiny_run[0] / "metrics.csv", path)
+    cut_metrics(tmp_path, CHUNKS - 1)  # row 12 cut short
+    text = path.read_text()
+    with pytest.raises(engine.DamagedMetricsError, match=r"\(row 12 is cut short\)"):
+        engine._rewrite_metrics(path, CHUNKS, fields)
+    assert path.read_text() == text
+    assert engine.metrics_damage(path, CHUNKS - 1) is None
+    engine._rewrite_metrics(path, CHUNKS - 1, fields)
+    assert [int(r["chunk"]) for r in rows_of(tmp_path)] == list(range(1, CHUNKS))
+    assert rows_of(tmp_path) == rows_of(tiny_run[0])[: CHUNKS - 1]
+
+
+def corrupt_every_checkpoint(run: Path) -> None:
+    for step in (run / "checkpoints").iterdir():
+        for f in (step / "state").rglob("*"):
+            if f.is_file() and f.stat().st_size > 100:
+                data = bytearray(f.read_bytes())
+                data[len(data) // 2] ^= 0xFF
+                f.write_bytes(bytes(data))
+
+
+def test_resume_with_every_checkpoint_damaged_is_refused_before_jax(
+    tiny_run, tmp_path, capsys, no_jax_work
+):
+    """Checked against the manifests (sha256, no orbax): one sentence, nothing moved; a
+    run whose checkpoints were all quarantined already says so."""
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run[0], run)
+    corrupt_every_checkpoint(run)
+    before = fingerprint(run)
+    fails(
+        [*TINY, "--out", str(run), "--resume"],
+        f"every checkpoint in {run / 'checkpoints'} is truncated or corrupt (step {CHUNKS}: file ",
+        capsys,
+    )
+    assert (
+        "nothing was moved: start the run again with train.py --overwrite"
+        in str(capsys.readouterr())
+        or fingerprint(run) == before
+    )
+    assert fingerprint(run) == before
+    aside = run / "corrupt_checkpoints"
+    aside.mkdir()
+    for step in sorted((run / "checkpoints").iterdir()):
+        os.replace(step, aside / f"{step.name}-1700000000")
+    fails(
+        [*TINY, "--out", str(run), "--resume"],
+        f"{run} holds no checkpoint: every one was found corrupt and quarantined as "
+        f"{aside / f'{CHUNKS - 1}-1700000000'}, {aside / f'{CHUNKS}-1700000000'}; start it "
+        "again with train.py --overwrite or train into another --out.",
+        capsys,
+    )
+
+
+def test_what_is_wrong_with_a_run_or_a_model_is_named_right(tiny_run, tmp_path, capsys):
+    """evaluate.py and export name what is really wrong, and train.py when they suggest
+    its flags."""
+    import evaluate
+    from jaxtrack import export
+
+    run = tiny_run[0]
+    note = tmp_path / "file.txt"
+    note.write_text("notes")
+    cell = ["--robots", "2", "--duration", "1", "--references", "circle"]
+    assert evaluate.main(["--controllers", str(note), *cell]) == 2
+    assert capsys.readouterr().err.strip() == f"error: {note} is a file, not a run directory."
+    with pytest.raises(ValueError, match=r"file.txt is a file, not a run directory\.$"):
+        training.load_run(note)
+    assert export.main([str(run), str(note)]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"error: {note} is a file; choose a new directory for the model."
+    )
+    missing = tmp_path / "stopped"
+    shutil.copytree(run, missing, ignore=shutil.ignore_patterns("checkpoints"))
+    with pytest.raises(ValueError, match=r"before its first one\); start it again with train.py"):
+        training.load_run(missing)
+
+    model = tmp_path / "model"
+    assert export.main([str(run), str(model)]) == 0, capsys.readouterr().err
+    (model / "actor.msgpack").unlink()
+    assert evaluate.main(["--controllers", str(model), *cell]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"error: {model} is an exported model without its actor.msgpack; export it again "
+        f"(python -m jaxtrack.export RUN {model})."
+    )
+    bad = tmp_path / "bad"
+    shutil.copytree(run, bad)
+    stored = json.loads((bad / "train_config.json").read_text())
+    stored["num_envs"] = 0
+    (bad / "train_config.json").write_text(json.dumps(stored))
+    assert evaluate.main(["--controllers", str(bad), *cell]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"error: {bad / 'train_config.json'}: num_envs must be a positive integer, got 0."
+    )
+
+
+def test_a_controller_listed_twice_is_evaluated_once_and_said(tiny_run, tmp_path, capsys):
+    """A run directory by its resolved path (with or without a trailing slash), a registry
+    controller by its name: one rule, one note each on stderr."""
+    import evaluate
+
+    run = tiny_run[0]
+    out = tmp_path / "sweep.json"
+    argv = ["--controllers", str(run), f"{run}/", "smc", "smc", "--references", "circle"]
+    argv += ["--variants", "feasible", "--scenarios", "nominal", "--robots", "2"]
+    assert evaluate.main([*argv, "--duration", "1", "--json", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert f"note: --controllers lists {run} twice; evaluating it once" in err
+    assert "note: --controllers lists smc twice; evaluating it once" in err
+    cells = json.loads(out.read_text())["cells"]
+    assert sorted(c["controller"] for c in cells) == sorted([str(run), "smc"])

@@ -19,13 +19,16 @@ forgets it, and the previous step is used, so the resumed run saves that step ag
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import logging
 import math
 import os
 import shutil
 import time
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +39,19 @@ import orbax.checkpoint as ocp
 from jaxtrack.rl.config import TD3Config
 
 MANIFEST = "manifest.json"
+
+
+@contextlib.contextmanager
+def quiet_orbax() -> Iterator[None]:
+    """Silence orbax's own log lines (absl WARNING/ERROR) while reading checkpoints whose
+    failures this module reports itself, in one sentence or a warning."""
+    logger = logging.getLogger("absl")
+    level = logger.level
+    logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 class CorruptCheckpointError(RuntimeError):
@@ -71,6 +87,29 @@ def _config_diff(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
         for k in keys
         if stored.get(k) != current.get(k)
     ]
+
+
+def verify_step(step_dir: Path) -> None:
+    """Check one step's files against its manifest (sizes and sha256; no orbax, no JAX):
+    ``CorruptCheckpointError`` saying what is wrong."""
+    path = step_dir / MANIFEST
+    if not path.is_file():
+        raise CorruptCheckpointError("its manifest is missing, so it was never completed")
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise CorruptCheckpointError(f"its manifest is unreadable ({e})") from e
+    actual = _file_digests(step_dir)
+    expected = manifest.get("files", {})
+    for name, (size, digest) in expected.items():
+        if name not in actual:
+            raise CorruptCheckpointError(f"file {name} is missing")
+        if actual[name][0] != size:
+            raise CorruptCheckpointError(
+                f"file {name} has {actual[name][0]} bytes instead of {size} (truncated?)"
+            )
+        if actual[name][1] != digest:
+            raise CorruptCheckpointError(f"file {name} does not match its checksum")
 
 
 class Checkpointer:
@@ -134,25 +173,7 @@ class Checkpointer:
         os.replace(tmp, step_dir / MANIFEST)
 
     def _verify(self, step: int) -> None:
-        step_dir = self.step_dir(step)
-        path = step_dir / MANIFEST
-        if not path.is_file():
-            raise CorruptCheckpointError("its manifest is missing, so it was never completed")
-        try:
-            manifest = json.loads(path.read_text())
-        except (OSError, ValueError) as e:
-            raise CorruptCheckpointError(f"its manifest is unreadable ({e})") from e
-        actual = _file_digests(step_dir)
-        expected = manifest.get("files", {})
-        for name, (size, digest) in expected.items():
-            if name not in actual:
-                raise CorruptCheckpointError(f"file {name} is missing")
-            if actual[name][0] != size:
-                raise CorruptCheckpointError(
-                    f"file {name} has {actual[name][0]} bytes instead of {size} (truncated?)"
-                )
-            if actual[name][1] != digest:
-                raise CorruptCheckpointError(f"file {name} does not match its checksum")
+        verify_step(self.step_dir(step))
 
     def _set_aside(self, step: int, reason: str, fallback: str) -> None:
         stamp = int(time.time())
@@ -206,9 +227,10 @@ class Checkpointer:
             )
             try:
                 self._verify(step)
-                stored = self.manager.restore(
-                    step, args=ocp.args.Composite(config=ocp.args.JsonRestore())
-                )["config"]
+                with quiet_orbax():
+                    stored = self.manager.restore(
+                        step, args=ocp.args.Composite(config=ocp.args.JsonRestore())
+                    )["config"]
             except Exception as e:  # any read failure means corruption
                 self._set_aside(step, str(e), fallback)
                 continue
@@ -220,10 +242,11 @@ class Checkpointer:
                     "or use a new run directory."
                 )
             try:
-                restored = self.manager.restore(
-                    step,
-                    args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)),
-                )["state"]
+                with quiet_orbax():
+                    restored = self.manager.restore(
+                        step,
+                        args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)),
+                    )["state"]
                 out = []
                 for i, ref in enumerate(leaves):
                     if not math.prod(ref.shape):

@@ -165,6 +165,26 @@ def write_atomic(path: Path, text: str) -> None:
     os.replace(f.name, path)
 
 
+def unique_controllers(names: list[str]) -> list[str]:
+    """``names`` without repeats, the first spelling kept: a run directory is the same
+    whatever the path's spelling (``runs/a``, ``runs/a/``, ``./runs/a``), a registry
+    controller the same name. Says so on stderr for each one listed more than once."""
+    seen: dict[str, str] = {}
+    counts: dict[str, int] = {}
+    for name in names:
+        key = str(Path(name).resolve()) if is_run(name) else name
+        seen.setdefault(key, name)
+        counts[key] = counts.get(key, 0) + 1
+    for key, count in counts.items():
+        if count > 1 and distributed.is_main_process():
+            times = "twice" if count == 2 else f"{count} times"
+            print(
+                f"note: --controllers lists {seen[key]} {times}; evaluating it once",
+                file=sys.stderr,
+            )
+    return list(seen.values())
+
+
 def is_run(name: str) -> bool:
     """A controller name that is an existing directory (and not a registry name) is a
     training run of train.py."""
@@ -197,10 +217,13 @@ def run(config: EvaluateConfig, argv: list[str] | None = None) -> int:
     from jaxtrack.disturbances import ALL_SCENARIOS
     from jaxtrack.robot import RobotParams
 
-    controllers = split_names(config.controllers)
+    controllers = unique_controllers(split_names(config.controllers))
     references, variants = split_names(config.references), split_names(config.variants)
     scenarios = split_names(config.scenarios)
     named = [c for c in controllers if not is_run(c)]  # the rest are run directories
+    for name in named:
+        if name not in REGISTRY and Path(name).exists():
+            raise ValueError(f"{name} is a file, not a run directory.")
     if named or not controllers:
         evaluation.validate_names("controllers", named, tuple(REGISTRY))
     evaluation.validate_names("references", references, tuple(evaluation.REFERENCES))

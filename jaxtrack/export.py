@@ -30,9 +30,12 @@ class ExportConfig:
 
 def main(argv: list[str] | None = None) -> int:
     config = tyro.cli(ExportConfig, args=argv, description=__doc__.split("\n\n")[0])
-    from jaxtrack.training import export_model
+    from jaxtrack.paths import check_new_directory
 
     try:
+        check_new_directory(config.out)  # before the heavy imports and the load
+        from jaxtrack.training import export_model
+
         out = export_model(config.run, config.out)
     except (ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)

@@ -51,6 +51,7 @@ import numpy as np
 
 from jaxtrack.env import EnvConfig, TrackingEnv
 from jaxtrack.evaluation import strict_json
+from jaxtrack.paths import check_creatable, check_new_directory
 from jaxtrack.rl import CorruptCheckpointError, TD3Config, Trainer, make_train
 from jaxtrack.rl.checkpoint import Checkpointer, quiet_orbax
 from jaxtrack.rl.many import ManyTrainer, make_train_many
@@ -330,32 +331,6 @@ def _is_empty(path: Path) -> bool:
     return not path.exists() or (path.is_dir() and not any(path.iterdir()))
 
 
-def check_creatable(run: Path) -> None:
-    """Refuse (one sentence naming the path) a run directory that cannot be created or
-    written: a file on the way, a directory without write permission, a read-only file
-    system. Asks the system (``os.access``) and then tries, with a probe directory in the
-    deepest existing directory that is removed again, so nothing is left behind."""
-    existing = next(p for p in (run, *run.absolute().parents) if p.exists())
-    if not existing.is_dir():
-        raise ValueError(
-            f"cannot create --out {run}: {existing} is a file, not a directory; choose "
-            "another --out."
-        )
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise ValueError(
-            f"cannot create --out {run}: {existing} is not writable (permission or a "
-            "read-only file system); choose another --out."
-        )
-    try:
-        os.rmdir(tempfile.mkdtemp(prefix=".jaxtrack-probe-", dir=existing))
-    except OSError as error:
-        reason = error.strerror or str(error)
-        raise ValueError(
-            f"cannot create --out {run}: {existing} refuses new files ({reason}); choose "
-            "another --out."
-        ) from None
-
-
 def check_run_dir(config: TrainConfig) -> Path:
     """Check ``config.run_dir`` against resume/overwrite before any work (one sentence).
 
@@ -364,7 +339,8 @@ def check_run_dir(config: TrainConfig) -> Path:
       only), replaced with ``--overwrite``, refused otherwise;
     * anything else (a file, a directory of other files): refused, even with
       ``--overwrite``, so that nothing a user wrote is deleted;
-    * a directory that cannot be created or written (:func:`check_creatable`): refused.
+    * a directory that cannot be created or written
+      (:func:`jaxtrack.paths.check_creatable`): refused.
     """
     run = config.run_dir
     if run.exists() and not run.is_dir():
@@ -618,21 +594,6 @@ def _load_model(run: Path, config: TrainConfig, trainer: Trainer, data: bytes) -
     return LoadedRun(run, config, jax.tree_util.tree_map(jnp.asarray, params), int(step))
 
 
-def check_export_target(target: Path) -> None:
-    """Refuse (one sentence) an export target that is a file, is not empty or cannot be
-    created; only file-system checks, so it runs before the run is loaded."""
-    if target.exists() and not target.is_dir():
-        raise ValueError(f"{target} is a file; choose a new directory for the model.")
-    if not _is_empty(target):
-        raise ValueError(f"{target} is not empty; choose a new directory for the model.")
-    try:
-        check_creatable(target)
-    except ValueError as e:
-        raise ValueError(
-            str(e).replace("--out ", "", 1).replace("another --out", "another directory")
-        ) from None
-
-
 def export_model(run_dir: str | os.PathLike, out: str | os.PathLike) -> Path:
     """Write the small, loadable form of a run into ``out``: its ``train_config.json``
     (with the chunk it came from) and the actor parameters (:data:`ACTOR_FILE`), not the
@@ -641,7 +602,7 @@ def export_model(run_dir: str | os.PathLike, out: str | os.PathLike) -> Path:
     from flax import serialization
 
     target = Path(out)
-    check_export_target(target)
+    check_new_directory(target)  # before the load: only file-system checks
     loaded = load_run(run_dir)
     target.mkdir(parents=True, exist_ok=True)
     payload = {**loaded.config.to_dict(), "out": None, "exported_from_chunk": loaded.step}

@@ -1,0 +1,44 @@
+"""File-system checks of the command lines' output directories, without JAX (this module
+imports only the standard library, so a CLI runs them before its heavy imports)."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+
+def check_creatable(path: Path, what: str = "--out ", instead: str = "another --out") -> None:
+    """Refuse (``ValueError``, one sentence naming the path) a directory that cannot be
+    created or written: a file on the way, a directory without write permission, a
+    read-only file system. Asks the system (``os.access``) and then tries, with a probe
+    directory in the deepest existing directory that is removed again, so nothing is left
+    behind. ``what`` and ``instead`` word the sentence for the caller's option."""
+    existing = next(p for p in (path, *path.absolute().parents) if p.exists())
+    if not existing.is_dir():
+        raise ValueError(
+            f"cannot create {what}{path}: {existing} is a file, not a directory; choose {instead}."
+        )
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(
+            f"cannot create {what}{path}: {existing} is not writable (permission or a "
+            f"read-only file system); choose {instead}."
+        )
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".jaxtrack-probe-", dir=existing))
+    except OSError as error:
+        reason = error.strerror or str(error)
+        raise ValueError(
+            f"cannot create {what}{path}: {existing} refuses new files ({reason}); choose "
+            f"{instead}."
+        ) from None
+
+
+def check_new_directory(target: Path) -> None:
+    """Refuse (one sentence) a model directory that is a file, is not empty or cannot be
+    created (``python -m jaxtrack.export``'s OUT)."""
+    if target.exists() and not target.is_dir():
+        raise ValueError(f"{target} is a file; choose a new directory for the model.")
+    if target.is_dir() and any(target.iterdir()):
+        raise ValueError(f"{target} is not empty; choose a new directory for the model.")
+    check_creatable(target, what="", instead="another directory")

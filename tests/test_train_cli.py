@@ -666,9 +666,10 @@ def test_what_is_wrong_with_a_run_or_a_model_is_named_right(tiny_run, tmp_path, 
     )
 
 
-def test_a_controller_listed_twice_is_evaluated_once_and_said(tiny_run, tmp_path, capsys):
+def test_a_controller_listed_twice_is_evaluated_once_and_said(tiny_run, tmp_path, capfd):
     """A run directory by its resolved path (with or without a trailing slash), a registry
-    controller by its name: one rule, one note each on stderr."""
+    controller by its name: one rule, one note each on stderr. Loading the run prints no
+    orbax lines (capfd: absl writes to the file descriptor)."""
     import evaluate
 
     run = tiny_run[0]
@@ -676,7 +677,8 @@ def test_a_controller_listed_twice_is_evaluated_once_and_said(tiny_run, tmp_path
     argv = ["--controllers", str(run), f"{run}/", "smc", "smc", "--references", "circle"]
     argv += ["--variants", "feasible", "--scenarios", "nominal", "--robots", "2"]
     assert evaluate.main([*argv, "--duration", "1", "--json", str(out)]) == 0
-    err = capsys.readouterr().err
+    err = capfd.readouterr().err
+    assert "absl" not in err and "Metadata file does not exist" not in err, err
     assert f"note: --controllers lists {run} twice; evaluating it once" in err
     assert "note: --controllers lists smc twice; evaluating it once" in err
     cells = json.loads(out.read_text())["cells"]

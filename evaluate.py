@@ -51,7 +51,8 @@ class EvaluateConfig:
 
     controllers: tuple[str, ...] = ("kanayama", "smc", "lqr", "nnfz")
     """Controllers to evaluate: registry names (jaxtrack.controllers.REGISTRY) or run
-    directories of train.py (e.g. runs/hybrid-seed0)."""
+    directories of train.py (e.g. runs/hybrid-seed0); one listed twice (a run by its
+    resolved path) is evaluated once, with a note."""
     references: tuple[str, ...] = ("circle", "figure_eight")
     """Evaluation references: circle (eq. 41), figure_eight (eq. 42), and rose, a stress
     cell that no controller was trained or tuned on (docs/EVALUATION.md, "Stress cells")."""

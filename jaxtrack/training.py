@@ -36,6 +36,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -51,8 +52,9 @@ import numpy as np
 
 from jaxtrack.env import EnvConfig, TrackingEnv
 from jaxtrack.evaluation import strict_json
+from jaxtrack.paths import check_creatable, check_new_directory
 from jaxtrack.rl import CorruptCheckpointError, TD3Config, Trainer, make_train
-from jaxtrack.rl.checkpoint import Checkpointer
+from jaxtrack.rl.checkpoint import Checkpointer, quiet_orbax
 from jaxtrack.rl.many import ManyTrainer, make_train_many
 from jaxtrack.robot import RobotParams
 
@@ -89,6 +91,11 @@ RUNTIME_FIELDS = (
     "eval_seed",
     "baselines",
 )
+
+#: Largest ``--seed`` (and ``--eval-seed``), evaluate.py's ``MAX_SEED``: with 32-bit JAX a
+#: PRNG key keeps only 32 bits of the seed, so a larger or negative seed would silently
+#: repeat the keys of 0 .. 2**32 - 1.
+MAX_SEED = 2**32 - 1
 
 #: TD3 defaults for this project's 2-core CPU: a run of
 #: ``python train.py --num-envs 512`` finishes in at most 10 minutes wall, compilation
@@ -259,6 +266,12 @@ def _positive_int(name: str, value: Any) -> None:
         raise ValueError(f"{name} must be a positive integer, got {value!r}.")
 
 
+def _seed(name: str, value: Any) -> None:
+    """evaluate.py's rule and sentence for its --seed."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_SEED:
+        raise ValueError(f"{name} must be an integer from 0 to {MAX_SEED}, got {value}.")
+
+
 def check_config(config: TrainConfig) -> TD3Config:
     """Raise ``ValueError`` (one sentence) for a bad config; return the engine's config."""
     if not isinstance(config, TrainConfig):
@@ -270,6 +283,13 @@ def check_config(config: TrainConfig) -> TD3Config:
         )
     _positive_int("--num-envs", config.num_envs)
     _positive_int("--seeds", config.seeds)
+    _seed("--seed", config.seed)
+    if config.seed + config.seeds - 1 > MAX_SEED:
+        raise ValueError(
+            f"--seed {config.seed} with --seeds {config.seeds} reaches seed "
+            f"{config.seed + config.seeds - 1}; the last seed must be at most {MAX_SEED}."
+        )
+    _seed("--eval-seed", config.eval_seed)
     from jaxtrack.rl.many import BATCHING
 
     if config.batching not in BATCHING:
@@ -319,11 +339,14 @@ def check_run_dir(config: TrainConfig) -> Path:
     * a run (it has train_config.json): continued with ``--resume`` (same configuration
       only), replaced with ``--overwrite``, refused otherwise;
     * anything else (a file, a directory of other files): refused, even with
-      ``--overwrite``, so that nothing a user wrote is deleted.
+      ``--overwrite``, so that nothing a user wrote is deleted;
+    * a directory that cannot be created or written
+      (:func:`jaxtrack.paths.check_creatable`): refused.
     """
     run = config.run_dir
     if run.exists() and not run.is_dir():
         raise ValueError(f"--out {run} is a file, not a run directory; choose a directory.")
+    check_creatable(run)
     marker = RUN_FILE if config.seeds == 1 else GROUP_FILE
     is_run = (run / RUN_FILE).is_file() or (run / GROUP_FILE).is_file()
     if config.resume:
@@ -395,6 +418,53 @@ def _template(trainer: Trainer, seed: int) -> Any:
     return jax.eval_shape(trainer.init, jax.random.key_data(jax.random.key(seed)))
 
 
+def no_checkpoint(run: Path) -> str:
+    """Why ``run`` holds no checkpoint step, and what to do (one sentence, no period)."""
+    aside = run / "corrupt_checkpoints"
+    quarantined = sorted(p.name for p in aside.iterdir()) if aside.is_dir() else []
+    if quarantined:
+        return (
+            f"{run} holds no checkpoint: every one was found corrupt and quarantined as "
+            f"{', '.join(str(aside / q) for q in quarantined)}; start it again with train.py "
+            "--overwrite or train into another --out"
+        )
+    return (
+        f"{run} holds no checkpoint (the run stopped before its first one); start it again "
+        "with train.py --overwrite"
+    )
+
+
+def check_resumable(run: Path) -> int:
+    """Before any JAX or orbax work: the newest checkpoint step whose files match their
+    manifest, and ``metrics.csv`` complete up to it (:func:`jaxtrack.rl.train.metrics_damage`).
+    ``ValueError`` (one sentence) if there is no checkpoint, every one is damaged (nothing
+    is moved then), or metrics.csv is damaged."""
+    from jaxtrack.rl.checkpoint import verify_step
+    from jaxtrack.rl.train import metrics_damage
+
+    directory = run / "checkpoints"
+    names = [p.name for p in directory.iterdir()] if directory.is_dir() else []
+    steps = sorted(int(n) for n in names if n.isdigit() and (directory / n).is_dir())
+    if not steps:
+        raise ValueError(no_checkpoint(run) + ".")
+    problems = []
+    for step in reversed(steps):
+        try:
+            verify_step(directory / str(step))
+        except CorruptCheckpointError as e:
+            problems.append(f"step {step}: {e}")
+            continue
+        damage = metrics_damage(run / "metrics.csv", step)
+        if damage is not None:
+            raise ValueError(damage + ".")
+        return step
+    raise ValueError(
+        f"every checkpoint in {directory} is truncated or corrupt ({'; '.join(problems)}); "
+        "nothing was moved: start the run again with train.py --overwrite or train into "
+        "another --out."
+    )
+
+
 def check_checkpoint_shapes(run: Path, trainer: Trainer, seed: int, controller: str) -> int:
     """The newest checkpoint step; ``ValueError`` if there is none or its arrays do not fit
     ``trainer`` (a checkpoint of another structure, network or robot configuration).
@@ -409,13 +479,15 @@ def check_checkpoint_shapes(run: Path, trainer: Trainer, seed: int, controller: 
     finally:
         ckpt.close()
     if not steps:
-        raise ValueError(
-            f"{run} holds no checkpoint (the run stopped before its first one); start it "
-            "again with --overwrite."
-        )
+        raise ValueError(no_checkpoint(run) + ".")
     step_dir = ckpt.step_dir(steps[-1])
     try:
-        meta = ocp.StandardCheckpointer().metadata(step_dir / "state").item_metadata
+        # the handler's metadata: the step's _CHECKPOINT_METADATA is the manager's, one
+        # level up, where a StandardCheckpointer would warn that it misses it
+        handler = ocp.StandardCheckpointHandler()
+        with quiet_orbax():
+            meta = handler.metadata(step_dir / "state")
+        handler.close()
         stored = {k: tuple(v.shape) for k, v in dict(meta).items()}
     except Exception:  # unreadable: the engine's restore sets it aside and says so
         return steps[-1]
@@ -440,6 +512,8 @@ def load_run(run_dir: str | os.PathLike, *, controller: str | None = None) -> Lo
     by the engine (with a warning) and the previous one used (docs/RL.md).
     """
     run = Path(run_dir)
+    if run.exists() and not run.is_dir():
+        raise ValueError(f"{run} is a file, not a run directory.")
     if not run.is_dir():
         raise ValueError(f"{run} is not a run directory (it does not exist).")
     if (run / GROUP_FILE).is_file():
@@ -453,10 +527,29 @@ def load_run(run_dir: str | os.PathLike, *, controller: str | None = None) -> Lo
     config = _stored_config(run)
     if controller is not None and controller != config.controller:
         raise ValueError(f"{run} holds a {config.controller!r} run, not a {controller!r} one.")
-    check_config(dataclasses.replace(config, resume=False, overwrite=False))
+    try:
+        check_config(dataclasses.replace(config, resume=False, overwrite=False))
+    except ValueError as e:  # in the file's words: the user passed no such flag
+        field = re.sub(r"--([\w.-]+)", lambda m: m[1].replace("-", "_"), str(e), count=1)
+        raise ValueError(f"{run / RUN_FILE}: {field}") from None
+    model = not (run / "checkpoints").exists() and (
+        (run / ACTOR_FILE).exists() or "exported_from" in json.loads((run / RUN_FILE).read_text())
+    )
+    actor = b""
+    if model:  # file checks before the JAX setup below
+        try:
+            actor = (run / ACTOR_FILE).read_bytes()
+        except FileNotFoundError:
+            raise ValueError(
+                f"{run} is an exported model without its {ACTOR_FILE}; export it again "
+                f"(python -m jaxtrack.export RUN {run})."
+            ) from None
+        except OSError as e:
+            raise ValueError(f"{run / ACTOR_FILE} cannot be read ({e.strerror or e}).") from None
+        _check_msgpack(run, actor)
     trainer = make_train(config.td3_config(), make_env(config))
-    if (run / ACTOR_FILE).is_file() and not (run / "checkpoints").exists():
-        return _load_model(run, config, trainer)
+    if model:
+        return _load_model(run, config, trainer, actor)
     check_checkpoint_shapes(run, trainer, config.seed, config.controller)
     ckpt = Checkpointer(run, trainer.config)
     try:
@@ -471,14 +564,24 @@ def load_run(run_dir: str | os.PathLike, *, controller: str | None = None) -> Lo
     return LoadedRun(run, config, jax.tree_util.tree_map(jnp.asarray, state.actor_params), step)
 
 
-def _load_model(run: Path, config: TrainConfig, trainer: Trainer) -> LoadedRun:
-    """An exported model: the actor parameters of :data:`ACTOR_FILE`, checked against the
-    shapes of the run's configuration."""
+def _check_msgpack(run: Path, data: bytes) -> None:
+    """Refuse an actor file that is not msgpack at all (truncated, foreign), before JAX."""
+    from flax import serialization
+
+    try:
+        serialization.msgpack_restore(data)
+    except Exception as e:  # msgpack's errors of a damaged or foreign file
+        raise ValueError(f"{run / ACTOR_FILE} is not a readable actor of this run ({e}).") from None
+
+
+def _load_model(run: Path, config: TrainConfig, trainer: Trainer, data: bytes) -> LoadedRun:
+    """An exported model: the actor parameters of :data:`ACTOR_FILE` (its bytes ``data``),
+    checked against the shapes of the run's configuration."""
     from flax import serialization
 
     template = _template(trainer, config.seed).agent.actor_params
     try:
-        params = serialization.from_bytes(template, (run / ACTOR_FILE).read_bytes())
+        params = serialization.from_bytes(template, data)
     except Exception as e:  # msgpack or structure errors of a damaged or foreign file
         raise ValueError(f"{run / ACTOR_FILE} is not a readable actor of this run ({e}).") from None
     shapes = jax.tree_util.tree_map(lambda x: (tuple(x.shape), str(x.dtype)), params)
@@ -499,10 +602,9 @@ def export_model(run_dir: str | os.PathLike, out: str | os.PathLike) -> Path:
     notebook take the result like the run itself. ``out`` must be new or empty."""
     from flax import serialization
 
-    loaded = load_run(run_dir)
     target = Path(out)
-    if not _is_empty(target):
-        raise ValueError(f"{target} is not empty; choose a new directory for the model.")
+    check_new_directory(target)  # before the load: only file-system checks
+    loaded = load_run(run_dir)
     target.mkdir(parents=True, exist_ok=True)
     payload = {**loaded.config.to_dict(), "out": None, "exported_from_chunk": loaded.step}
     payload["exported_from"] = str(Path(run_dir))
@@ -722,11 +824,20 @@ def comparison_table(rows: list[dict], name: str) -> str:
 # --------------------------------------------------------------------------------------
 
 
+def new_file_mode() -> int:
+    """The mode ``open(path, "w")`` gives a new file: 0o666 less the process's umask."""
+    umask = os.umask(0o022)  # reading the umask means setting it; put it back at once
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def write_json_atomic(path: Path, payload: Any) -> None:
-    """Write JSON via a temporary file and a rename (a crash never leaves half a file)."""
+    """Write JSON via a temporary file and a rename (a crash never leaves half a file),
+    with the mode of any other file the run writes (tempfile's own is 0600)."""
     with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
         json.dump(payload, f, indent=2, default=_json_default)
         f.write("\n")
+        os.fchmod(f.fileno(), new_file_mode())
     os.replace(f.name, path)
 
 
@@ -823,11 +934,17 @@ def prepare(config: TrainConfig) -> Plan:
     """Every check of :func:`train` before anything is written or deleted.
 
     Raises ``ValueError`` (one sentence) for a bad option, an occupied ``--out`` without
-    ``--resume``/``--overwrite``, a ``--resume`` with nothing to resume, a checkpoint
-    that does not fit the run's structure, or ``--seeds`` that the devices do not divide.
+    ``--resume``/``--overwrite``, a ``--resume`` with nothing to resume (no checkpoint,
+    or every one damaged) or with a damaged ``metrics.csv`` (:func:`check_resumable`,
+    before any JAX work), a checkpoint that does not fit the run's structure, or
+    ``--seeds`` that the devices do not divide.
     """
     td3 = check_config(config)
     run = check_run_dir(config)
+    if config.resume:  # checks of files only, before the JAX setup below
+        for agent in config.agent_configs():
+            if config.seeds == 1 or (agent.run_dir / "checkpoints").is_dir():
+                check_resumable(agent.run_dir)
     env = make_env(config)
     if config.seeds == 1:
         trainer: Trainer | ManyTrainer = make_train(td3, env)
@@ -845,10 +962,7 @@ def prepare(config: TrainConfig) -> Plan:
         if config.resume:  # agents without a checkpoint yet start afresh with the others
             agents = [a for a in config.agent_configs() if (a.run_dir / "checkpoints").is_dir()]
             if not agents:
-                raise ValueError(
-                    f"{run} holds no checkpoint (the run stopped before its first one); "
-                    "start it again with --overwrite."
-                )
+                raise ValueError(no_checkpoint(run) + ".")
             for a in agents:
                 check_checkpoint_shapes(a.run_dir, trainer.trainer, a.seed, a.controller)
     return Plan(config, run, trainer, make_validator(config))

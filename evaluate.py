@@ -37,10 +37,8 @@ from typing import Annotated
 import tyro
 
 from jaxtrack import distributed
+from jaxtrack.seeds import check_seed
 
-#: Largest ``--seed``: with 32-bit JAX (this project's) a PRNG key keeps only 32 bits of
-#: the seed, so larger or negative seeds would silently repeat the keys of 0 .. 2**32 - 1.
-MAX_SEED = 2**32 - 1
 #: Most control samples per episode: time indices are 32-bit integers.
 MAX_SAMPLES = 2**31 - 1
 
@@ -241,8 +239,7 @@ def run(config: EvaluateConfig, argv: list[str] | None = None) -> int:
             f"--duration must be at most {longest:.0f} s ({MAX_SAMPLES} samples), "
             f"got {config.duration:g}."
         )
-    if not 0 <= config.seed <= MAX_SEED:
-        raise ValueError(f"--seed must be an integer from 0 to {MAX_SEED}, got {config.seed}.")
+    check_seed(config.seed, "--seed")
     if config.floor_robots < 0:
         raise ValueError(f"--floor-robots must be 0 or more, got {config.floor_robots}.")
     main_process = distributed.is_main_process()  # the only one that prints and writes

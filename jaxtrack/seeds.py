@@ -22,9 +22,14 @@ def is_int_seed(value: Any) -> bool:
     return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
-def seed_key(value: Any, name: str = "seed") -> jax.Array:
-    """``jax.random.key(value)`` for an integer from 0 to :data:`MAX_SEED`; one sentence
-    naming ``name`` for anything else."""
+def check_seed(value: Any, name: str = "seed") -> int:
+    """``value`` as an int if it is an integer from 0 to :data:`MAX_SEED`; one sentence
+    naming ``name`` (e.g. ``"--seed"``) for anything else."""
     if is_int_seed(value) and 0 <= int(value) <= MAX_SEED:
-        return jax.random.key(int(value))
+        return int(value)
     raise ValueError(f"{name} must be an integer from 0 to {MAX_SEED}, got {value!r}.")
+
+
+def seed_key(value: Any, name: str = "seed") -> jax.Array:
+    """``jax.random.key(value)`` for a seed that :func:`check_seed` accepts."""
+    return jax.random.key(check_seed(value, name))

@@ -57,6 +57,7 @@ from jaxtrack.rl import CorruptCheckpointError, TD3Config, Trainer, make_train
 from jaxtrack.rl.checkpoint import Checkpointer, quiet_orbax
 from jaxtrack.rl.many import ManyTrainer, make_train_many
 from jaxtrack.robot import RobotParams
+from jaxtrack.seeds import MAX_SEED, check_seed
 
 #: Files of a run directory written by :func:`train` (``train_config.json`` marks a run).
 RUN_FILE = "train_config.json"
@@ -92,10 +93,6 @@ RUNTIME_FIELDS = (
     "baselines",
 )
 
-#: Largest ``--seed`` (and ``--eval-seed``), evaluate.py's ``MAX_SEED``: with 32-bit JAX a
-#: PRNG key keeps only 32 bits of the seed, so a larger or negative seed would silently
-#: repeat the keys of 0 .. 2**32 - 1.
-MAX_SEED = 2**32 - 1
 
 #: TD3 defaults for this project's 2-core CPU: a run of
 #: ``python train.py --num-envs 512`` finishes in at most 10 minutes wall, compilation
@@ -266,12 +263,6 @@ def _positive_int(name: str, value: Any) -> None:
         raise ValueError(f"{name} must be a positive integer, got {value!r}.")
 
 
-def _seed(name: str, value: Any) -> None:
-    """evaluate.py's rule and sentence for its --seed."""
-    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_SEED:
-        raise ValueError(f"{name} must be an integer from 0 to {MAX_SEED}, got {value}.")
-
-
 def check_config(config: TrainConfig) -> TD3Config:
     """Raise ``ValueError`` (one sentence) for a bad config; return the engine's config."""
     if not isinstance(config, TrainConfig):
@@ -283,13 +274,13 @@ def check_config(config: TrainConfig) -> TD3Config:
         )
     _positive_int("--num-envs", config.num_envs)
     _positive_int("--seeds", config.seeds)
-    _seed("--seed", config.seed)
+    check_seed(config.seed, "--seed")
     if config.seed + config.seeds - 1 > MAX_SEED:
         raise ValueError(
             f"--seed {config.seed} with --seeds {config.seeds} reaches seed "
             f"{config.seed + config.seeds - 1}; the last seed must be at most {MAX_SEED}."
         )
-    _seed("--eval-seed", config.eval_seed)
+    check_seed(config.eval_seed, "--eval-seed")
     from jaxtrack.rl.many import BATCHING
 
     if config.batching not in BATCHING:

@@ -528,9 +528,7 @@ def test_an_out_that_cannot_be_created_is_refused_before_jax(
     ],
 )
 def test_seeds_follow_evaluate_py_rule(argv, message, capsys, tmp_path, no_jax_work):
-    import evaluate
-
-    assert training.MAX_SEED == evaluate.MAX_SEED
+    """train.py, evaluate.py and the API share one rule (jaxtrack.seeds.check_seed)."""
     fails([*argv, "--out", str(tmp_path / "new")], message, capsys)
     assert not (tmp_path / "new").exists()
 

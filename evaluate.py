@@ -22,6 +22,7 @@ the devices of all of them and only process 0 prints and writes.
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import json
 import math
@@ -228,6 +229,13 @@ def run(config: EvaluateConfig, argv: list[str] | None = None) -> int:
     evaluation.validate_names("references", references, tuple(evaluation.REFERENCES))
     evaluation.validate_names("variants", variants, evaluation.VARIANTS)
     evaluation.validate_names("scenarios", scenarios, ALL_SCENARIOS)
+    if config.baseline is not None and is_run(config.baseline):  # spelt as --controllers
+        same = [
+            c
+            for c in controllers
+            if is_run(c) and Path(c).resolve() == Path(config.baseline).resolve()
+        ]
+        config = dataclasses.replace(config, baseline=same[0] if same else config.baseline)
     comparison.check_baseline(config.baseline, controllers)
     if config.robots < 1:
         raise ValueError(f"--robots must be a positive integer, got {config.robots}.")

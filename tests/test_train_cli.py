@@ -694,10 +694,13 @@ def test_a_controller_listed_twice_is_evaluated_once_and_said(tiny_run, tmp_path
     out = tmp_path / "sweep.json"
     argv = ["--controllers", str(run), f"{run}/", "smc", "smc", "--references", "circle"]
     argv += ["--variants", "feasible", "--scenarios", "nominal", "--robots", "2"]
+    # --baseline names the run by another spelling: the same run
+    argv += ["--baseline", f"{run}/"]
     assert evaluate.main([*argv, "--duration", "1", "--json", str(out)]) == 0
     err = capfd.readouterr().err
     assert "absl" not in err and "Metadata file does not exist" not in err, err
     assert f"note: --controllers lists {run} twice; evaluating it once" in err
     assert "note: --controllers lists smc twice; evaluating it once" in err
-    cells = json.loads(out.read_text())["cells"]
-    assert sorted(c["controller"] for c in cells) == sorted([str(run), "smc"])
+    payload = json.loads(out.read_text())
+    assert sorted(c["controller"] for c in payload["cells"]) == sorted([str(run), "smc"])
+    assert payload["ratios"]["baseline"] == str(run)

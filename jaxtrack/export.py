@@ -1,11 +1,20 @@
-"""Export trained runs in their small, loadable form (``training.export_model``).
+"""Export trained runs in their small, loadable form (``training.export_model``), or any
+controller as NumPy code plus weights (``--format numpy``, docs/DEPLOY.md).
 
     python -m jaxtrack.export runs/hybrid-seeds0-2/seed-0 models/hybrid-seed0
+    python -m jaxtrack.export models/hybrid-seed0 deploy/hybrid --format numpy
+    python -m jaxtrack.export smc deploy/smc --format numpy
 
-Writes the run's ``train_config.json`` and its actor parameters (``actor.msgpack``; no
-replay buffer, critics or optimiser states: a few kB to a few hundred kB). The directory
-it writes is a controller like the run: ``evaluate.py --controllers models/hybrid-seed0``,
-``jaxtrack.controllers.trained(...)`` and ``training.load_run(...)`` take it.
+``--format jax`` (the default) writes the run's ``train_config.json`` and its actor
+parameters (``actor.msgpack``; no replay buffer, critics or optimiser states: a few kB to a
+few hundred kB). The directory it writes is a controller like the run: ``evaluate.py
+--controllers models/hybrid-seed0``, ``jaxtrack.controllers.trained(...)`` and
+``training.load_run(...)`` take it.
+
+``--format numpy`` writes ``controller.npz`` (the controller's arrays, with a format
+version) and ``jaxtrack_controller.py`` (:mod:`jaxtrack.numpy_controller`, which needs
+NumPy only): a run directory, or a baseline by name (kanayama, smc, lqr, pd, nnfz,
+hybrid-fixed, default gains).
 """
 
 from __future__ import annotations
@@ -13,32 +22,44 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
 
 @dataclass
 class ExportConfig:
-    """Export one training run."""
+    """Export one training run (or, with --format numpy, a baseline by name)."""
 
-    run: Annotated[Path, tyro.conf.Positional]
-    """Run directory of train.py (one agent's directory for a --seeds group)."""
+    run: Annotated[str, tyro.conf.Positional]
+    """Run directory of train.py (one agent's directory for a --seeds group); with
+    --format numpy also a baseline name (kanayama, smc, lqr, pd, nnfz, hybrid-fixed)."""
     out: Annotated[Path, tyro.conf.Positional]
     """New (or empty) directory for the model."""
+    format: Literal["jax", "numpy"] = "jax"
+    """jax: train_config.json + actor.msgpack; numpy: controller.npz + jaxtrack_controller.py."""
+    overwrite: bool = False
+    """With --format numpy: replace the two files in an existing, non-empty OUT."""
 
 
 def main(argv: list[str] | None = None) -> int:
     config = tyro.cli(ExportConfig, args=argv, description=__doc__.split("\n\n")[0])
-    from jaxtrack.training import export_model
-
     try:
-        out = export_model(config.run, config.out)
+        if config.format == "numpy":
+            from jaxtrack.numpy_export import export_numpy
+
+            out = export_numpy(config.run, config.out, overwrite=config.overwrite)
+        else:
+            from jaxtrack.training import export_model
+
+            if config.overwrite:
+                raise ValueError("--overwrite applies to --format numpy only.")
+            out = export_model(Path(config.run), config.out)
     except (ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    size = sum(f.stat().st_size for f in out.iterdir())
-    print(f"exported {config.run} to {out} ({size / 1024:.1f} kB)")
+    size = sum(f.stat().st_size for f in out.iterdir() if f.is_file())
+    print(f"exported {config.run} to {out} ({config.format}, {size / 1024:.1f} kB)")
     return 0
 
 

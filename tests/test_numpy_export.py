@@ -1,0 +1,184 @@
+"""The NumPy export (``python -m jaxtrack.export RUN OUT --format numpy``, docs/DEPLOY.md):
+the exported controller drives the JAX plant along the same 60 s closed loop as the JAX
+controller in ``simulate``, to 1e-5 m in position; it imports without JAX; bad input is
+refused with one sentence."""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxtrack as jt
+from jaxtrack import export
+from jaxtrack import numpy_controller as nc
+from jaxtrack.controllers.base import Controller, stateless_init
+from jaxtrack.numpy_export import resolve
+from jaxtrack.references import sample
+from jaxtrack.rollout import control_step, init_robot, resolve_scenario
+
+MODEL = "models/hybrid-seed0"
+DURATION = 60.0
+ROBOTS = 2
+OFFSETS = np.array([[0.2, -0.1, 0.3], [-0.15, 0.25, -0.4]], np.float32)
+#: (source, scenario) cells: the trained hybrid under nominal, noise and force; the
+#: baselines under ``combined`` (force, parameter change and noise together).
+CELLS = [
+    (MODEL, "nominal"),
+    (MODEL, "noise"),
+    (MODEL, "force"),
+    ("kanayama", "combined"),
+    ("smc", "combined"),
+    ("lqr", "combined"),
+]
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """``{source: OUT}`` of ``python -m jaxtrack.export SOURCE OUT --format numpy``."""
+    root = tmp_path_factory.mktemp("numpy-export")
+    out = {}
+    for source in dict.fromkeys(s for s, _ in CELLS):
+        target = root / source.replace("/", "_")
+        assert export.main([source, str(target), "--format", "numpy"]) == 0
+        out[source] = target
+    return out
+
+
+def _load_copied(directory):
+    """The copied ``jaxtrack_controller.py`` of an export, imported from its file."""
+    spec = importlib.util.spec_from_file_location(
+        f"jaxtrack_controller_{directory.name}", directory / nc.MODULE_FILE
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _numpy_closed_loop(controller, reference, scenario_name, keys):
+    """The JAX plant (``rollout.control_step``, disturbances included) driven by the NumPy
+    controller's commands, one jitted plant step per sample; the true poses ``(robots,
+    steps, 3)`` before each step, as ``simulate`` records them."""
+    robot = jt.RobotParams()
+    scenario = resolve_scenario(scenario_name, "dynamic")
+    steps = int(round(DURATION / robot.ts))
+    replay = Controller(jnp.zeros((ROBOTS, 2)), stateless_init, lambda u, s, m, r: (u, s), "u")
+    states = jax.vmap(init_robot, in_axes=(None, None, None, None, 0, 0, None))(
+        replay, reference, scenario, robot, jnp.asarray(OFFSETS), keys, steps * robot.ts
+    )
+
+    def measure(state):
+        pose = jt.disturbances.measure(scenario, state.disturbance, state.plant.pose, state.step)
+        return pose, state.plant.velocity, state.plant.pose
+
+    times = jnp.arange(steps, dtype=jnp.float32) * robot.ts
+    jax_refs = jax.vmap(sample, in_axes=(None, 0))(reference, times)
+
+    @jax.jit
+    def advance(states, u, k):
+        ref = jax.tree_util.tree_map(lambda f: f[k], jax_refs)
+
+        def one(state, u):
+            command = replay.replace(params=u)
+            new, _, _ = control_step(command, scenario, robot, "dynamic", state, ref)
+            return new, measure(new)
+
+        return jax.vmap(one)(states, u)
+
+    refs = [np.asarray(getattr(jax_refs, f)) for f in nc.Reference._fields]
+    measured = jax.jit(jax.vmap(measure))(states)
+    state = controller.init(robots=ROBOTS)
+    poses = np.empty((ROBOTS, steps, 3), np.float32)
+    for k in range(steps):
+        pose, velocity, true_pose = (np.asarray(x) for x in measured)
+        poses[:, k] = true_pose
+        ref = nc.Reference(*(field[k] for field in refs))
+        u, state = controller.step(state, nc.Measurement(pose, velocity), ref)
+        states, measured = advance(states, u, k)
+    return poses
+
+
+@pytest.mark.parametrize(("source", "scenario"), CELLS)
+def test_the_numpy_export_tracks_like_the_jax_controller(exported, source, scenario):
+    reference = jt.references.feasible_variant(jt.references.figure_eight())
+    keys = jax.random.split(jax.random.key(7), ROBOTS)
+    jax_rollout = jt.simulate(
+        resolve(source),
+        reference,
+        duration=DURATION,
+        plant="dynamic",
+        scenario=scenario,
+        initial_offset=OFFSETS,
+        robots=ROBOTS,
+        robot_keys=keys,
+    )
+    controller = _load_copied(exported[source]).load(exported[source])
+    poses = _numpy_closed_loop(controller, reference, scenario, keys)
+    jax_poses = np.asarray(jax_rollout.pose)
+    assert not np.any(np.asarray(jax_rollout.diverged))
+    gap = np.max(np.linalg.norm(poses[..., :2] - jax_poses[..., :2], axis=-1))
+    assert gap < 1e-5, f"{source} under {scenario}: {gap:.3g} m apart"
+    # The loop is a real tracking run, not two robots standing still together.
+    assert np.max(np.abs(jax_poses[:, -1, :2] - jax_poses[:, 0, :2])) > 0.5
+
+
+def test_the_exported_controller_runs_without_jax(exported, tmp_path):
+    out = exported[MODEL]
+    script = textwrap.dedent(
+        f"""
+        import sys
+        sys.path.insert(0, {str(out)!r})
+        import jaxtrack_controller as jc
+
+        controller = jc.load({str(out)!r})
+        state = controller.init()
+        for k in range(25):
+            m = jc.Measurement(pose=[0.1, -0.1, 0.2], velocity=[0.1, 0.0])
+            r = jc.Reference(x=0.01 * k, y=0.0, theta=0.0, v=0.2, w=0.1, dv=0.0, dw=0.0)
+            u, state = controller.step(state, m, r)
+        assert u.shape == (2,) and all(abs(x) < 10 for x in u), u
+        assert "jax" not in sys.modules and "jaxtrack" not in sys.modules, sorted(sys.modules)
+        print("ok", controller.kind, controller.structure)
+        """
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["ok", "policy", "hybrid"]
+
+
+def test_bad_input_is_refused_with_one_sentence(exported, tmp_path, capsys):
+    not_a_run = tmp_path / "empty"
+    not_a_run.mkdir()
+    assert export.main([str(not_a_run), str(tmp_path / "o1"), "--format", "numpy"]) == 2
+    assert "is not a training run" in capsys.readouterr().err
+
+    with pytest.raises(SystemExit) as exit_info:
+        export.main(["smc", str(tmp_path / "o2"), "--format", "onnx"])
+    assert exit_info.value.code == 2
+    capsys.readouterr()
+
+    existing = exported["smc"]
+    assert export.main(["smc", str(existing), "--format", "numpy"]) == 2
+    assert "pass --overwrite" in capsys.readouterr().err
+    assert export.main(["kanayama", str(existing), "--format", "numpy", "--overwrite"]) == 0
+    assert nc.load(existing).kind == "kanayama"
+    assert export.main(["smc", str(existing), "--format", "numpy", "--overwrite"]) == 0
+
+    with np.load(existing / nc.WEIGHTS_FILE) as data:
+        arrays = {k: data[k] for k in data.files}
+    np.savez(tmp_path / "v2.npz", **{**arrays, "format_version": np.asarray(2)})
+    with pytest.raises(ValueError, match="format version 2, but this module reads version 1"):
+        nc.load(tmp_path / "v2.npz")
+    np.savez(tmp_path / "missing.npz", **{k: v for k, v in arrays.items() if k != "eta"})
+    with pytest.raises(ValueError, match=r"lacks the array\(s\) eta of a 'smc' controller"):
+        nc.load(tmp_path / "missing.npz")
+    with pytest.raises(ValueError, match="does not exist"):
+        nc.load(tmp_path / "nowhere")

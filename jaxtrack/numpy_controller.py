@@ -182,10 +182,10 @@ def kanayama_command(g, e, ref):
     return np.stack([v, w], -1)
 
 
-def pd_command(kp, kd, e, rates, ref):
+def pd_command(kp, kd, e, rates, ref, ff=None):
     """The PD law of eq. 14: ``v = v_d cos e3 + Kp1 e1 + Kd1 de1``,
     ``w = w_d + Kp2 e2 + Kp3 e3 + Kd2 de2 + Kd3 de3``."""
-    ff = feed_forward(e, ref)
+    ff = feed_forward(e, ref) if ff is None else ff
     v = ff[..., 0] + kp[..., 0] * e[..., 0] + kd[..., 0] * rates[..., 0]
     w = (
         ff[..., 1]
@@ -195,23 +195,28 @@ def pd_command(kp, kd, e, rates, ref):
     return np.stack([v, w], -1)
 
 
-def smc_command(lam, eta, phi, e, ref):
+def _clip(x, low, high):
+    return np.minimum(np.maximum(x, low), high)
+
+
+def smc_command(lam, eta, phi, e, ref, ff=None):
     """The corrected SMC (eq. 25-30; ``jaxtrack.controllers.smc``): ``u_eq`` of eq. 27,
-    ``s = de(u_eq) + lambda e`` and ``u = u_eq + eta sat(s / phi)``."""
-    ff = feed_forward(e, ref)
+    ``s = de(u_eq) + lambda e`` and ``u = u_eq + eta sat(s / phi)`` (``ff``: the
+    feed-forward, if already computed)."""
+    ff = feed_forward(e, ref) if ff is None else ff
     e1, e2, e3 = e[..., 0], e[..., 1], e[..., 2]
     v_eq = ff[..., 0] + lam[..., 0] * e1
     w_eq = ff[..., 1] + lam[..., 1] * e2
     s1 = (e2 * w_eq - v_eq + ref.v * np.cos(e3)) + lam[..., 0] * e1
     s2 = (-e1 * w_eq + ref.v * np.sin(e3)) + lam[..., 1] * e2
-    v = v_eq + eta[..., 0] * np.clip(s1 / phi[..., 0], -1, 1)
-    w = w_eq + eta[..., 1] * np.clip(s2 / phi[..., 1], -1, 1)
+    v = v_eq + eta[..., 0] * _clip(s1 / phi[..., 0], -1, 1)
+    w = w_eq + eta[..., 1] * _clip(s2 / phi[..., 1], -1, 1)
     return np.stack([v, w], -1)
 
 
 def _locate(axis, x):
-    x = np.clip(x, axis[0], axis[-1])
-    i = np.clip(np.searchsorted(axis, x) - 1, 0, axis.shape[0] - 2)
+    x = _clip(x, axis[0], axis[-1])
+    i = _clip(np.searchsorted(axis, x) - 1, 0, axis.shape[0] - 2)
     return i, (x - axis[i]) / (axis[i + 1] - axis[i])
 
 
@@ -225,7 +230,7 @@ def lqr_command(p, e, ref):
     a, b = a[..., None, None], b[..., None, None]
     k = (1 - a) * (1 - b) * t[i, j] + a * (1 - b) * t[i + 1, j]
     k = k + (1 - a) * b * t[i, j + 1] + a * b * t[i + 1, j + 1]
-    return feed_forward(e, ref) - np.einsum("...ij,...j->...i", k, e)
+    return feed_forward(e, ref) - (k @ e[..., None])[..., 0]
 
 
 def softmax(x):
@@ -314,26 +319,31 @@ def nnfz_step(p, s, x, target):
     return y, new
 
 
-def nnfz_command(p, s, e, ref, lam, eta, phi):
+def nnfz_command(p, s, e, ref, lam, eta, phi, ff=None, u_smc=None):
     """``u = (v_d cos e3, w_d) + OUTPUT_SCALES y`` with the teacher SMC ``(lam, eta, phi)``
-    driving the update (feedback-error learning)."""
-    ff = feed_forward(e, ref)
+    (its command ``u_smc``, if already computed) driving the update (feedback-error
+    learning)."""
+    ff = feed_forward(e, ref) if ff is None else ff
     out = p["nnfz_output_scales"]
-    target = (smc_command(lam, eta, phi, e, ref) - ff) / out
+    u_smc = smc_command(lam, eta, phi, e, ref, ff) if u_smc is None else u_smc
+    target = (u_smc - ff) / out
     y, s = nnfz_step(p, s, e / p["nnfz_input_scales"], target)
     return ff + out * y, s
 
 
-def hybrid_command(p, gains, s, e, velocity, ref):
+def hybrid_command(p, gains, s, e, velocity, ref, rates=None):
     """Eq. 31-32: ``u = softmax(alpha) . (u_TD3, u_NNFZ, u_SMC)`` for the flat gains
-    ``(kp 3, kd 3, lam 2, eta 2, logits 3)`` (eq. 14)."""
+    ``(kp 3, kd 3, lam 2, eta 2, logits 3)`` (eq. 14); the SMC with the agent's
+    ``lambda, eta`` is also the NNFZ's teacher."""
     kp, kd, lam = gains[..., 0:3], gains[..., 3:6], gains[..., 6:8]
     eta, logits = gains[..., 8:10], gains[..., 10:13]
-    u_td3 = pd_command(kp, kd, e, error_rates(e, velocity, ref), ref)
-    u_smc = smc_command(lam, eta, p["phi"], e, ref)
-    u_nnfz, s = nnfz_command(p, s, e, ref, lam, eta, p["phi"])
+    ff = feed_forward(e, ref)
+    rates = error_rates(e, velocity, ref) if rates is None else rates
+    u_td3 = pd_command(kp, kd, e, rates, ref, ff)
+    u_smc = smc_command(lam, eta, p["phi"], e, ref, ff)
+    u_nnfz, s = nnfz_command(p, s, e, ref, lam, eta, p["phi"], ff, u_smc)
     commands = np.stack([u_td3, u_nnfz, u_smc], -2)
-    return np.einsum("...i,...ij->...j", softmax(logits), commands), s
+    return (softmax(logits)[..., None, :] @ commands)[..., 0, :], s
 
 
 # --------------------------------------------------------------------------------------
@@ -352,23 +362,25 @@ def actor(layers, obs):
 
 def squash(p, a):
     """An action in [-1, 1] to the gains (``jaxtrack.controllers.structures.squash``)."""
-    a = np.clip(a, -1, 1)
+    a = _clip(a, -1, 1)
     c = p["ranges_centre"]
     geometric = c * np.exp(a * np.where(a >= 0, p["log_up"], p["log_down"]))
     linear = c + a * np.where(a >= 0, p["ranges_high"] - c, c - p["ranges_low"])
     return np.where(p["ranges_log"], geometric, linear)
 
 
-def observation(p, integral, e, velocity, ref):
-    """Eq. 13, scaled (``jaxtrack.tracking.observation``); non-finite entries become 0."""
+def observation(p, integral, e, rates, ref):
+    """Eq. 13, scaled (``jaxtrack.tracking.observation``), for the error ``e``, its rates
+    ``rates`` (eq. 7-9 at the measured velocity) and the error integral; non-finite
+    entries become 0."""
     clip = p["obs_integral_clip"]
     terms = np.stack(np.broadcast_arrays(ref.v, ref.w, ref.dv, ref.dw), -1)
     terms = np.broadcast_to(terms, e.shape[:-1] + (4,))
     obs = np.concatenate(
         [
             e / p["obs_error_scale"],
-            error_rates(e, velocity, ref) / p["obs_rate_scale"],
-            np.clip(integral, -clip, clip) / clip,
+            rates / p["obs_rate_scale"],
+            _clip(integral, -clip, clip) / clip,
             terms / p["obs_reference_scale"],
         ],
         -1,
@@ -479,7 +491,7 @@ class NumpyController:
         if self.structure == "hybrid":
             return squash(p, action)
         bound = p["limits"] if self.structure == "td3" else p["bound"]
-        return np.clip(action, -1, 1) * bound
+        return _clip(action, -1, 1) * bound
 
     # One control sample ------------------------------------------------------------------
 
@@ -510,19 +522,20 @@ class NumpyController:
         sample = state["sample"]
         decide = sample % p["decision_interval"] == 0
         decoded = state["decoded"]
+        rates = error_rates(e, velocity, ref)
         if np.any(decide):
-            obs = observation(p, state["integral"], e, velocity, ref)
+            obs = observation(p, state["integral"], e, rates, ref)
             fresh = self._decode(actor(p["layers"], obs))
             decoded = np.where(decide[..., None], fresh, decoded) if np.ndim(decide) else fresh
         new = dict(state)
         if self.structure == "hybrid":
-            u, new["nnfz"] = hybrid_command(p, decoded, state["nnfz"], e, velocity, ref)
+            u, new["nnfz"] = hybrid_command(p, decoded, state["nnfz"], e, velocity, ref, rates)
         elif self.structure == "td3":
             u = decoded
         else:
             u = lqr_command(p, e, ref) + decoded
         clip = p["obs_integral_clip"]
-        new["integral"] = np.clip(state["integral"] + p["ts"] * e, -clip, clip)
+        new["integral"] = _clip(state["integral"] + p["ts"] * e, -clip, clip)
         new["decoded"] = decoded
         new["sample"] = sample + 1
         return u, new

@@ -123,6 +123,7 @@ def test_the_numpy_export_tracks_like_the_jax_controller(exported, source, scena
     jax_poses = np.asarray(jax_rollout.pose)
     assert not np.any(np.asarray(jax_rollout.diverged))
     gap = np.max(np.linalg.norm(poses[..., :2] - jax_poses[..., :2], axis=-1))
+    print(f"{source} under {scenario}: {gap:.3g} m apart at most")
     assert gap < 1e-5, f"{source} under {scenario}: {gap:.3g} m apart"
     # The loop is a real tracking run, not two robots standing still together.
     assert np.max(np.abs(jax_poses[:, -1, :2] - jax_poses[:, 0, :2])) > 0.5

@@ -1,0 +1,167 @@
+"""Latency per control cycle, one robot: the JAX controller (jitted, called from Python
+once per cycle) against its NumPy export (``python -m jaxtrack.export ... --format
+numpy``), and the peak RSS of a process that only loads and runs the NumPy controller
+(docs/DEPLOY.md).
+
+    python benchmarks/bench_deploy.py --cycles 10000
+
+Each cycle feeds a fresh measurement (NumPy arrays, as a ROS callback would hold them)
+and takes the command back as NumPy: for JAX that is the jitted ``apply`` plus the
+transfer of ``u`` (``np.asarray`` blocks until it is computed). Median and 99th
+percentile over ``--cycles`` cycles after ``--warmup`` (compilation excluded).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from pathlib import Path
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxtrack as jt  # noqa: E402
+from jaxtrack import numpy_controller as nc  # noqa: E402
+from jaxtrack.numpy_export import export_numpy, resolve  # noqa: E402
+from jaxtrack.references import sample  # noqa: E402
+from jaxtrack.tracking import Measurement  # noqa: E402
+
+CONTROLLERS = ("models/hybrid-seed0", "kanayama", "smc", "lqr")
+
+
+def inputs(cycles: int):
+    """Per-cycle measurements and reference samples along the feasible figure-eight."""
+    reference = jt.references.feasible_variant(jt.references.figure_eight())
+    times = jnp.arange(cycles, dtype=jnp.float32) * 0.01
+    refs = jax.vmap(sample, in_axes=(None, 0))(reference, times)
+    fields = [np.asarray(getattr(refs, f)) for f in nc.Reference._fields]
+    rng = np.random.default_rng(0)
+    poses = np.stack([fields[0], fields[1], fields[2]], -1) + rng.normal(0, 0.05, (cycles, 3))
+    poses = poses.astype(np.float32)
+    velocities = np.stack([fields[3], fields[4]], -1).astype(np.float32)
+    return fields, poses, velocities
+
+
+def percentiles(ns: list[int]) -> tuple[float, float]:
+    us = np.asarray(ns) / 1e3
+    return float(np.median(us)), float(np.percentile(us, 99))
+
+
+def summary(wall: list[int], cpu: list[int], warmup: int) -> tuple[float, float, float]:
+    """Median and 99th percentile of the wall time and the median of this thread's CPU
+    time per cycle (us); the CPU time leaves out the time the scheduler gave to other
+    processes on a shared machine."""
+    median, p99 = percentiles(wall[warmup:])
+    return median, p99, percentiles(cpu[warmup:])[0]
+
+
+def time_jax(source: str, fields, poses, velocities, warmup: int) -> tuple[float, float, float]:
+    controller = resolve(source)
+    apply = jax.jit(controller.apply)
+    state = controller.init(jax.random.key(0))
+    wall, cpu = [], []
+    for k in range(poses.shape[0]):
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+        ref = jt.references.ReferenceSample(*(f[k] for f in fields))
+        u, state = apply(state, Measurement(poses[k], velocities[k]), ref)
+        u = np.asarray(u)
+        wall.append(time.perf_counter_ns() - t0)
+        cpu.append(time.thread_time_ns() - c0)
+    return summary(wall, cpu, warmup)
+
+
+def time_numpy(out: Path, fields, poses, velocities, warmup: int) -> tuple[float, float, float]:
+    controller = nc.load(out)
+    state = controller.init()
+    wall, cpu = [], []
+    for k in range(poses.shape[0]):
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+        ref = nc.Reference(*(f[k] for f in fields))
+        u, state = controller.step(state, nc.Measurement(poses[k], velocities[k]), ref)
+        wall.append(time.perf_counter_ns() - t0)
+        cpu.append(time.thread_time_ns() - c0)
+    return summary(wall, cpu, warmup)
+
+
+RSS_SCRIPT = """
+import resource, sys, time
+sys.path.insert(0, {out!r})
+import numpy as np
+import jaxtrack_controller as jc
+data = np.load({data!r})
+fields, poses, velocities = [data[f] for f in jc.Reference._fields], data["poses"], data["vel"]
+controller = jc.load({out!r})
+state = controller.init()
+for k in range(poses.shape[0]):
+    ref = jc.Reference(*(f[k] for f in fields))
+    u, state = controller.step(state, jc.Measurement(poses[k], velocities[k]), ref)
+assert "jax" not in sys.modules
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+"""
+
+
+def numpy_process_rss(out: Path, fields, poses, velocities, scratch: Path) -> float:
+    """Peak RSS (MiB) of a fresh Python that imports NumPy and the exported module, loads
+    the controller and runs every cycle."""
+    data = scratch / "inputs.npz"
+    named = dict(zip(nc.Reference._fields, fields, strict=True))
+    np.savez(data, poses=poses, vel=velocities, **named)
+    script = textwrap.dedent(RSS_SCRIPT.format(out=str(out), data=str(data)))
+    result = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, check=True, cwd=scratch
+    )
+    return float(result.stdout.strip())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--cycles", type=int, default=10_000)
+    parser.add_argument("--warmup", type=int, default=200)
+    parser.add_argument("--controllers", nargs="+", default=list(CONTROLLERS))
+    args = parser.parse_args()
+    load0 = os.getloadavg()[0]
+    fields, poses, velocities = inputs(args.cycles + args.warmup)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        scratch = Path(tmp)
+        for source in args.controllers:
+            out = export_numpy(source, scratch / source.replace("/", "_"))
+            jax_times = time_jax(source, fields, poses, velocities, args.warmup)
+            numpy_times = time_numpy(out, fields, poses, velocities, args.warmup)
+            rss = numpy_process_rss(out, fields, poses, velocities, scratch)
+            rows.append((source, *jax_times, *numpy_times, rss))
+            print(f"{source}: jax {jax_times}, numpy {numpy_times} us, {rss:.0f} MiB", flush=True)
+    import resource
+
+    jax_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print()
+    load1 = os.getloadavg()[0]
+    print(
+        f"{args.cycles} cycles per controller, one robot; jax {jax.__version__}, numpy "
+        f"{np.__version__}, {os.cpu_count()} CPUs, load average {load0:.1f} -> {load1:.1f}"
+    )
+    print()
+    print(
+        "| controller | JAX jitted: median / p99 (us) | JAX CPU median (us) "
+        "| NumPy: median / p99 (us) | NumPy CPU median (us) | NumPy process peak RSS (MiB) |"
+    )
+    print("|---|---:|---:|---:|---:|---:|")
+    for source, jm, jp, jc, nm, np99, ncpu, rss in rows:
+        print(
+            f"| {source} | {jm:.0f} / {jp:.0f} | {jc:.0f} | {nm:.0f} / {np99:.0f} | {ncpu:.0f} "
+            f"| {rss:.0f} |"
+        )
+    print()
+    print(f"peak RSS of this benchmark process (JAX, every controller): {jax_rss:.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,103 @@
+"""The Gymnasium adapters (jaxtrack.gym_env): Gymnasium's env checker, transitions equal
+to the jaxtrack environment's for the same seed and actions, the vector environment's
+NEXT_STEP autoreset, the registered id and rendering. The td3 structure (2 actions, the
+cheapest to compile) on short episodes."""
+
+from __future__ import annotations
+
+import gymnasium
+import jax
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from jaxtrack import gym_env
+from jaxtrack.env import EnvConfig, TrackingEnv
+
+CONFIG = EnvConfig(reference_pool=8, episode_seconds=1.0)  # 10 decisions per episode
+STRUCTURE = "td3"
+NUM_ENVS = 3
+
+
+@pytest.fixture(scope="module")
+def env():
+    return gymnasium.make(
+        gym_env.ENV_ID, structure=STRUCTURE, config=CONFIG, render_mode="rgb_array"
+    )
+
+
+@pytest.fixture(scope="module")
+def reference_env():
+    env = TrackingEnv(CONFIG, STRUCTURE)
+    return env, jax.jit(env.reset), jax.jit(env.step)
+
+
+def _actions(steps, size, seed=0):
+    return np.random.default_rng(seed).uniform(-1, 1, (steps, size)).astype(np.float32)
+
+
+def test_gymnasium_env_checker_passes(env):
+    check_env(env.unwrapped)
+    assert env.observation_space.shape == (13,) and env.action_space.shape == (2,)
+
+
+def test_transitions_equal_the_jaxtrack_environment(env, reference_env):
+    _, reset, step = reference_env
+    obs, _ = env.reset(seed=3)
+    state = reset(jax.random.key(3))
+    np.testing.assert_array_equal(obs, np.asarray(state.obs))
+    for action in _actions(CONFIG.episode_decisions, 2):
+        obs, reward, terminated, truncated, info = env.step(action)
+        state = step(state, action)
+        np.testing.assert_array_equal(obs, np.asarray(state.obs))
+        assert reward == float(state.reward)
+        assert terminated == bool(state.terminated) and truncated == bool(state.truncated)
+        assert info["position_error"] == np.asarray(state.info["position_error"])
+    assert truncated and not terminated  # the time limit, as a truncation
+
+
+def test_the_vector_env_steps_each_robot_and_autoresets_next_step(reference_env):
+    _, reset, step = reference_env
+    envs = gymnasium.make_vec(
+        gym_env.ENV_ID,
+        num_envs=NUM_ENVS,
+        vectorization_mode="vector_entry_point",
+        structure=STRUCTURE,
+        config=CONFIG,
+    )
+    assert envs.metadata["autoreset_mode"] == gymnasium.vector.AutoresetMode.NEXT_STEP
+    obs, _ = envs.reset(seed=5)
+    keys = jax.random.split(jax.random.key(5), NUM_ENVS + 1)[:-1]
+    states = [reset(k) for k in keys]
+    np.testing.assert_allclose(obs, np.stack([s.obs for s in states]), rtol=1e-6, atol=1e-6)
+    actions = _actions(CONFIG.episode_decisions, 2 * NUM_ENVS, seed=1).reshape(-1, NUM_ENVS, 2)
+    for batch in actions:
+        obs, reward, terminated, truncated, _ = envs.step(batch)
+        states = [step(s, a) for s, a in zip(states, batch, strict=True)]
+        np.testing.assert_allclose(obs, np.stack([s.obs for s in states]), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(reward, [s.reward for s in states], rtol=1e-5, atol=1e-5)
+    assert truncated.all() and not terminated.any()
+    last = obs
+    obs, reward, terminated, truncated, _ = envs.step(actions[0])  # the autoreset step
+    assert np.all(reward == 0) and not terminated.any() and not truncated.any()
+    assert np.all(np.isfinite(obs)) and not np.allclose(obs, last)
+    envs.close()
+
+
+def test_render_draws_the_reference_and_the_robot(env):
+    env.reset(seed=0)
+    env.step(np.zeros(2, np.float32))
+    image = env.render()
+    assert image.shape == (gym_env.RENDER_SIZE, gym_env.RENDER_SIZE, 3)
+    assert image.dtype == np.uint8
+    colours = {tuple(c) for c in image.reshape(-1, 3)}
+    assert {(160, 160, 160), (220, 30, 30), (255, 255, 255)} <= colours
+
+
+def test_a_named_reference_and_bad_arguments():
+    named = gym_env.make_tracking_env(STRUCTURE, "circle", CONFIG)
+    assert isinstance(named, gym_env.FixedReferenceEnv)
+    with pytest.raises(ValueError, match="reference must be None, 'circle', 'figure_eight'"):
+        gym_env.make_tracking_env(STRUCTURE, "square", CONFIG)
+    with pytest.raises(ValueError, match="render_mode must be None or 'rgb_array'"):
+        gym_env.TrackingGymEnv(STRUCTURE, config=CONFIG, render_mode="human")

@@ -104,21 +104,45 @@ for k in range(poses.shape[0]):
     ref = jc.Reference(*(f[k] for f in fields))
     u, state = controller.step(state, jc.Measurement(poses[k], velocities[k]), ref)
 assert "jax" not in sys.modules
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+hwm = [line.split()[1] for line in open("/proc/self/status") if line.startswith("VmHWM")]
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, int(hwm[0]) / 1024)
 """
 
 
 def numpy_process_rss(out: Path, fields, poses, velocities, scratch: Path) -> float:
-    """Peak RSS (MiB) of a fresh Python that imports NumPy and the exported module, loads
-    the controller and runs every cycle."""
+    """Peak RSS (MiB, ``getrusage`` ``ru_maxrss``) of a fresh Python that imports NumPy
+    and the exported module, loads the controller and runs every cycle.
+
+    Linux carries ``ru_maxrss`` over ``exec`` from the memory the process had before it,
+    which for a child forked from this benchmark is the benchmark's own (over 1 GB with
+    JAX). So the child is started by a small ``sh`` (``sh -c 'python ...; exit $?'``, not
+    exec-ed), whose own fork is small; ``VmHWM`` of ``/proc/self/status`` (the peak of the
+    process's own memory since its exec) must agree."""
     data = scratch / "inputs.npz"
     named = dict(zip(nc.Reference._fields, fields, strict=True))
     np.savez(data, poses=poses, vel=velocities, **named)
     script = textwrap.dedent(RSS_SCRIPT.format(out=str(out), data=str(data)))
+    (scratch / "rss.py").write_text(script)
+    command = f'"{sys.executable}" rss.py; exit $?'
     result = subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True, check=True, cwd=scratch
+        ["sh", "-c", command], capture_output=True, text=True, check=True, cwd=scratch
     )
-    return float(result.stdout.strip())
+    maxrss, hwm = (float(x) for x in result.stdout.split())
+    if abs(maxrss - hwm) > 0.1 * hwm + 2:
+        print(f"warning: ru_maxrss {maxrss:.0f} MiB but VmHWM {hwm:.0f} MiB", file=sys.stderr)
+    return maxrss
+
+
+def numpy_op_us(repeats: int = 20_000) -> float:
+    """Median cost of one tiny NumPy operation (``a + a``, 3 float32) in us: the unit
+    the NumPy controller's cycle is made of, which a loaded machine inflates."""
+    a = np.ones(3, np.float32)
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter_ns()
+        a + a  # noqa: B018
+        samples.append(time.perf_counter_ns() - t0)
+    return float(np.median(samples)) / 1e3
 
 
 def main() -> None:
@@ -144,9 +168,11 @@ def main() -> None:
     jax_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print()
     load1 = os.getloadavg()[0]
+    op = numpy_op_us()
     print(
         f"{args.cycles} cycles per controller, one robot; jax {jax.__version__}, numpy "
-        f"{np.__version__}, {os.cpu_count()} CPUs, load average {load0:.1f} -> {load1:.1f}"
+        f"{np.__version__}, {os.cpu_count()} CPUs, load average {load0:.1f} -> {load1:.1f}; "
+        f"one tiny NumPy op (a + a, 3 float32, timer included) {op:.2f} us"
     )
     print()
     print(

@@ -149,6 +149,15 @@ STRUCTURE_REQUIRED = {
 # --------------------------------------------------------------------------------------
 
 
+def _stack(*xs):
+    """``np.stack(xs, -1)`` of float32 arrays, the shape of the first (the others
+    broadcast to it), without ``np.stack``'s Python overhead."""
+    out = np.empty(np.shape(xs[0]) + (len(xs),), F32)
+    for i, x in enumerate(xs):
+        out[..., i] = x
+    return out
+
+
 def wrap_angle(a):
     """To (-pi, pi], as ``jaxtrack.robot.wrap_angle``: ``a - 2 pi round(a / 2 pi)``."""
     w = a - 2 * _PI * np.round(a / (2 * _PI))
@@ -159,19 +168,19 @@ def tracking_error(pose, ref):
     """Eq. 5-6: the robot-frame error ``(e1, e2, e3)``, shape ``(..., 3)``."""
     ex, ey = ref.x - pose[..., 0], ref.y - pose[..., 1]
     c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
-    return np.stack([c * ex + s * ey, -s * ex + c * ey, wrap_angle(ref.theta - pose[..., 2])], -1)
+    return _stack(c * ex + s * ey, -s * ex + c * ey, wrap_angle(ref.theta - pose[..., 2]))
 
 
 def error_rates(e, velocity, ref):
     """Eq. 7-9 at body velocity ``(v, w)``."""
     v, w = velocity[..., 0], velocity[..., 1]
     e1, e2, e3 = e[..., 0], e[..., 1], e[..., 2]
-    return np.stack([e2 * w - v + ref.v * np.cos(e3), -e1 * w + ref.v * np.sin(e3), ref.w - w], -1)
+    return _stack(e2 * w - v + ref.v * np.cos(e3), -e1 * w + ref.v * np.sin(e3), ref.w - w)
 
 
 def feed_forward(e, ref):
     """``(v_d cos e3, w_d)``."""
-    return np.stack([ref.v * np.cos(e[..., 2]), np.broadcast_to(ref.w, e.shape[:-1])], -1)
+    return _stack(ref.v * np.cos(e[..., 2]), ref.w)
 
 
 def kanayama_command(g, e, ref):
@@ -179,7 +188,7 @@ def kanayama_command(g, e, ref):
     ff = feed_forward(e, ref)
     v = ff[..., 0] + g["kx"] * e[..., 0]
     w = ff[..., 1] + ref.v * (g["ky"] * e[..., 1] + g["ktheta"] * np.sin(e[..., 2]))
-    return np.stack([v, w], -1)
+    return _stack(v, w)
 
 
 def pd_command(kp, kd, e, rates, ref, ff=None):
@@ -192,7 +201,7 @@ def pd_command(kp, kd, e, rates, ref, ff=None):
         + (kp[..., 1] * e[..., 1] + kp[..., 2] * e[..., 2])
         + (kd[..., 1] * rates[..., 1] + kd[..., 2] * rates[..., 2])
     )
-    return np.stack([v, w], -1)
+    return _stack(v, w)
 
 
 def _clip(x, low, high):
@@ -211,7 +220,7 @@ def smc_command(lam, eta, phi, e, ref, ff=None):
     s2 = (-e1 * w_eq + ref.v * np.sin(e3)) + lam[..., 1] * e2
     v = v_eq + eta[..., 0] * _clip(s1 / phi[..., 0], -1, 1)
     w = w_eq + eta[..., 1] * _clip(s2 / phi[..., 1], -1, 1)
-    return np.stack([v, w], -1)
+    return _stack(v, w)
 
 
 def _locate(axis, x):
@@ -234,8 +243,8 @@ def lqr_command(p, e, ref):
 
 
 def softmax(x):
-    z = np.exp(x - np.max(x, axis=-1, keepdims=True))
-    return z / np.sum(z, axis=-1, keepdims=True)
+    z = np.exp(x - x.max(axis=-1, keepdims=True))
+    return z / z.sum(axis=-1, keepdims=True)
 
 
 # --------------------------------------------------------------------------------------
@@ -282,7 +291,7 @@ def nnfz_step(p, s, x, target):
     offset = x_rule[..., None] - centres
     wbar = softmax(_log_firing(-0.5 * offset**2 * inv_var))  # (..., 2, R)
     f = _combine(theta, phi)
-    y = np.sum(wbar * f, -1)  # (..., 2), eq. 21
+    y = (wbar * f).sum(-1)  # (..., 2), eq. 21
     if not p["adapt"]:
         return y, s
     # Premise gradient of E = 1/2 (target - y)^2 (eq. 23), in closed form.
@@ -290,17 +299,17 @@ def nnfz_step(p, s, x, target):
     g = -(target - y)[..., None] * wbar * (f - y[..., None])
     g = g.reshape(g.shape[:-1] + (n_mfs,) * n_in)
     axes = [tuple(-n_in + a for a in range(n_in) if a != i) for i in range(n_in)]
-    d_log_mu = np.stack([np.sum(g, axis=ax) for ax in axes], -2)
+    d_log_mu = np.stack([g.sum(axis=ax) for ax in axes], -2)
     # Local RLS with forgetting, P_j packed (jaxtrack.controllers.anfis.rls).
     cov = s["covariance"]  # (..., 10, 2, R)
     full = cov[..., _UNPACK, :, :]  # (..., 4, 4, 2, R)
     p_phi = np.einsum("...ijcr,...j->...icr", full, phi)  # (..., 4, 2, R)
     phi_b = phi[..., :, None, None]
     forgetting, p_max = p["forgetting"], p["p_max"]
-    scale = wbar / (forgetting + wbar * np.sum(p_phi * phi_b, -3))
+    scale = wbar / (forgetting + wbar * (p_phi * phi_b).sum(-3))
     error = target[..., None] - f
     theta = theta + (scale * error)[..., None, :, :] * p_phi
-    trace = np.sum(cov[..., _DIAG, :, :], -3) - scale * np.sum(p_phi * p_phi, -3)
+    trace = cov[..., _DIAG, :, :].sum(-3) - scale * (p_phi * p_phi).sum(-3)
     factor = np.minimum(1 / forgetting, 4 * p_max / trace)
     outer = (factor * scale)[..., None, :, :]
     cov = factor[..., None, :, :] * cov - outer * p_phi[..., _PI_, :, :] * p_phi[..., _PJ_, :, :]

@@ -238,13 +238,18 @@ class TrackingVectorEnv(VectorEnv):
 
         def step_all(states, actions, needs_reset, key):
             stepped = jax.vmap(env.step)(states, actions)
-            fresh = jax.vmap(env.reset)(jax.random.split(key, num_envs))
 
-            def pick(a, b):
-                mask = needs_reset.reshape(needs_reset.shape + (1,) * (a.ndim - 1))
-                return jnp.where(mask, a, b)
+            def with_resets(stepped):
+                fresh = jax.vmap(env.reset)(jax.random.split(key, num_envs))
 
-            return jax.tree_util.tree_map(pick, fresh, stepped)
+                def pick(a, b):
+                    mask = needs_reset.reshape(needs_reset.shape + (1,) * (a.ndim - 1))
+                    return jnp.where(mask, a, b)
+
+                return jax.tree_util.tree_map(pick, fresh, stepped)
+
+            # The resets run only in the calls after which some robot's episode ended.
+            return jax.lax.cond(jnp.any(needs_reset), with_resets, lambda s: s, stepped)
 
         self._reset_all = jax.jit(reset_all)
         self._step_all = jax.jit(step_all)

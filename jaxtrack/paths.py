@@ -34,11 +34,17 @@ def check_creatable(path: Path, what: str = "--out ", instead: str = "another --
         ) from None
 
 
-def check_new_directory(target: Path) -> None:
+def check_new_directory(target: Path, overwrite: bool | None = None) -> None:
     """Refuse (one sentence) a model directory that is a file, is not empty or cannot be
-    created (``python -m jaxtrack.export``'s OUT)."""
+    created (``python -m jaxtrack.export``'s OUT). With ``overwrite`` given (the NumPy
+    format, which may replace its files), a non-empty directory is refused only when it is
+    False, and the sentence names ``--overwrite``."""
+    target = Path(target)
     if target.exists() and not target.is_dir():
         raise ValueError(f"{target} is a file; choose a new directory for the model.")
     if target.is_dir() and any(target.iterdir()):
-        raise ValueError(f"{target} is not empty; choose a new directory for the model.")
+        if overwrite is None:
+            raise ValueError(f"{target} is not empty; choose a new directory for the model.")
+        if not overwrite:
+            raise ValueError(f"{target} exists and is not empty; pass --overwrite to replace it.")
     check_creatable(target, what="", instead="another directory")

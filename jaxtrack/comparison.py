@@ -85,15 +85,21 @@ def ratio_of_means(
     return out
 
 
-#: Words of :func:`verdict`, by where a ratio's interval lies relative to 1.
-VERDICTS = ("better than", "no different from", "worse than")
+#: Words of :func:`verdict`, by where a ratio's interval lies relative to 1; the last for a
+#: cell without an interval (fewer than two robots kept by both controllers).
+VERDICTS = ("better than", "no different from", "worse than", "not comparable with")
 #: The same verdicts in one or two words, for table cells.
-SHORT_VERDICTS = dict(zip(VERDICTS, ("better", "no different", "worse"), strict=True))
+SHORT_VERDICTS = dict(
+    zip(VERDICTS, ("better", "no different", "worse", "not comparable"), strict=True)
+)
 
 
 def verdict_of(entry: dict[str, float]) -> str:
     """One of :data:`VERDICTS` for a :func:`ratio_of_means` of an error (lower is better):
-    better when the whole interval is below 1, worse when it is above, else no different."""
+    better when the whole interval is below 1, worse when it is above, not comparable
+    without an interval, else no different."""
+    if not (math.isfinite(entry["low"]) and math.isfinite(entry["high"])):
+        return VERDICTS[3]
     if entry["high"] < 1.0:
         return VERDICTS[0]
     if entry["low"] > 1.0:
@@ -118,20 +124,25 @@ def verdict(name: str, cells: Sequence[tuple[str, str, dict[str, float]]]) -> st
 
     ``cells`` holds ``(cell label, best baseline, ratio_of_means entry)`` per cell; the
     sentence counts the cells where ``name`` is better, no different or worse (95 %
-    interval of the ratio of mean RMSE below, across or above 1) and gives each ratio."""
+    interval of the ratio of mean RMSE below, across or above 1) and gives each ratio, with
+    the robots left out because either controller lost them."""
     if not cells:
         return f"{name}: no cell to compare."
     words = [verdict_of(entry) for _, _, entry in cells]
-    parts = [f"{label} {interval_text(entry)} vs {against}" for label, against, entry in cells]
+    parts = []
+    for label, against, entry in cells:
+        lost = entry["robots"] - entry["n"]
+        note = f" ({lost} of {entry['robots']} robots lost by either)" if lost else ""
+        parts.append(f"{label} {interval_text(entry)} vs {against}{note}")
     n = len(cells)
     if len(set(words)) == 1:
         where = f"in all {n} cells" if n > 1 else "in its cell"
-        lead = f"{words[0]} the best fixed-gain baseline {where}"
+        lead = f"{words[0]} the best baseline {where}"
     else:
         tally = ", ".join(
             f"{SHORT_VERDICTS[w]} in {words.count(w)}" for w in VERDICTS if w in words
         )
-        lead = f"mixed against the best fixed-gain baseline, {tally} of {n} cells"
+        lead = f"mixed against the best baseline, {tally} of {n} cells"
     return (
         f"Verdict: {name} is {lead} (ratio of mean RMSE with its 95 % CI; below 1 means a "
         "lower error than the baseline): " + "; ".join(parts) + "."
@@ -140,7 +151,7 @@ def verdict(name: str, cells: Sequence[tuple[str, str, dict[str, float]]]) -> st
 
 def sweep_verdict(result: Any, name: str, pool: Sequence[str]) -> str:
     """:func:`verdict` of controller ``name`` of a sweep against the best of ``pool`` (the
-    fixed-gain controllers of the sweep, by lowest mean RMSE) in every cell."""
+    registry controllers of the sweep, by lowest mean RMSE) in every cell."""
     cells = cells_by_key(result)
     out = []
     for reference in result.config["references"]:

@@ -43,6 +43,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 
 from jaxtrack import references as refs
 from jaxtrack.env import EnvConfig, EnvState, TrackingEnv
+from jaxtrack.seeds import is_int_seed, seed_key
 
 ENV_ID = "jaxtrack/Tracking-v0"
 RENDER_SIZE = 256
@@ -136,7 +137,7 @@ class TrackingGymEnv(gymnasium.Env):
         super().reset(seed=seed)
         if seed is None:
             seed = int(self.np_random.integers(0, 2**31 - 1))
-        self.state = self._reset(jax.random.key(seed))
+        self.state = self._reset(seed_key(seed, "seed"))
         self._trail = [np.asarray(self.state.robot.plant.pose[:2])]
         self._ref_path = None
         return np.asarray(self.state.obs), _info(self.state)
@@ -261,9 +262,9 @@ class TrackingVectorEnv(VectorEnv):
         super().reset(seed=seed)
         if seed is None:
             seed = int(self.np_random.integers(0, 2**31 - 1))
-        elif not isinstance(seed, int):
+        elif not is_int_seed(seed):
             raise ValueError("seed must be an integer (one seed for all sub-environments).")
-        keys = jax.random.split(jax.random.key(seed), self.num_envs + 1)
+        keys = jax.random.split(seed_key(seed, "seed"), self.num_envs + 1)
         self._key = keys[-1]
         self.states = self._reset_all(keys[:-1])
         self._needs_reset = np.zeros(self.num_envs, bool)

@@ -8,13 +8,19 @@ import tempfile
 from pathlib import Path
 
 
+def first_existing(path: Path) -> Path:
+    """``path`` or its nearest ancestor that exists (the file system root at the latest)."""
+    path = Path(path)
+    return next(p for p in (path, *path.absolute().parents) if p.exists())
+
+
 def check_creatable(path: Path, what: str = "--out ", instead: str = "another --out") -> None:
     """Refuse (``ValueError``, one sentence naming the path) a directory that cannot be
     created or written: a file on the way, a directory without write permission, a
     read-only file system. Asks the system (``os.access``) and then tries, with a probe
     directory in the deepest existing directory that is removed again, so nothing is left
     behind. ``what`` and ``instead`` word the sentence for the caller's option."""
-    existing = next(p for p in (path, *path.absolute().parents) if p.exists())
+    existing = first_existing(path)
     if not existing.is_dir():
         raise ValueError(
             f"cannot create {what}{path}: {existing} is a file, not a directory; choose {instead}."

@@ -573,9 +573,11 @@ def _check_sampled_finite(s: ReferenceSample, times: Array) -> None:
         return
     i = int(np.argmax(~finite.all(axis=0)))
     j = int(np.argmax(~finite[:, i]))
+    stopped = _SAMPLED[j] != "x" and _SAMPLED[j] != "y" and np.isfinite(values[:2, i]).all()
+    hint = " (its heading and rates are undefined where its speed is 0)" if stopped else ""
     raise ValueError(
         f"check_feasibility: the reference is not finite; its {_SAMPLED[j]} is "
-        f"{values[j, i]} at t = {float(times[i]):g} s."
+        f"{values[j, i]} at t = {float(times[i]):g} s{hint}."
     )
 
 

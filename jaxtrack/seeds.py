@@ -9,9 +9,10 @@ positive one, so it would silently alias another seed's draws; so is one above
 from __future__ import annotations
 
 import numbers
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import jax
+if TYPE_CHECKING:
+    import jax
 
 #: Largest integer seed (the 32-bit seeds that jax.random.key maps one to one).
 MAX_SEED = 2**32 - 1
@@ -32,4 +33,8 @@ def check_seed(value: Any, name: str = "seed") -> int:
 
 def seed_key(value: Any, name: str = "seed") -> jax.Array:
     """``jax.random.key(value)`` for a seed that :func:`check_seed` accepts."""
+    # imported here: evaluate.py checks --seed before it chooses the XLA device count,
+    # which must happen before jax is first imported
+    import jax
+
     return jax.random.key(check_seed(value, name))

@@ -816,9 +816,15 @@ def comparison_table(rows: list[dict], name: str) -> str:
 
 
 def new_file_mode() -> int:
-    """The mode ``open(path, "w")`` gives a new file: 0o666 less the process's umask."""
-    umask = os.umask(0o022)  # reading the umask means setting it; put it back at once
-    os.umask(umask)
+    """The mode ``open(path, "w")`` gives a new file: 0o666 less the process's umask (read
+    from /proc on Linux; elsewhere by setting it, strictly, and putting it back at once)."""
+    try:
+        with open("/proc/self/status") as status:
+            line = next(x for x in status if x.startswith("Umask:"))
+        umask = int(line.split()[1], 8)
+    except (OSError, StopIteration, ValueError, IndexError):
+        umask = os.umask(0o777)
+        os.umask(umask)
     return 0o666 & ~umask
 
 

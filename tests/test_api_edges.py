@@ -254,8 +254,25 @@ def test_a_gain_above_its_documented_range_is_refused(build, message):
 
 
 def test_the_paper_and_tuned_gains_lie_inside_the_ranges():
+    """The paper's SMC gains, every corner of the tuning grids and the widest gains the
+    hybrid's actions can decode to are admissible (the ranges refuse none of them)."""
+    from jaxtrack import tuning
+    from jaxtrack.controllers import hybrid_fixed
+    from jaxtrack.controllers.structures import hybrid_ranges, split_gains
+
     assert jt.controllers.smc(literal=True).params.eta.tolist() == [10.0, 15.0]
     assert float(jt.controllers.kanayama(kx=2000.0).params.kx) == 2000.0
+    for name, grid in tuning.GRIDS.items():
+        for pick in (max, min):
+            gains = {}
+            for arg, components in grid.items():
+                values = tuple(pick(c) for c in components)
+                gains[arg] = values[0] if len(values) == 1 else values
+            tuning.BUILDERS[name](**gains)  # raises if a corner is out of range
+    ranges = hybrid_ranges(hybrid_fixed().params.gains)
+    for edge in (ranges.low, ranges.high):
+        g = split_gains(edge)
+        hybrid_fixed(kp=g.kp, kd=g.kd, lam=g.lam, eta=g.eta, logits=g.logits)
 
 
 @pytest.mark.parametrize("run_dir", [None, 3, ["runs/a"]], ids=["none", "an-int", "a-list"])

@@ -237,3 +237,19 @@ def test_unknown_flag_is_rejected_by_the_parser():
         timeout=120,
     )
     assert proc.returncode != 0 and "Traceback" not in proc.stderr
+
+
+def test_importing_evaluate_py_leaves_jax_unimported() -> None:
+    """evaluate.py chooses the XLA device count (one per core) before jax is imported, so
+    its module-level imports must not import jax (docs/DESIGN.md, "Scale")."""
+    code = "import sys, evaluate; print('jax' in sys.modules)"
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+    assert out.stdout.strip() == "False"

@@ -116,17 +116,26 @@ def test_the_verdict_follows_the_interval() -> None:
         return {"ratio": (low + high) / 2, "low": low, "high": high, "n": 8, "robots": 8}
 
     better, same, worse = entry(0.90, 0.98), entry(0.97, 1.02), entry(1.01, 1.2)
-    assert [comparison.verdict_of(e) for e in (better, same, worse)] == list(comparison.VERDICTS)
+    assert [comparison.verdict_of(e) for e in (better, same, worse)] == list(
+        comparison.VERDICTS[:3]
+    )
     one = comparison.verdict("hybrid", [("circle/nominal", "smc", same)])
-    assert one.startswith("Verdict: hybrid is no different from the best fixed-gain baseline")
+    assert one.startswith("Verdict: hybrid is no different from the best baseline in its cell")
     assert "circle/nominal 0.995 [0.970, 1.020] vs smc" in one
     mixed = comparison.verdict(
         "hybrid", [("a", "smc", better), ("b", "lqr", worse), ("c", "smc", worse)]
     )
-    assert "mixed against the best fixed-gain baseline, better in 1, worse in 2 of 3 cells" in mixed
+    assert "mixed against the best baseline, better in 1, worse in 2 of 3 cells" in mixed
     assert comparison.verdict("x", [("a", "smc", worse)] * 2).startswith(
-        "Verdict: x is worse than the best fixed-gain baseline in all 2 cells"
+        "Verdict: x is worse than the best baseline in all 2 cells"
     )
+    # no interval (fewer than two robots kept by both): not comparable, and the lost robots
+    # are said
+    lost = {"ratio": 1.2, "low": math.nan, "high": math.nan, "n": 1, "robots": 8}
+    assert comparison.verdict_of(lost) == "not comparable with"
+    text = comparison.verdict("x", [("a", "smc", better), ("b", "smc", lost)])
+    assert "better in 1, not comparable in 1 of 2 cells" in text
+    assert "b 1.200 vs smc (7 of 8 robots lost by either)" in text
 
 
 def test_best_baseline_is_the_lowest_mean_the_ratio_of_means_uses() -> None:

@@ -319,4 +319,4 @@ def test_launcher_refuses_more_processes_than_the_machine_holds(capsys, monkeypa
         launch.check_capacity(40, 1, cores=64, memory=10 * 2**30)
     launch.check_capacity(2, 1, cores=2, memory=4 * 2**30)  # accepted
     launch.check_capacity(3, 2, cores=2, memory=4 * 2**30)  # the launcher test's 3 x 2
-    launch.check_capacity(2, 1)  # and on this machine
+    launch.check_capacity(2, 1, memory=2 * 2**30)  # this machine's cores (cpu_count is 2)

@@ -60,9 +60,13 @@ def test_hybrid_fixed_is_registered_and_validates():
     assert hybrid_fixed().name == "hybrid-fixed"
     with pytest.raises(ValueError, match="hybrid-fixed: kp must be 3 numbers"):
         hybrid_fixed(kp=(1.0, -2.0, 1.0))
-    with pytest.raises(ValueError, match="logits must have 3 values"):
+    with pytest.raises(
+        ValueError, match=r"^hybrid-fixed: logits must be 3 finite numbers, got \(0"
+    ):
         hybrid_fixed(logits=(0.0, 1.0))
-    with pytest.raises(ValueError, match="logits must be finite"):
+    with pytest.raises(
+        ValueError, match=r"^hybrid-fixed: logits must be 3 finite .*got \[0.0, inf"
+    ):
         hybrid_fixed(logits=(0.0, float("inf"), 0.0))
 
 

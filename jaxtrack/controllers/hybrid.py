@@ -126,12 +126,10 @@ def hybrid_gains(
         raise ValueError(
             f"hybrid-fixed: logits must be 3 finite numbers, got {logits!r}."
         ) from None
-    if logit_array.shape != (3,):
-        raise ValueError(f"logits must have 3 values, got shape {tuple(logit_array.shape)}.")
-    if not isinstance(logit_array, jax.core.Tracer) and not bool(
-        jnp.all(jnp.isfinite(logit_array))
-    ):
-        raise ValueError(f"logits must be finite, got {[float(x) for x in logit_array]}.")
+    finite = isinstance(logit_array, jax.core.Tracer) or bool(jnp.all(jnp.isfinite(logit_array)))
+    if logit_array.shape != (3,) or not finite:
+        shown = logits if logit_array.shape != (3,) else [float(x) for x in logit_array]
+        raise ValueError(f"hybrid-fixed: logits must be 3 finite numbers, got {shown!r}.")
     return HybridGains(
         kp=pd_gain("kp", kp, controller="hybrid-fixed"),
         kd=pd_gain("kd", kd, controller="hybrid-fixed"),

@@ -28,6 +28,7 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
+from jaxtrack.paths import first_existing
 from jaxtrack.rl.buffer import BufferState, Transition, buffer_add, buffer_init, buffer_sample
 from jaxtrack.rl.checkpoint import Checkpointer
 from jaxtrack.rl.config import TD3Config
@@ -452,8 +453,8 @@ def check_run_dir(run_dir: Any) -> None:
     if not isinstance(run_dir, str | os.PathLike):
         raise ValueError(f"run_dir must be a path to a directory, got {type(run_dir).__name__}.")
     run = Path(run_dir)
-    existing = next((p for p in (run, *run.parents) if p.exists()), None)
-    if existing is not None and not existing.is_dir():
+    existing = first_existing(run)
+    if not existing.is_dir():
         where = "" if existing == run else f" (its parent {existing} is a file)"
         raise ValueError(f"run_dir {run} is a file, not a directory{where}.")
 

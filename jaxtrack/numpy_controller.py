@@ -80,6 +80,17 @@ class Reference(NamedTuple):
     dw: Any
 
 
+#: The adapting NNFZ's arrays (its premises, consequents, RLS settings and scales).
+NNFZ_ARRAYS = (
+    "nnfz_centres",
+    "nnfz_log_widths",
+    "nnfz_consequents",
+    "nnfz_inputs",
+    "nnfz_scalars",
+    "nnfz_input_scales",
+    "nnfz_output_scales",
+    "nnfz_adapt",
+)
 #: Arrays every file of each kind must hold (besides ``format_version`` and ``kind``).
 REQUIRED = {
     "kanayama": ("kx", "ky", "ktheta"),
@@ -87,14 +98,7 @@ REQUIRED = {
     "smc": ("lam", "eta", "phi"),
     "lqr": ("lqr_table", "lqr_v_axis", "lqr_w_axis", "lqr_v_floor"),
     "nnfz": (
-        "nnfz_centres",
-        "nnfz_log_widths",
-        "nnfz_consequents",
-        "nnfz_inputs",
-        "nnfz_scalars",
-        "nnfz_input_scales",
-        "nnfz_output_scales",
-        "nnfz_adapt",
+        *NNFZ_ARRAYS,
         "lam",
         "eta",
         "phi",
@@ -102,14 +106,7 @@ REQUIRED = {
     "hybrid-fixed": (
         "hybrid_gains",
         "phi",
-        "nnfz_centres",
-        "nnfz_log_widths",
-        "nnfz_consequents",
-        "nnfz_inputs",
-        "nnfz_scalars",
-        "nnfz_input_scales",
-        "nnfz_output_scales",
-        "nnfz_adapt",
+        *NNFZ_ARRAYS,
     ),
 }
 #: A trained run: the actor, the held decision and one structure's arrays.
@@ -130,14 +127,7 @@ STRUCTURE_REQUIRED = {
         "ranges_high",
         "ranges_log",
         "phi",
-        "nnfz_centres",
-        "nnfz_log_widths",
-        "nnfz_consequents",
-        "nnfz_inputs",
-        "nnfz_scalars",
-        "nnfz_input_scales",
-        "nnfz_output_scales",
-        "nnfz_adapt",
+        *NNFZ_ARRAYS,
     ),
     "td3": ("limits",),
     "lqr-rl": ("bound", "lqr_table", "lqr_v_axis", "lqr_w_axis", "lqr_v_floor"),

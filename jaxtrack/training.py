@@ -50,6 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxtrack import comparison
 from jaxtrack.env import EnvConfig, TrackingEnv
 from jaxtrack.evaluation import strict_json
 from jaxtrack.paths import check_creatable, check_new_directory
@@ -710,7 +711,6 @@ def compare_all(
     """:func:`compare` for several trained controllers (name -> controller) in one sweep:
     the baselines are simulated once, on the same draws as every trained one, on ``robot``
     (default Table 1's)."""
-    from jaxtrack.comparison import best_baseline, paired_ratio, per_robot, ratio_of_means, summary
     from jaxtrack.controllers import REGISTRY
     from jaxtrack.evaluation import sweep
 
@@ -735,21 +735,23 @@ def compare_all(
         rows = out.setdefault(name, [])
         for reference in COMPARISON_REFERENCES:
             for scenario in COMPARISON_SCENARIOS:
-                ours = per_robot(cells[(name, reference, scenario)])
+                ours = comparison.per_robot(cells[(name, reference, scenario)])
                 row: dict[str, Any] = {
                     "reference": reference,
                     "scenario": scenario,
-                    "rmse": {name: summary(ours)},
+                    "rmse": {name: comparison.summary(ours)},
                     "ratio": {},
                 }
-                theirs = {b: per_robot(cells[(b, reference, scenario)]) for b in baselines}
+                theirs = {
+                    b: comparison.per_robot(cells[(b, reference, scenario)]) for b in baselines
+                }
                 row["ratio_of_means"] = {}
                 for b in baselines:
-                    row["rmse"][b] = summary(theirs[b])
-                    row["ratio"][b] = paired_ratio(ours, theirs[b])
-                    row["ratio_of_means"][b] = ratio_of_means(ours, theirs[b])
+                    row["rmse"][b] = comparison.summary(theirs[b])
+                    row["ratio"][b] = comparison.paired_ratio(ours, theirs[b])
+                    row["ratio_of_means"][b] = comparison.ratio_of_means(ours, theirs[b])
                 # the lowest mean RMSE: the statistic of the verdict's ratio of means
-                row["best_baseline"] = best_baseline(theirs, baselines)
+                row["best_baseline"] = comparison.best_baseline(theirs, baselines)
                 rows.append(row)
     return out
 
@@ -757,7 +759,6 @@ def compare_all(
 def comparison_verdict(rows: list[dict], name: str) -> str:
     """One sentence: ``name`` against the best baseline of each cell of :func:`compare`'s
     rows, by the ratio of mean RMSE and its 95 % CI (:func:`jaxtrack.comparison.verdict`)."""
-    from jaxtrack.comparison import verdict
 
     cells = [
         (
@@ -768,7 +769,7 @@ def comparison_verdict(rows: list[dict], name: str) -> str:
         for r in rows
         if r.get("best_baseline") is not None
     ]
-    return verdict(name, cells)
+    return comparison.verdict(name, cells)
 
 
 def comparison_table(rows: list[dict], name: str) -> str:
@@ -776,7 +777,6 @@ def comparison_table(rows: list[dict], name: str) -> str:
     best baseline of the cell (lowest mean RMSE), their ratio of mean RMSE with its 95 % CI
     (the verdict's statistic) and, beside it, the mean per-robot ratio. Every baseline's
     numbers are in ``summary.json``."""
-    from jaxtrack.comparison import SHORT_VERDICTS, interval_text, ratio_text, verdict_of
 
     if not rows:
         return ""
@@ -802,9 +802,9 @@ def comparison_table(rows: list[dict], name: str) -> str:
             entry = r["ratio_of_means"][best]
             cells += [
                 f"{mm(r['rmse'][best])} ({best})",
-                interval_text(entry),
-                ratio_text(r["ratio"][best]),
-                SHORT_VERDICTS[verdict_of(entry)],
+                comparison.interval_text(entry),
+                comparison.ratio_text(r["ratio"][best]),
+                comparison.SHORT_VERDICTS[comparison.verdict_of(entry)],
             ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -14,10 +14,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import jaxtrack
-
-PACKAGE = Path(jaxtrack.__file__).resolve()
-
 
 def test_a_folder_named_jaxtrack_beside_a_script_does_not_shadow_the_package(tmp_path) -> None:
     (tmp_path / "jaxtrack").mkdir()  # the clone's folder, as seen from its parent
@@ -36,4 +32,8 @@ def test_a_folder_named_jaxtrack_beside_a_script_does_not_shadow_the_package(tmp
         timeout=60,
         check=True,
     )
-    assert out.stdout.strip() == str(PACKAGE)
+    # the installed package (this checkout's with the README's editable install; a namespace
+    # package has no origin and prints None)
+    origin = out.stdout.strip()
+    assert origin.endswith(str(Path("jaxtrack") / "__init__.py")), origin
+    assert Path(origin).parent != tmp_path / "jaxtrack"

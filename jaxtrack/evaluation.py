@@ -26,6 +26,7 @@ import numpy as np
 
 from jaxtrack import disturbances as dist
 from jaxtrack import metrics
+from jaxtrack.checks import positive_int, positive_seconds
 from jaxtrack.controllers import REGISTRY, registry
 from jaxtrack.controllers.base import Controller
 from jaxtrack.distributed import gather
@@ -45,8 +46,6 @@ from jaxtrack.rollout import (
     MEMORY_BUDGET_GB,
     check_memory,
     memory_estimate,
-    positive_int,
-    positive_seconds,
     random_offsets,
     resolve_scenario,
     run_batch,

@@ -40,6 +40,7 @@ from flax import struct
 
 from jaxtrack import disturbances as dist
 from jaxtrack import metrics as metrics_lib
+from jaxtrack.checks import positive_int, positive_seconds
 from jaxtrack.controllers.base import Controller
 from jaxtrack.references import Reference, ReferenceSample, sample
 from jaxtrack.robot import (
@@ -564,24 +565,6 @@ class Prepared:
     plant: str = struct.field(pytree_node=False)
     batched: tuple = struct.field(pytree_node=False)
     robots: int = struct.field(pytree_node=False)
-
-
-def positive_int(value: Any, name: str) -> int:
-    """A positive integer (Python or NumPy), or one sentence."""
-    if isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= 1:
-        return int(value)
-    raise ValueError(f"{name} must be a positive integer, got {value!r}.")
-
-
-def positive_seconds(value: Any, name: str) -> float:
-    """A positive finite number of seconds (Python, NumPy or a 0-d array), or one sentence."""
-    real = isinstance(value, numbers.Real) and not isinstance(value, bool)
-    scalar = getattr(value, "shape", None) == () and jnp.issubdtype(
-        getattr(value, "dtype", np.dtype(object)), jnp.floating
-    )
-    if (real or scalar) and math.isfinite(float(value)) and float(value) > 0:
-        return float(value)
-    raise ValueError(f"{name} must be a positive number of seconds, got {value!r}.")
 
 
 def as_key(key: Any) -> Array:

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jaxtrack.checks import number_in_range, positive_int
 from jaxtrack.controllers.anfis.layers import anfis_forward
 from jaxtrack.controllers.anfis.offline import jang_hybrid_learning, teacher_data, teacher_target
 from jaxtrack.controllers.anfis.online import NNFZState, adapt_step
@@ -39,7 +40,6 @@ from jaxtrack.controllers.anfis.structure import (
     RLS_FORMS,
     Premise,
     RuleBase,
-    _check_number,
     init_premise,
     rule_base,
 )
@@ -180,13 +180,25 @@ def nnfz(
     structure = rule_base(rules, n_mfs)
     if rls not in RLS_FORMS:
         raise ValueError(f"rls must be 'local' or 'global', got {rls!r}.")
-    forgetting = _check_number("forgetting", forgetting, 0.0, 1.0, True, "in (0, 1]")
-    eta0 = _check_number("eta0", eta0, 0.0, math.inf, False, "a finite learning rate >= 0")
-    beta = _check_number("beta", beta, 0.0, math.inf, False, "a finite decay factor >= 0")
-    p0 = _check_number("p0", p0, 0.0, math.inf, True, "a positive finite covariance")
-    p_max = _check_number("p_max", p_max, p0, math.inf, False, f"finite and >= p0 = {p0}")
+    forgetting = number_in_range(
+        forgetting, "forgetting", 0.0, 1.0, low_open=True, allowed="in (0, 1]"
+    )
+    eta0 = number_in_range(
+        eta0, "eta0", 0.0, math.inf, low_open=False, allowed="a finite learning rate >= 0"
+    )
+    beta = number_in_range(
+        beta, "beta", 0.0, math.inf, low_open=False, allowed="a finite decay factor >= 0"
+    )
+    p0 = number_in_range(
+        p0, "p0", 0.0, math.inf, low_open=True, allowed="a positive finite covariance"
+    )
+    p_max = number_in_range(
+        p_max, "p_max", p0, math.inf, low_open=False, allowed=f"finite and >= p0 = {p0}"
+    )
     if width is not None:
-        width = _check_number("width", width, 0.0, math.inf, True, "a positive finite number")
+        width = number_in_range(
+            width, "width", 0.0, math.inf, low_open=True, allowed="a positive finite number"
+        )
     for name, scales, size in (
         ("input_scales", input_scales, 3),
         ("output_scales", output_scales, 2),
@@ -194,9 +206,7 @@ def nnfz(
         values = np.asarray(scales, np.float64)
         if values.shape != (size,) or not (np.all(np.isfinite(values)) and np.all(values > 0)):
             raise ValueError(f"{name} must be {size} positive finite numbers, got {scales!r}.")
-    for name, value in (("epochs", epochs), ("samples", samples)):
-        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+    epochs, samples = positive_int(epochs, "epochs"), positive_int(samples, "samples")
     n_consequents = 4 * structure.n_rules
     if pretrain and samples < 4 * n_consequents:
         raise ValueError(

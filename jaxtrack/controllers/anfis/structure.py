@@ -26,6 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jaxtrack.checks import number_in_range
+
 Array = jax.Array
 
 #: Number of ANFIS inputs (e1, e2, e3) and output channels (v, w).
@@ -91,17 +93,6 @@ def rule_base(rules: str | Sequence[Sequence[int]] = "channel", n_mfs: int = 5) 
     return RuleBase(inputs=inputs, n_mfs=int(n_mfs))
 
 
-def _check_number(name: str, value: Any, low: float, high: float, low_open: bool, allowed: str):
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be {allowed}, got {value!r}.") from None
-    bad = not math.isfinite(x) or x > high or x < low or (low_open and x == low)
-    if bad:
-        raise ValueError(f"{name} must be {allowed}, got {value!r}.")
-    return x
-
-
 @struct.dataclass
 class Premise:
     """Centres and log-widths of the Gaussian MFs, shape ``(channels, n_in, n_mfs)``."""
@@ -124,7 +115,9 @@ def init_premise(
     spacing = 2.0 / (rules.n_mfs - 1)
     if width is None:
         width = spacing / 2
-    width = _check_number("width", width, 0.0, math.inf, True, "a positive finite number")
+    width = number_in_range(
+        width, "width", 0.0, math.inf, low_open=True, allowed="a positive finite number"
+    )
     if centres is None:
         centres = np.broadcast_to(np.linspace(-1.0, 1.0, rules.n_mfs), shape)
     if widths is None:

@@ -194,15 +194,16 @@ def is_run(name: str) -> bool:
 
 
 def build_controllers(names: list[str], gains: dict[str, dict]):
-    from jaxtrack.controllers import REGISTRY, trained
+    from jaxtrack.controllers import REGISTRY
     from jaxtrack.robot import RobotParams
+    from jaxtrack.runs import load_controller
 
     built = {}
     for name in names:
         if is_run(name):
             if name in gains:
                 raise ValueError(f"{name} is a trained run; its gains cannot be overridden.")
-            built[name] = trained(name, RobotParams())  # the robot the sweep simulates
+            built[name] = load_controller(name, RobotParams())  # the robot the sweep simulates
             continue
         try:
             built[name] = REGISTRY[name](**gains.get(name, {}))
@@ -339,7 +340,7 @@ def report_figures(path: Path) -> Path:
 def paper_names(controllers: list[str]) -> dict[str, str]:
     """The paper's row name of each controller: a run's by its policy structure."""
     from jaxtrack.evaluation import PAPER_NAMES
-    from jaxtrack.training import RUN_FILE
+    from jaxtrack.runs import RUN_FILE
 
     names = {}
     for c in controllers:

@@ -18,7 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from jaxtrack.metrics import mean_ci, student_t_quantile
+from jaxtrack.controllers import REGISTRY
+from jaxtrack.evaluation import sweep
+from jaxtrack.metrics import METRICS, mean_ci, student_t_quantile
+from jaxtrack.robot import RobotParams
 
 #: ``--baseline`` value that compares each controller with the best OTHER controller of
 #: every cell (lowest mean RMSE over the robots none of them lost).
@@ -312,8 +315,6 @@ def ratio_tables(
     [95 % CI]) of each controller against ``baseline`` (``pool`` as in :func:`ratio_rows`)
     by scenario; and, when the sweep has ``smc``, the paper's improvement over SMC
     (percent, of the mean RMSE)."""
-    from jaxtrack.metrics import METRICS
-
     by_metric = {
         m: ratio_rows(result, baseline, pool, m) for m in dict.fromkeys((*metrics, "rmse"))
     }
@@ -351,4 +352,132 @@ def ratio_tables(
                     + " |"
                 )
             lines.append("")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------
+# A trained controller against the tuned baselines (train.py's final comparison)
+# --------------------------------------------------------------------------------------
+
+#: Cells of the final comparison: (reference, scenario), feasible variant (evaluate.py).
+COMPARISON_REFERENCES = ("circle", "figure_eight")
+COMPARISON_SCENARIOS = ("nominal", "noise")
+
+
+def compare(
+    trained: Any,
+    baselines: Sequence[str],
+    robots: int = 256,
+    duration: float = 60.0,
+    seed: int = 0,
+    name: str = "trained",
+) -> list[dict]:
+    """Per cell: RMSE of ``trained`` and of each baseline, and the paired per-robot ratio
+    RMSE(trained) / RMSE(baseline) (mean and 95 % CI over robots), on the feasible
+    circle and figure-eight, nominal and noise, with evaluate.py's draws."""
+    return compare_all({name: trained}, baselines, robots, duration, seed)[name]
+
+
+def compare_all(
+    trained: dict[str, Any],
+    baselines: Sequence[str],
+    robots: int = 256,
+    duration: float = 60.0,
+    seed: int = 0,
+    robot: RobotParams | None = None,
+) -> dict[str, list[dict]]:
+    """:func:`compare` for several trained controllers (name -> controller) in one sweep:
+    the baselines are simulated once, on the same draws as every trained one, on ``robot``
+    (default Table 1's)."""
+    clash = sorted(set(trained) & set(baselines))
+    if clash:
+        raise ValueError(f"trained controllers may not be named like a baseline: {clash}.")
+    controllers = {**trained, **{b: REGISTRY[b]() for b in baselines}}
+    result = sweep(
+        controllers,
+        references=COMPARISON_REFERENCES,
+        variants=("feasible",),
+        scenarios=COMPARISON_SCENARIOS,
+        robots=robots,
+        duration=duration,
+        seed=seed,
+        robot=robot,
+    )
+
+    cells = {(c.controller, c.reference, c.scenario): c for c in result.cells}
+    out: dict[str, list[dict]] = {}
+    for name in trained:
+        rows = out.setdefault(name, [])
+        for reference in COMPARISON_REFERENCES:
+            for scenario in COMPARISON_SCENARIOS:
+                ours = per_robot(cells[(name, reference, scenario)])
+                row: dict[str, Any] = {
+                    "reference": reference,
+                    "scenario": scenario,
+                    "rmse": {name: summary(ours)},
+                    "ratio": {},
+                }
+                theirs = {b: per_robot(cells[(b, reference, scenario)]) for b in baselines}
+                row["ratio_of_means"] = {}
+                for b in baselines:
+                    row["rmse"][b] = summary(theirs[b])
+                    row["ratio"][b] = paired_ratio(ours, theirs[b])
+                    row["ratio_of_means"][b] = ratio_of_means(ours, theirs[b])
+                # the lowest mean RMSE: the statistic of the verdict's ratio of means
+                row["best_baseline"] = best_baseline(theirs, baselines)
+                rows.append(row)
+    return out
+
+
+def run_verdict(rows: list[dict], name: str) -> str:
+    """One sentence: ``name`` against the best baseline of each cell of :func:`compare`'s
+    rows, by the ratio of mean RMSE and its 95 % CI (:func:`jaxtrack.verdict`)."""
+
+    cells = [
+        (
+            f"{r['reference']}/{r['scenario']}",
+            r["best_baseline"],
+            r["ratio_of_means"][r["best_baseline"]],
+        )
+        for r in rows
+        if r.get("best_baseline") is not None
+    ]
+    return verdict(name, cells)
+
+
+def run_table(rows: list[dict], name: str) -> str:
+    """The comparison as Markdown, one row per cell: the RMSE (mm) of ``name`` and of the
+    best baseline of the cell (lowest mean RMSE), their ratio of mean RMSE with its 95 % CI
+    (the verdict's statistic) and, beside it, the mean per-robot ratio. Every baseline's
+    numbers are in ``summary.json``."""
+
+    if not rows:
+        return ""
+    head = [
+        "cell",
+        f"{name} RMSE (mm)",
+        "best baseline RMSE (mm)",
+        "ratio of mean RMSE [95 % CI]",
+        "mean per-robot ratio [95 % CI]",
+        "verdict",
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+
+    def mm(e: dict) -> str:
+        return "n/a" if not math.isfinite(e["mean"]) else f"{1000 * e['mean']:.2f}"
+
+    for r in rows:
+        best = r.get("best_baseline")
+        cells = [f"{r['reference']} / {r['scenario']}", mm(r["rmse"][name])]
+        if best is None:
+            cells += ["n/a"] * 4
+        else:
+            entry = r["ratio_of_means"][best]
+            cells += [
+                f"{mm(r['rmse'][best])} ({best})",
+                interval_text(entry),
+                ratio_text(r["ratio"][best]),
+                SHORT_VERDICTS[verdict_of(entry)],
+            ]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -1,4 +1,4 @@
-"""Export trained runs in their small, loadable form (``training.export_model``), or any
+"""Export trained runs in their small, loadable form (:func:`jaxtrack.runs.export_model`), or any
 controller as NumPy code plus weights (``--format numpy``, docs/DEPLOY.md).
 
     python -m jaxtrack.export runs/hybrid-seeds0-2/seed-0 models/hybrid-seed0
@@ -8,8 +8,8 @@ controller as NumPy code plus weights (``--format numpy``, docs/DEPLOY.md).
 ``--format jax`` (the default) writes the run's ``train_config.json`` and its actor
 parameters (``actor.msgpack``; no replay buffer, critics or optimiser states: a few kB to a
 few hundred kB). The directory it writes is a controller like the run: ``evaluate.py
---controllers models/hybrid-seed0``, ``jaxtrack.controllers.trained(...)`` and
-``training.load_run(...)`` take it.
+--controllers models/hybrid-seed0``, :func:`jaxtrack.runs.load_controller` and
+:func:`jaxtrack.runs.load_run` take it.
 
 ``--format numpy`` writes ``controller.npz`` (the controller's arrays, with a format
 version) and ``jaxtrack_controller.py`` (:mod:`jaxtrack.numpy_controller`, which needs
@@ -25,6 +25,10 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import tyro
+
+from jaxtrack.numpy_export import export_numpy
+from jaxtrack.paths import check_new_directory
+from jaxtrack.runs import export_model
 
 
 @dataclass
@@ -44,18 +48,13 @@ class ExportConfig:
 
 def main(argv: list[str] | None = None) -> int:
     config = tyro.cli(ExportConfig, args=argv, description=__doc__.split("\n\n")[0])
-    from jaxtrack.paths import check_new_directory
 
     try:
         # the output directory first, before the heavy imports and the load
         check_new_directory(config.out, config.overwrite if config.format == "numpy" else None)
         if config.format == "numpy":
-            from jaxtrack.numpy_export import export_numpy
-
             out = export_numpy(config.run, config.out, overwrite=config.overwrite)
         else:
-            from jaxtrack.training import export_model
-
             if config.overwrite:
                 raise ValueError("--overwrite applies to --format numpy only.")
             out = export_model(Path(config.run), config.out)

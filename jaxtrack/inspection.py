@@ -115,7 +115,7 @@ def _view(controller: Controller) -> tuple[NNFZParams, Any]:
     if isinstance(p, HybridParams):
         return p.layers.nnfz, lambda s: (flat_gains(p.gains), s)
     raise ValueError(
-        "trace needs a trained hybrid policy (jaxtrack.training.policy of a 'hybrid' run) "
+        "trace needs a trained hybrid policy (jaxtrack.runs.load_controller of a 'hybrid' run) "
         f"or hybrid_fixed(), got the controller {controller.name!r}."
     )
 
@@ -395,14 +395,14 @@ DEFAULT_RUNS = ("runs/hybrid-seed0", "models/hybrid-seed0")
 
 
 def small_train_config(out: Any, tiny: bool = False) -> Any:
-    """A small ``hybrid`` :class:`jaxtrack.training.TrainConfig` writing to ``out``: about
+    """A small ``hybrid`` :class:`jaxtrack.runs.TrainConfig` writing to ``out``: about
     a minute on 2 CPU cores (``tiny``: a few seconds of training, for the test suite). Its
     policy is barely trained; it shows the machinery, not the trained agent."""
     import dataclasses
     from pathlib import Path
 
     from jaxtrack.env import EnvConfig
-    from jaxtrack.training import TrainConfig
+    from jaxtrack.runs import TrainConfig
 
     envs, chunks, chunk = (4, 2, 10) if tiny else (32, 30, 50)
     base = TrainConfig()
@@ -444,7 +444,7 @@ def run_to_inspect(run_dir: Any = None, tiny: bool = False, log: Any = print) ->
     import dataclasses
     from pathlib import Path
 
-    from jaxtrack.training import RUN_FILE, load_run, train
+    from jaxtrack.runs import RUN_FILE, load_run, train
 
     if run_dir is not None:
         if not (Path(run_dir) / RUN_FILE).is_file():

@@ -1,7 +1,7 @@
 """A controller as arrays for :mod:`jaxtrack.numpy_controller` (docs/DEPLOY.md).
 
 :func:`controller_arrays` turns a JAX :class:`~jaxtrack.controllers.base.Controller`
-(a baseline by name, or a trained run through ``jaxtrack.controllers.trained``) into the
+(a baseline by name, or a trained run through :func:`jaxtrack.runs.load_controller`) into the
 flat ``{name: array}`` layout of ``numpy_controller.FORMAT_VERSION``; :func:`export_numpy`
 writes it to ``OUT/controller.npz`` with a copy of the NumPy-only module as
 ``OUT/jaxtrack_controller.py``. ``python -m jaxtrack.export RUN OUT --format numpy`` calls it.
@@ -153,12 +153,13 @@ def controller_arrays(controller: Controller) -> dict[str, np.ndarray]:
 
 def resolve(source: str | os.PathLike) -> Controller:
     """A baseline name of :data:`BASELINES` (default gains) or a run directory."""
-    from jaxtrack.controllers import REGISTRY, trained
+    from jaxtrack.controllers import REGISTRY
+    from jaxtrack.runs import load_controller
 
     text = str(source)
     if text in BASELINES and not Path(text).exists():
         return REGISTRY[text]()
-    return trained(source)
+    return load_controller(source)
 
 
 def export_numpy(

@@ -1,5 +1,6 @@
-"""File-system checks of the command lines' output directories, without JAX (this module
-imports only the standard library, so a CLI runs them before its heavy imports)."""
+"""File-system checks of the command lines' output directories and the one atomic write,
+without JAX (this module imports only the standard library, so a CLI runs its checks before
+its heavy imports)."""
 
 from __future__ import annotations
 
@@ -54,3 +55,35 @@ def check_new_directory(target: Path, overwrite: bool | None = None) -> None:
         if not overwrite:
             raise ValueError(f"{target} exists and is not empty; pass --overwrite to replace it.")
     check_creatable(target, what="", instead="another directory")
+
+
+def new_file_mode() -> int:
+    """The mode ``open(path, "w")`` gives a new file: 0o666 less the process's umask (read
+    from /proc on Linux; elsewhere by setting it, strictly, and putting it back at once)."""
+    try:
+        with open("/proc/self/status") as status:
+            line = next(x for x in status if x.startswith("Umask:"))
+        umask = int(line.split()[1], 8)
+    except (OSError, StopIteration, ValueError, IndexError):
+        umask = os.umask(0o777)
+        os.umask(umask)
+    return 0o666 & ~umask
+
+
+def write_atomic(path: Path, data: str | bytes, *, durable: bool = False) -> None:
+    """Write ``data`` (text or bytes) to ``path`` via a temporary file in the same directory
+    and a rename, so a crash never leaves half a file; the file gets the mode of any other
+    new file (tempfile's own is 0600). ``durable`` also flushes it to the disk before the
+    rename (a checkpoint's manifest)."""
+    path = Path(path)
+    mode = "wb" if isinstance(data, bytes) else "w"
+    newline = None if mode == "wb" else ""
+    with tempfile.NamedTemporaryFile(
+        mode, dir=path.parent, delete=False, suffix=".tmp", newline=newline
+    ) as f:
+        f.write(data)
+        os.fchmod(f.fileno(), new_file_mode())
+        if durable:
+            f.flush()
+            os.fsync(f.fileno())
+    os.replace(f.name, path)

@@ -1,4 +1,5 @@
-"""Figures shared by ``evaluate.py`` and the notebooks (matplotlib).
+"""Figures shared by ``evaluate.py``, ``train.py`` (the learning curve) and the notebooks
+(matplotlib).
 
 Importing this module leaves matplotlib's backend alone, so a notebook keeps its inline
 backend and shows :func:`trajectory_figure`. Programs that only write files (the CLIs) call
@@ -7,13 +8,16 @@ backend and shows :func:`trajectory_figure`. Programs that only write files (the
 
 from __future__ import annotations
 
+import math
 import numbers
+import os
 from pathlib import Path
 
 import chex
 import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.figure import Figure
 
 
 def use_file_backend() -> None:
@@ -108,3 +112,45 @@ def trajectory_figure(rollout, robots: int = 8, ax=None):
     ax.set(xlabel="x (m)", ylabel="y (m)", aspect="equal")
     ax.legend(fontsize=8)
     return ax
+
+
+def plot_learning_curve(
+    rows: list[dict[str, float]],
+    path: Path,
+    title: str,
+    zero_action: dict[str, float] | None = None,
+) -> Path:
+    """Mean episode return and validation RMSE against environment steps (PNG), with the
+    validation RMSE of the zero action (``zero_action``, the structure's fixed-gain
+    controller) as a dashed line. Drawn on a bare :class:`matplotlib.figure.Figure`, so it
+    neither needs nor changes a backend (a notebook that trains keeps its inline figures)."""
+    steps = np.array([r["env_steps"] for r in rows])
+    ret = np.array([r["mean_episode_return"] for r in rows])
+    val = np.array([r.get("val_rmse", math.nan) for r in rows])
+    fig = Figure(figsize=(7, 6))
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    ok = np.isfinite(ret)
+    ax1.plot(steps[ok], ret[ok], "-", lw=1.2)
+    ax1.set_ylabel("mean episode return (reward units)")
+    ax1.grid(alpha=0.3)
+    ax1.set_title(title)
+    for field, label in (("val_rmse_nominal", "nominal"), ("val_rmse_noise", "noise")):
+        v = np.array([r.get(field, math.nan) for r in rows])
+        ok = np.isfinite(v)
+        if ok.any():
+            ax2.plot(steps[ok], 1000 * v[ok], "o-", ms=3, label=label)
+    ok = np.isfinite(val)
+    if ok.any():
+        ax2.plot(steps[ok], 1000 * val[ok], "k.-", lw=1.5, label="mean")
+    if zero_action is not None:
+        ax2.axhline(1000 * zero_action["val_rmse"], color="0.3", ls="--", label="zero action, mean")
+    if ok.any() or zero_action is not None:
+        ax2.legend(loc="best", ncols=2, fontsize=8, framealpha=0.9)
+    ax2.set_ylabel("validation RMSE (mm)")
+    ax2.set_xlabel("environment steps (decision intervals)")
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    os.replace(tmp, path)
+    return path

@@ -13,6 +13,7 @@ import pytest
 
 import jaxtrack as jt
 from jaxtrack import plotting
+from jaxtrack.runs import load_controller
 
 
 @pytest.mark.parametrize(
@@ -276,9 +277,9 @@ def test_the_paper_and_tuned_gains_lie_inside_the_ranges():
 
 
 @pytest.mark.parametrize("run_dir", [None, 3, ["runs/a"]], ids=["none", "an-int", "a-list"])
-def test_trained_wants_a_path_to_a_run_directory(run_dir):
+def test_load_controller_wants_a_path_to_a_run_directory(run_dir):
     with pytest.raises(TypeError, match="^run_dir must be a path to a run directory of train.py"):
-        jt.controllers.trained(run_dir)
+        load_controller(run_dir)
 
 
 @pytest.fixture(scope="module")

@@ -1,8 +1,8 @@
 """Controllers behind one interface (docs/DESIGN.md, "Controllers"):
 ``init(params, key) -> state`` and
-``apply(params, state, measurement, reference_sample) -> (u, state)``."""
+``apply(params, state, measurement, reference_sample) -> (u, state)``.
 
-import os
+A trained run becomes a controller one layer up: :func:`jaxtrack.runs.load_controller`."""
 
 from jaxtrack.controllers import registry
 from jaxtrack.controllers.anfis import nnfz
@@ -13,21 +13,6 @@ from jaxtrack.controllers.kanayama import kanayama
 from jaxtrack.controllers.lqr import lqr
 from jaxtrack.controllers.pd import pd
 from jaxtrack.controllers.smc import smc
-
-
-def trained(run_dir, robot=None):
-    """A run of train.py as a :class:`Controller` (:func:`jaxtrack.training.policy`; with
-    ``robot``, refused unless the run was trained for it). ``run_dir`` must be a path
-    (``str`` or ``os.PathLike``); anything else is refused with one sentence."""
-    if not isinstance(run_dir, str | os.PathLike):
-        raise TypeError(
-            "run_dir must be a path to a run directory of train.py (a str or os.PathLike, "
-            f"e.g. 'runs/hybrid'), got {type(run_dir).__name__}."
-        )
-    from jaxtrack.training import policy as load
-
-    return load(run_dir, robot)
-
 
 #: Controllers that ``evaluate.py`` can build by name, with their documented defaults
 #: (derived from :data:`jaxtrack.controllers.registry.ENTRIES`).
@@ -44,6 +29,5 @@ __all__ = [
     "nnfz",
     "pd",
     "registry",
-    "trained",
     "smc",
 ]

@@ -9,7 +9,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
-from typing import Any
+from typing import Annotated, Any
+
+import tyro
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,10 +27,13 @@ class TD3Config:
     of ``num_envs * steps_per_chunk`` (see :attr:`num_chunks`).
     """
 
-    num_envs: int = 1
-    """Environments stepped in parallel (vmap)."""
-    total_steps: int = 1_000_000
-    """Environment steps (transitions) of the whole run, rounded up to whole chunks."""
+    # a command line that nests this config names these two at its top level (train.py's
+    # --num-envs and --total-steps, not --td3.num-envs)
+    num_envs: Annotated[int, tyro.conf.arg(prefix_name=False)] = 1
+    """Environments (robots) stepped in parallel (vmap), each an independent episode."""
+    total_steps: Annotated[int, tyro.conf.arg(prefix_name=False)] = 1_000_000
+    """Environment steps (transitions) of the whole run, rounded up to whole chunks of
+    num_envs x steps_per_chunk."""
     batch_size: int = 256
     """Mini-batch size N of Algorithm 1, step 10."""
     buffer_size: int = 1_000_000

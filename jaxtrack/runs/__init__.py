@@ -1,0 +1,61 @@
+"""Training runs of the learned controllers (``train.py``) and run directories as controllers.
+
+One run trains one policy structure (``hybrid``, ``td3`` or ``lqr-rl``, docs/HYBRID.md)
+with the TD3 engine of :mod:`jaxtrack.rl` on the tracking environment of :mod:`jaxtrack.env`:
+
+* :mod:`~jaxtrack.runs.config`: :class:`TrainConfig` and its checks;
+* :mod:`~jaxtrack.runs.policy`: the environment and the policy controller of a config;
+* :mod:`~jaxtrack.runs.store`: the run directory (checks, :func:`load_run`,
+  :func:`load_controller`, :func:`export_model`);
+* :mod:`~jaxtrack.runs.validation`: the validation RMSE during training;
+* :mod:`~jaxtrack.runs.driver`: :func:`train` (``prepare`` then ``run_plan``).
+
+A finished (or interrupted) run is a controller: ``load_controller(run_dir)`` returns it,
+and ``evaluate.py --controllers runs/hybrid-seed0`` takes the directory like a name.
+"""
+
+from jaxtrack.runs.config import DEFAULT_TD3, TrainConfig, check_config
+from jaxtrack.runs.driver import Plan, RunResult, prepare, run_plan, train
+from jaxtrack.runs.policy import make_env, policy_builder, policy_from_params
+from jaxtrack.runs.store import (
+    ACTOR_FILE,
+    CURVE_FILE,
+    GROUP_FILE,
+    RUN_FILE,
+    SUMMARY_FILE,
+    LoadedRun,
+    export_model,
+    load_controller,
+    load_run,
+    read_metrics,
+    write_json_atomic,
+)
+from jaxtrack.runs.validation import VALIDATION_FIELDS, VALIDATION_SCENARIOS, make_validator
+
+__all__ = [
+    "ACTOR_FILE",
+    "CURVE_FILE",
+    "DEFAULT_TD3",
+    "GROUP_FILE",
+    "RUN_FILE",
+    "SUMMARY_FILE",
+    "VALIDATION_FIELDS",
+    "VALIDATION_SCENARIOS",
+    "LoadedRun",
+    "Plan",
+    "RunResult",
+    "TrainConfig",
+    "check_config",
+    "export_model",
+    "load_controller",
+    "load_run",
+    "make_env",
+    "make_validator",
+    "policy_builder",
+    "policy_from_params",
+    "prepare",
+    "read_metrics",
+    "run_plan",
+    "train",
+    "write_json_atomic",
+]

@@ -41,6 +41,7 @@ OUTSIDE = {
 
 #: The sections of docs/DESIGN.md that code and docs cite by title (docs/DESIGN.md, top).
 DESIGN_SECTIONS = (
+    "Layers",
     "Scope",
     "Conventions",
     "Robot",

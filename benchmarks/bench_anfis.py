@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxtrack as jt
-from jaxtrack.controllers.anfis import nnfz, replay_teacher_error
+from jaxtrack.controllers.anfis import NNFZOptions, nnfz, replay_teacher_error
 from jaxtrack.controllers.base import Controller
 
 
@@ -39,7 +39,7 @@ def state_floor(controller: Controller) -> Controller:
     """The frozen NNFZ's command, but carrying the adapting ``controller``'s state and
     rewriting every leaf each step (``x -> 0.999 x``) with no RLS or gradient math: the
     cost floor of carrying that state through the rollout's time scan."""
-    frozen = nnfz(adapt=False)
+    frozen = nnfz(options=NNFZOptions(adapt=False))
 
     def apply(params, state, measurement, ref):
         u, _ = frozen.apply((), measurement, ref)
@@ -91,9 +91,9 @@ def accuracy_table(robots: int = 8, duration: float = 30.0) -> None:
     for make in (jt.references.circle, jt.references.figure_eight):
         reference = jt.references.feasible_variant(make())
         for name, controller in (
-            ("NNFZ frozen", nnfz(adapt=False)),
-            ("NNFZ local RLS", nnfz(rls="local")),
-            ("NNFZ global RLS", nnfz(rls="global")),
+            ("NNFZ frozen", nnfz(options=NNFZOptions(adapt=False))),
+            ("NNFZ local RLS", nnfz(options=NNFZOptions(rls="local"))),
+            ("NNFZ global RLS", nnfz(options=NNFZOptions(rls="global"))),
             ("SMC", jt.controllers.smc()),
         ):
             rollout = jt.simulate(controller, reference, duration=duration, robots=robots)
@@ -122,12 +122,15 @@ def main(argv: list[str] | None = None) -> None:
     steps = int(round(args.duration / jt.RobotParams().ts))
     rows = [
         ("SMC (no ANFIS)", jt.controllers.smc()),
-        ("NNFZ frozen (adapt=False)", nnfz(adapt=False)),
-        ("state floor: local-RLS state rewritten, no math", state_floor(nnfz(rls="local"))),
-        ("NNFZ adapting, local RLS (default)", nnfz(rls="local")),
+        ("NNFZ frozen (adapt=False)", nnfz(options=NNFZOptions(adapt=False))),
+        (
+            "state floor: local-RLS state rewritten, no math",
+            state_floor(nnfz(options=NNFZOptions(rls="local"))),
+        ),
+        ("NNFZ adapting, local RLS (default)", nnfz(options=NNFZOptions(rls="local"))),
     ]
     if not args.no_global:
-        rows.append(("NNFZ adapting, global RLS", nnfz(rls="global")))
+        rows.append(("NNFZ adapting, global RLS", nnfz(options=NNFZOptions(rls="global"))))
     command = reproducing_command(
         "benchmarks/bench_anfis.py", sys.argv[1:] if argv is None else argv
     )

@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=7)
     args = parser.parse_args(argv)
     reference = jt.references.feasible_variant(jt.references.circle())
-    frozen = anfis.nnfz(adapt=False)
+    frozen = anfis.nnfz(options=anfis.NNFZOptions(adapt=False))
     adapting = anfis.nnfz()
     runs = {"NNFZ frozen": compiled_rollout(frozen, reference, args.robots, args.steps, {})}
     for name, patches in VARIANTS.items():

@@ -344,7 +344,7 @@ def _reference_sample(v=0.2, w=0.1):
 
 
 def test_frozen_controller_is_feed_forward_plus_pretrained_correction():
-    controller = anfis.nnfz(adapt=False)
+    controller = anfis.nnfz(options=anfis.NNFZOptions(adapt=False))
     params = controller.params
     state = controller.init(jax.random.key(0))
     assert state == ()
@@ -361,7 +361,7 @@ def test_frozen_controller_is_feed_forward_plus_pretrained_correction():
 
 
 def test_adapting_command_uses_pre_update_parameters():
-    adaptive, frozen = anfis.nnfz(), anfis.nnfz(adapt=False)
+    adaptive, frozen = anfis.nnfz(), anfis.nnfz(options=anfis.NNFZOptions(adapt=False))
     measurement = Measurement(pose=jnp.array([0.1, -0.1, 0.2]), velocity=jnp.zeros(2))
     ref = _reference_sample()
     u_adapt, state = adaptive.apply(adaptive.init(jax.random.key(0)), measurement, ref)
@@ -388,9 +388,15 @@ def closed_loop():
         reference = jt.references.feasible_variant(make())
         for label, controller in (
             ("adapt", anfis.nnfz()),
-            ("frozen", anfis.nnfz(adapt=False)),
-            ("untrained", anfis.nnfz(pretrain=False)),
-            ("untrained_frozen", anfis.nnfz(pretrain=False, adapt=False)),
+            ("frozen", anfis.nnfz(options=anfis.NNFZOptions(adapt=False))),
+            ("untrained", anfis.nnfz(pretraining=anfis.PretrainOptions(pretrain=False))),
+            (
+                "untrained_frozen",
+                anfis.nnfz(
+                    options=anfis.NNFZOptions(adapt=False),
+                    pretraining=anfis.PretrainOptions(pretrain=False),
+                ),
+            ),
         ):
             rollout = jt.simulate(
                 controller,
@@ -462,13 +468,15 @@ def test_each_robot_adapts_its_own_parameters():
 
 def test_global_rls_form_runs_in_closed_loop():
     reference = jt.references.feasible_variant(jt.references.figure_eight())
-    rollout = jt.simulate(anfis.nnfz(rls="global"), reference, duration=5.0, robots=2)
+    rollout = jt.simulate(
+        anfis.nnfz(options=anfis.NNFZOptions(rls="global")), reference, duration=5.0, robots=2
+    )
     assert not np.any(np.asarray(rollout.diverged))
     assert np.all(np.isfinite(np.asarray(rollout.command)))
 
 
 def test_full_125_rule_grid_option_runs():
-    controller = anfis.nnfz(rules="full", epochs=2, samples=2000)
+    controller = anfis.nnfz(rules="full", pretraining=anfis.PretrainOptions(epochs=2, samples=2000))
     assert controller.params.consequents.shape == (2, 4, 125)
     reference = jt.references.feasible_variant(jt.references.circle())
     final = jt.simulate(controller, reference, duration=2.0, robots=2, record=False)
@@ -493,24 +501,39 @@ def test_full_125_rule_grid_option_runs():
         ({"rules": ((0, 0), (1, 2))}, r"distinct input indices"),
         ({"width": 0.0}, r"width must be a positive finite number, got 0\.0\."),
         ({"width": -0.2}, r"width must be a positive finite number, got -0\.2\."),
-        ({"forgetting": 0.0}, r"forgetting must be in \(0, 1\], got 0\.0\."),
-        ({"forgetting": 1.01}, r"forgetting must be in \(0, 1\], got 1\.01\."),
-        ({"eta0": -0.01}, r"eta0 must be a finite learning rate >= 0, got -0\.01\."),
-        ({"beta": -1.0}, r"beta must be a finite decay factor >= 0, got -1\.0\."),
-        ({"rls": "diagonal"}, r"rls must be 'local' or 'global', got 'diagonal'\."),
+        (
+            {"options": anfis.NNFZOptions(forgetting=0.0)},
+            r"forgetting must be in \(0, 1\], got 0\.0\.",
+        ),
+        (
+            {"options": anfis.NNFZOptions(forgetting=1.01)},
+            r"forgetting must be in \(0, 1\], got 1\.01\.",
+        ),
+        (
+            {"options": anfis.NNFZOptions(eta0=-0.01)},
+            r"eta0 must be a finite learning rate >= 0, got -0\.01\.",
+        ),
+        (
+            {"options": anfis.NNFZOptions(beta=-1.0)},
+            r"beta must be a finite decay factor >= 0, got -1\.0\.",
+        ),
+        (
+            {"options": anfis.NNFZOptions(rls="diagonal")},
+            r"rls must be 'local' or 'global', got 'diagonal'\.",
+        ),
         ({"teacher": jt.controllers.kanayama()}, r"teacher must be the corrected SMC"),
     ],
 )
 def test_bad_input_one_clear_sentence(kwargs, message):
     with pytest.raises(ValueError, match=message):
-        anfis.nnfz(pretrain=False, **kwargs)
+        anfis.nnfz(pretraining=anfis.PretrainOptions(pretrain=False), **kwargs)
 
 
 def test_too_few_pretraining_samples():
     with pytest.raises(
         ValueError, match=r"samples must be at least 4 x the 500 consequents .* got 512"
     ):
-        anfis.nnfz(rules="full", samples=512)
+        anfis.nnfz(rules="full", pretraining=anfis.PretrainOptions(samples=512))
 
 
 def test_bad_premise_arrays():

@@ -226,14 +226,17 @@ def test_a_gain_that_is_not_a_number_is_named_with_its_controller(build, message
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        ({"forgetting": "abc"}, "forgetting must be in (0, 1], got 'abc'."),
+        (
+            {"options": jt.controllers.NNFZOptions(forgetting="abc")},
+            "forgetting must be in (0, 1], got 'abc'.",
+        ),
         ({"teacher": "smc"}, "teacher must be the corrected SMC (smc()), got str."),
     ],
     ids=["forgetting", "teacher"],
 )
 def test_nnfz_arguments_that_are_not_numbers_or_an_smc_are_one_sentence(kwargs, message):
     with pytest.raises(ValueError) as info:
-        jt.controllers.nnfz(pretrain=False, **kwargs)
+        jt.controllers.nnfz(pretraining=jt.controllers.PretrainOptions(pretrain=False), **kwargs)
     assert one_sentence(info) == message
 
 

@@ -119,7 +119,11 @@ CASES = {
     "smc_literal": (lambda: smc(literal=True), old_smc_literal, new_stateless),
     "lqr": (lqr, old_lqr, new_stateless),
     "lqr_exact": (lambda: lqr(schedule="exact"), old_lqr, new_stateless),
-    "nnfz_frozen": (lambda: anfis.nnfz(adapt=False), old_nnfz_frozen, new_stateless),
+    "nnfz_frozen": (
+        lambda: anfis.nnfz(options=anfis.NNFZOptions(adapt=False)),
+        old_nnfz_frozen,
+        new_stateless,
+    ),
     "nnfz": (anfis.nnfz, old_nnfz_adapting, new_adapting),
 }
 
@@ -156,7 +160,7 @@ def test_commands_are_bitwise_the_formula_before_the_refactor(inputs, case):
         ("kanayama", kanayama, True),
         ("pd", pd, True),
         ("lqr", lqr, True),
-        ("anfis.controller", lambda: anfis.nnfz(adapt=False), True),
+        ("anfis.controller", lambda: anfis.nnfz(options=anfis.NNFZOptions(adapt=False)), True),
         ("smc", smc, False),
     ],
     ids=["kanayama", "pd", "lqr", "nnfz", "smc"],

@@ -5,7 +5,7 @@
 import os
 
 from jaxtrack.controllers import registry
-from jaxtrack.controllers.anfis import nnfz
+from jaxtrack.controllers.anfis import NNFZOptions, PretrainOptions, nnfz
 from jaxtrack.controllers.base import Controller
 from jaxtrack.controllers.fusion import fuse, fusion_weights
 from jaxtrack.controllers.hybrid import hybrid_fixed
@@ -35,6 +35,8 @@ REGISTRY = registry.builders()
 
 __all__ = [
     "Controller",
+    "NNFZOptions",
+    "PretrainOptions",
     "REGISTRY",
     "fuse",
     "fusion_weights",

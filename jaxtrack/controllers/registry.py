@@ -14,7 +14,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from jaxtrack.controllers.anfis import nnfz
+from jaxtrack.controllers.anfis import nnfz_from_settings
 from jaxtrack.controllers.base import Controller
 from jaxtrack.controllers.hybrid import hybrid_fixed
 from jaxtrack.controllers.kanayama import kanayama
@@ -38,7 +38,11 @@ ENTRIES: dict[str, Entry] = {
     "kanayama": Entry(kanayama, None, "Kanayama's tracking law (Kanayama et al. 1990)"),
     "smc": Entry(smc, "SMC", "the corrected sliding-mode controller (eq. 25-30)"),
     "lqr": Entry(lqr, None, "discrete LQR scheduled on (v_d, w_d)"),
-    "nnfz": Entry(nnfz, "NNFZ", "the ANFIS, pre-trained on the SMC, adapting online (eq. 18-24)"),
+    "nnfz": Entry(
+        nnfz_from_settings,
+        "NNFZ",
+        "the ANFIS, pre-trained on the SMC, adapting online (eq. 18-24)",
+    ),
     "pd": Entry(pd, None, "the TD3 layer's PD law u_TD3 at fixed gains (eq. 14)"),
     "hybrid-fixed": Entry(
         hybrid_fixed, None, "the hybrid's zero action: PD, NNFZ and SMC fused at fixed weights"

@@ -9,16 +9,16 @@ One module per job; every public name is re-exported here, so
   on teacher data from the corrected SMC;
 * :mod:`.rls` and :mod:`.online`: online adaptation per robot, RLS on the consequents
   and the premise gradient step (eq. 22-24);
+* :mod:`.options`: its settings, :class:`NNFZOptions` (online learning) and
+  :class:`PretrainOptions` (offline pre-training);
 * :mod:`.controller`: the controller, :func:`nnfz`.
 """
 
 from jaxtrack.controllers.anfis.controller import (
-    PRETRAIN_EPOCHS,
-    PRETRAIN_SAMPLES,
-    PRETRAIN_SEED,
     NNFZParams,
     nnfz,
     nnfz_apply,
+    nnfz_from_settings,
     nnfz_init,
     replay_teacher_error,
 )
@@ -48,6 +48,13 @@ from jaxtrack.controllers.anfis.online import (
     premise_gradient,
     premise_step,
 )
+from jaxtrack.controllers.anfis.options import (
+    PRETRAIN_EPOCHS,
+    PRETRAIN_SAMPLES,
+    PRETRAIN_SEED,
+    NNFZOptions,
+    PretrainOptions,
+)
 from jaxtrack.controllers.anfis.rls import (
     PACKED,
     pack_symmetric,
@@ -75,6 +82,7 @@ __all__ = [
     "MIN_WIDTH",
     "N_CHANNELS",
     "N_INPUTS",
+    "NNFZOptions",
     "NNFZParams",
     "NNFZState",
     "OUTPUT_SCALES",
@@ -83,6 +91,7 @@ __all__ = [
     "PRETRAIN_SAMPLES",
     "PRETRAIN_SEED",
     "Premise",
+    "PretrainOptions",
     "RLS_FORMS",
     "RULE_BASES",
     "JangHybridResult",
@@ -103,6 +112,7 @@ __all__ = [
     "log_memberships",
     "nnfz",
     "nnfz_apply",
+    "nnfz_from_settings",
     "nnfz_init",
     "normalized_firing",
     "pack_symmetric",

@@ -32,6 +32,7 @@ from jaxtrack.checks import number_in_range, positive_int
 from jaxtrack.controllers.anfis.layers import anfis_forward
 from jaxtrack.controllers.anfis.offline import jang_hybrid_learning, teacher_data, teacher_target
 from jaxtrack.controllers.anfis.online import NNFZState, adapt_step
+from jaxtrack.controllers.anfis.options import NNFZOptions, PretrainOptions, split_settings
 from jaxtrack.controllers.anfis.rls import pack_symmetric
 from jaxtrack.controllers.anfis.structure import (
     INPUT_SCALES,
@@ -107,12 +108,6 @@ def nnfz_apply(
     return ff + params.output_scales * y, state
 
 
-#: Offline pre-training defaults.
-PRETRAIN_SAMPLES = 4096
-PRETRAIN_EPOCHS = 20
-PRETRAIN_SEED = 0
-
-
 @functools.lru_cache(maxsize=16)
 def _pretrained(
     inputs: tuple,
@@ -147,19 +142,10 @@ def _pretrained(
 def nnfz(
     rules: str | Sequence[Sequence[int]] = "channel",
     n_mfs: int = 5,
-    rls: str = "local",
-    adapt: bool = True,
-    forgetting: float = 0.995,
-    eta0: float = 0.01,
-    beta: float = 0.1,
-    p0: float = 1.0,
-    p_max: float = 100.0,
-    width: float | None = None,
+    options: NNFZOptions = NNFZOptions(),
+    pretraining: PretrainOptions = PretrainOptions(),
     teacher: Controller | None = None,
-    pretrain: bool = True,
-    epochs: int = PRETRAIN_EPOCHS,
-    samples: int = PRETRAIN_SAMPLES,
-    seed: int = PRETRAIN_SEED,
+    width: float | None = None,
     input_scales: Sequence[float] = INPUT_SCALES,
     output_scales: Sequence[float] = OUTPUT_SCALES,
 ) -> Controller:
@@ -167,33 +153,38 @@ def nnfz(
     hybrid learning on the SMC teacher, adapting online per robot.
 
     ``rules``: ``"channel"`` (two 5 x 5 grids, 25 rules each), ``"full"`` (125) or two
-    tuples of input indices; ``n_mfs`` MFs per input (Table 2: 5). ``rls``: ``"local"``
-    (default) or ``"global"``; ``adapt=False`` freezes the pre-trained ANFIS.
-    ``forgetting`` in (0, 1]; ``eta0 = 0.01`` (Table 2) and ``beta`` set eq. 24;
-    ``p0`` is the initial RLS covariance ``P = p0 I`` and ``p_max`` the per-parameter
-    trace bound. ``width``: initial MF width in scaled units (default half the centre
-    spacing). ``teacher``: the corrected SMC (default ``smc()`` with its default gains).
-    ``pretrain=False`` keeps the initial grid with zero consequents. Pre-training
-    (``samples`` teacher points, at least 16 per rule; ``epochs`` epochs of Jang's rule;
-    ``seed``) is deterministic and memoised per process.
+    tuples of input indices; ``n_mfs`` MFs per input (Table 2: 5). ``options``: the
+    online learning of eq. 22-24 (:class:`NNFZOptions`: RLS form, ``adapt``,
+    forgetting, ``eta0``, ``beta``, ``p0``, ``p_max``). ``pretraining``: the offline fit
+    (:class:`PretrainOptions`; deterministic and memoised per process). ``teacher``: the
+    corrected SMC (default ``smc()`` with its default gains). ``width``: initial MF width
+    in scaled units (default half the centre spacing). ``input_scales`` and
+    ``output_scales`` normalise the errors and the correction (eq. 21).
     """
+    if not isinstance(options, NNFZOptions):
+        raise ValueError(f"options must be an NNFZOptions, got {type(options).__name__}.")
+    if not isinstance(pretraining, PretrainOptions):
+        raise ValueError(
+            f"pretraining must be a PretrainOptions, got {type(pretraining).__name__}."
+        )
+    rls, adapt, pretrain = options.rls, options.adapt, pretraining.pretrain
     structure = rule_base(rules, n_mfs)
     if rls not in RLS_FORMS:
         raise ValueError(f"rls must be 'local' or 'global', got {rls!r}.")
     forgetting = number_in_range(
-        forgetting, "forgetting", 0.0, 1.0, low_open=True, allowed="in (0, 1]"
+        options.forgetting, "forgetting", 0.0, 1.0, low_open=True, allowed="in (0, 1]"
     )
     eta0 = number_in_range(
-        eta0, "eta0", 0.0, math.inf, low_open=False, allowed="a finite learning rate >= 0"
+        options.eta0, "eta0", 0.0, math.inf, low_open=False, allowed="a finite learning rate >= 0"
     )
     beta = number_in_range(
-        beta, "beta", 0.0, math.inf, low_open=False, allowed="a finite decay factor >= 0"
+        options.beta, "beta", 0.0, math.inf, low_open=False, allowed="a finite decay factor >= 0"
     )
     p0 = number_in_range(
-        p0, "p0", 0.0, math.inf, low_open=True, allowed="a positive finite covariance"
+        options.p0, "p0", 0.0, math.inf, low_open=True, allowed="a positive finite covariance"
     )
     p_max = number_in_range(
-        p_max, "p_max", p0, math.inf, low_open=False, allowed=f"finite and >= p0 = {p0}"
+        options.p_max, "p_max", p0, math.inf, low_open=False, allowed=f"finite and >= p0 = {p0}"
     )
     if width is not None:
         width = number_in_range(
@@ -206,7 +197,9 @@ def nnfz(
         values = np.asarray(scales, np.float64)
         if values.shape != (size,) or not (np.all(np.isfinite(values)) and np.all(values > 0)):
             raise ValueError(f"{name} must be {size} positive finite numbers, got {scales!r}.")
-    epochs, samples = positive_int(epochs, "epochs"), positive_int(samples, "samples")
+    epochs = positive_int(pretraining.epochs, "epochs")
+    samples = positive_int(pretraining.samples, "samples")
+    seed = pretraining.seed
     n_consequents = 4 * structure.n_rules
     if pretrain and samples < 4 * n_consequents:
         raise ValueError(
@@ -260,6 +253,15 @@ def nnfz(
         adapt=bool(adapt),
     )
     return Controller(params, nnfz_init, nnfz_apply, "nnfz")
+
+
+def nnfz_from_settings(**settings: Any) -> Controller:
+    """:func:`nnfz` from flat keyword settings, each routed to :class:`NNFZOptions`,
+    :class:`PretrainOptions` or ``nnfz``'s own arguments by its name: the registry's
+    builder, so ``evaluate.py --gain nnfz.eta0=0.05`` sets ``NNFZOptions.eta0``. An
+    unknown name raises ``TypeError`` (as a keyword ``nnfz`` does not take)."""
+    online, offline, rest = split_settings(settings)
+    return nnfz(options=NNFZOptions(**online), pretraining=PretrainOptions(**offline), **rest)
 
 
 def replay_teacher_error(

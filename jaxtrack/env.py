@@ -21,8 +21,6 @@ latency, the dynamic plant and the disturbance scenarios are the rollout's own.
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from typing import Any
 
 import jax
@@ -34,191 +32,24 @@ from jaxtrack import disturbances as dist
 from jaxtrack.controllers.policy import decision_observation, held_controller
 from jaxtrack.controllers.structures import Structure
 from jaxtrack.controllers.structures import structure as make_structure
+from jaxtrack.env_config import EnvConfig
 from jaxtrack.references import Reference, sample, training_reference
-from jaxtrack.robot import RobotParams, validate_robot
+from jaxtrack.reward import TERMS, IntervalRecord, interval_reward
 from jaxtrack.rollout import RobotState, control_step, init_robot, random_offsets
-from jaxtrack.tracking import Measurement, ObservationScales, error_rates
+from jaxtrack.tracking import Measurement, error_rates
 
 Array = jax.Array
 
-#: The info entries of every :class:`EnvState` (reward terms before weighting).
-TERMS = (
-    "position",
-    "heading",
-    "error",
-    "rate",
-    "error_integral",
-    "command",
-    "smoothness",
-    "safety",
-    "efficiency",
-)
-
-
-@dataclasses.dataclass(frozen=True)
-class EnvConfig:
-    """Every setting of the tracking environment, with its default (the measurements
-    behind the defaults are in docs/HYBRID.md, "Reward")."""
-
-    decision_interval: int = 10
-    """Control samples per agent decision (10 x Ts = 0.1 s)."""
-    episode_seconds: float = 30.0
-    """Episode length (s); the end is a truncation."""
-    reference_pool: int = 4096
-    """Training references drawn once, at construction, from ``reference_seed``; each
-    episode picks one from its reset key. 0: a fresh ``training_reference`` draw at every
-    reset (a draw costs about as much as 16 environment steps; docs/HYBRID.md, "Speed")."""
-    reference_seed: int = 0
-    """Seed of the reference pool."""
-    offset_radius: float = 0.4
-    """Initial position offset: uniform in a disc of this radius (m) around the start."""
-    heading_offset: float = 0.4
-    """Initial heading offset: uniform in +- this (rad)."""
-    scenario_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0)
-    """Relative frequency of nominal, force, params, noise, combined episodes."""
-    heading_weight: float = 0.1
-    """c in |e|^2 = e1^2 + e2^2 + c e3^2 (m^2/rad^2), the norm of eq. 15."""
-    error_weight: float = 120.0
-    """a1 of eq. 15, on the interval mean of |e|^2 (1/m^2)."""
-    rate_weight: float = 1.5
-    """a2, on the interval mean of |de|^2 (s^2/m^2)."""
-    integral_weight: float = 0.0
-    """a3, on the integral of |e|^2 over the interval (1/(m^2 s))."""
-    command_weight: float = 0.0
-    """a4, on the interval mean of |u|^2."""
-    smoothness_weight: float = 0.05
-    """a5, on the interval mean of |du/dt|^2 of the applied command."""
-    safety_weight: float = 0.0
-    """a6, on the interval mean of R_safety (eq. 16)."""
-    efficiency_weight: float = 0.0
-    """a7, on R_efficiency (eq. 17)."""
-    safety_beta: tuple[float, float] = (100.0, 1.0)
-    """b1, b2 of eq. 16."""
-    safe_velocity: tuple[float, float] = (0.2, 1.0)
-    """v_safe (m/s), w_safe (rad/s) of eq. 16."""
-    efficiency_gamma: float = 1.0
-    """g1 of eq. 17: R_efficiency = -g1 int (v^2 + w^2) dt over the interval."""
-    max_position_error: float = 1.0
-    """A position error beyond this (m) ends the episode as diverged."""
-    divergence_penalty: float | None = None
-    """Reward of the transition in which the robot diverged (negated); ``None``: the
-    discounted cost of staying at the threshold for ever, ``a1 d_max^2 / (1 - 0.99)``."""
-    error_scale: tuple[float, float, float] = (0.3, 0.3, 0.5)
-    """Observation scales of e (m, m, rad), see tracking.ObservationScales."""
-    rate_scale: tuple[float, float, float] = (0.3, 0.3, 1.0)
-    """Observation scales of de (m/s, m/s, rad/s)."""
-    integral_clip: float = 1.0
-    """Anti-wind-up clip and scale of the error integral (m s, rad s)."""
-    robot: RobotParams = RobotParams()
-    """The simulated robot (Table 1's TurtleBot3 Waffle Pi by default; e.g.
-    --env.robot.mass 2.4 trains for another configuration, which evaluate.py then refuses,
-    as its baselines and cells are the default robot's)."""
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.robot, RobotParams):
-            raise ValueError(f"robot must be a RobotParams, got {type(self.robot).__name__}.")
-        validate_robot(self.robot)
-        for name in ("decision_interval",):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}.")
-        for name in ("reference_pool", "reference_seed"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"{name} must be an integer >= 0, got {value!r}.")
-        positive = ("episode_seconds", "max_position_error", "integral_clip")
-        non_negative = (
-            "offset_radius",
-            "heading_offset",
-            "error_weight",
-            "rate_weight",
-            "integral_weight",
-            "command_weight",
-            "smoothness_weight",
-            "safety_weight",
-            "efficiency_weight",
-            "efficiency_gamma",
-            "heading_weight",
-        )
-        for name in positive + non_negative:
-            value = getattr(self, name)
-            ok = isinstance(value, int | float) and not isinstance(value, bool)
-            ok = ok and math.isfinite(value) and (value > 0 if name in positive else value >= 0)
-            if not ok:
-                bound = "> 0" if name in positive else ">= 0"
-                raise ValueError(f"{name} must be a finite number {bound}, got {value!r}.")
-        for name, size in (
-            ("scenario_weights", len(dist.SCENARIOS)),
-            ("safety_beta", 2),
-            ("safe_velocity", 2),
-            ("error_scale", 3),
-            ("rate_scale", 3),
-        ):
-            values = np.asarray(getattr(self, name), np.float64)
-            if values.shape != (size,) or not np.all(np.isfinite(values)) or np.any(values < 0):
-                raise ValueError(
-                    f"{name} must be {size} finite numbers >= 0, got {getattr(self, name)!r}."
-                )
-        penalty = self.divergence_penalty
-        if penalty is not None and not (
-            isinstance(penalty, int | float) and math.isfinite(penalty) and penalty >= 0
-        ):
-            raise ValueError(
-                f"divergence_penalty must be None or a finite number >= 0, got {penalty!r}."
-            )
-        if sum(self.scenario_weights) <= 0:
-            raise ValueError("scenario_weights must not all be zero.")
-        if min(self.error_scale + self.rate_scale) <= 0:
-            raise ValueError("error_scale and rate_scale must be positive.")
-        if self.episode_decisions < 1:
-            raise ValueError(
-                f"episode_seconds ({self.episode_seconds}) is shorter than one decision "
-                f"interval ({self.decision_seconds} s)."
-            )
-
-    @property
-    def penalty(self) -> float:
-        """The divergence penalty in force (see ``divergence_penalty``)."""
-        if self.divergence_penalty is not None:
-            return float(self.divergence_penalty)
-        return self.error_weight * self.max_position_error**2 / (1 - 0.99)
-
-    @property
-    def decision_seconds(self) -> float:
-        """One decision interval in seconds."""
-        return self.decision_interval * self.robot_params().ts
-
-    @property
-    def episode_decisions(self) -> int:
-        """Decisions per episode."""
-        return int(round(self.episode_seconds / self.decision_seconds))
-
-    def robot_params(self) -> RobotParams:
-        """The simulated robot (``robot``)."""
-        return self.robot
-
-    def scales(self) -> ObservationScales:
-        """The observation scales of eq. 13."""
-        return ObservationScales(
-            error=tuple(float(x) for x in self.error_scale),
-            rate=tuple(float(x) for x in self.rate_scale),
-            integral_clip=float(self.integral_clip),
-        )
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable settings."""
-        d = {k: list(v) if isinstance(v, tuple) else v for k, v in vars(self).items()}
-        d["robot"] = dataclasses.asdict(self.robot)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> EnvConfig:
-        """Inverse of :meth:`to_dict` (a run written before ``robot`` existed has the
-        default robot)."""
-        d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-        if "robot" in d:
-            d["robot"] = RobotParams(**d["robot"])
-        return cls(**d)
+__all__ = [
+    "TERMS",
+    "EnvConfig",
+    "EnvState",
+    "IntervalRecord",
+    "TrackingEnv",
+    "interval_reward",
+    "measure_terms",
+    "scenario_table",
+]
 
 
 @struct.dataclass
@@ -235,61 +66,6 @@ class EnvState:
     scenario: dist.Scenario
     command: Array
     decision: Array
-
-
-@struct.dataclass
-class IntervalRecord:
-    """The samples of one decision interval: the TRUE error before each sample (eq. 6),
-    its rates (eq. 7-9, true velocities), the applied command and the true velocity."""
-
-    error: Array
-    rate: Array
-    command: Array
-    velocity: Array
-
-
-def interval_reward(
-    config: EnvConfig, record: IntervalRecord, previous_command: Array, ts: float
-) -> tuple[Array, dict[str, Array]]:
-    """Eq. 15-17 over one interval of ``n`` samples (docs/HYBRID.md, "Reward"):
-
-    ``R = -a1 <|e|^2> - a2 <|de|^2> - a3 sum |e|^2 Ts - a4 <|u|^2> - a5 <|du/dt|^2>
-    + a6 <R_safety> + a7 R_efficiency``, with ``<.>`` the mean over the samples,
-    ``du/dt = (u_k - u_{k-1})/Ts`` (``u_{-1}`` = ``previous_command``),
-    ``R_safety = exp(-b1 (|v| - v_safe)^2) exp(-b2 (|w| - w_safe)^2)`` and
-    ``R_efficiency = -g1 sum (v^2 + w^2) Ts`` on the true body velocities, and
-    ``|e|^2 = e1^2 + e2^2 + c e3^2`` (``c`` = ``heading_weight``).
-    Returns the reward and the unweighted terms (:data:`TERMS`)."""
-    p2 = record.error[:, 0] ** 2 + record.error[:, 1] ** 2
-    h2 = record.error[:, 2] ** 2
-    e2 = p2 + config.heading_weight * h2
-    commands = jnp.concatenate([previous_command[None], record.command], axis=0)
-    du = (commands[1:] - commands[:-1]) / ts
-    v, w = jnp.abs(record.velocity[:, 0]), jnp.abs(record.velocity[:, 1])
-    b1, b2 = config.safety_beta
-    v_safe, w_safe = config.safe_velocity
-    safety = jnp.exp(-b1 * (v - v_safe) ** 2) * jnp.exp(-b2 * (w - w_safe) ** 2)
-    terms = {
-        "position": jnp.mean(p2),
-        "heading": jnp.mean(h2),
-        "error": jnp.mean(e2),
-        "rate": jnp.mean(jnp.sum(record.rate**2, axis=-1)),
-        "error_integral": jnp.sum(e2) * ts,
-        "command": jnp.mean(jnp.sum(record.command**2, axis=-1)),
-        "smoothness": jnp.mean(jnp.sum(du**2, axis=-1)),
-        "safety": jnp.mean(safety),
-        "efficiency": -config.efficiency_gamma * jnp.sum(v**2 + w**2) * ts,
-    }
-    reward = (
-        -config.error_weight * terms["error"]
-        - config.rate_weight * terms["rate"]
-        - config.integral_weight * terms["error_integral"]
-        - config.command_weight * terms["command"]
-        - config.smoothness_weight * terms["smoothness"]
-        + config.safety_weight * terms["safety"]
-        + config.efficiency_weight * terms["efficiency"]
-    )
-    return reward, terms
 
 
 def scenario_table() -> dist.Scenario:

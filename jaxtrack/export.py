@@ -12,8 +12,8 @@ few hundred kB). The directory it writes is a controller like the run: ``evaluat
 ``training.load_run(...)`` take it.
 
 ``--format numpy`` writes ``controller.npz`` (the controller's arrays, with a format
-version) and ``jaxtrack_controller.py`` (:mod:`jaxtrack.numpy_controller`, which needs
-NumPy only): a run directory, or a baseline by name (kanayama, smc, lqr, pd, nnfz,
+version) and ``jaxtrack_controller/`` (the package :mod:`jaxtrack.numpy_controller`,
+which needs NumPy only): a run directory, or a baseline by name (kanayama, smc, lqr, pd, nnfz,
 hybrid-fixed, default gains).
 """
 
@@ -37,9 +37,9 @@ class ExportConfig:
     out: Annotated[Path, tyro.conf.Positional]
     """New (or empty) directory for the model."""
     format: Literal["jax", "numpy"] = "jax"
-    """jax: train_config.json + actor.msgpack; numpy: controller.npz + jaxtrack_controller.py."""
+    """jax: train_config.json + actor.msgpack; numpy: controller.npz + jaxtrack_controller/."""
     overwrite: bool = False
-    """With --format numpy: replace the two files in an existing, non-empty OUT."""
+    """With --format numpy: replace the weights and the package in an existing, non-empty OUT."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    size = sum(f.stat().st_size for f in out.iterdir() if f.is_file())
+    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     print(f"exported {config.run} to {out} ({config.format}, {size / 1024:.1f} kB)")
     return 0
 

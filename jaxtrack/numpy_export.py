@@ -3,8 +3,8 @@
 :func:`controller_arrays` turns a JAX :class:`~jaxtrack.controllers.base.Controller`
 (a baseline by name, or a trained run through ``jaxtrack.controllers.trained``) into the
 flat ``{name: array}`` layout of ``numpy_controller.FORMAT_VERSION``; :func:`export_numpy`
-writes it to ``OUT/controller.npz`` with a copy of the NumPy-only module as
-``OUT/jaxtrack_controller.py``. ``python -m jaxtrack.export RUN OUT --format numpy`` calls it.
+writes it to ``OUT/controller.npz`` with a copy of the NumPy-only package as
+``OUT/jaxtrack_controller/``. ``python -m jaxtrack.export RUN OUT --format numpy`` calls it.
 """
 
 from __future__ import annotations
@@ -165,11 +165,13 @@ def export_numpy(
     source: str | os.PathLike | Controller, out: str | os.PathLike, overwrite: bool = False
 ) -> Path:
     """Write ``out/controller.npz`` (the arrays of :func:`controller_arrays`) and
-    ``out/jaxtrack_controller.py`` (a copy of :mod:`jaxtrack.numpy_controller`).
+    ``out/jaxtrack_controller/`` (a copy of the package :mod:`jaxtrack.numpy_controller`;
+    ``import jaxtrack_controller`` with ``out`` on ``sys.path``).
 
     ``source``: a Controller, a baseline name or a run directory. ``out`` must be new or
-    empty unless ``overwrite`` (then the two files are replaced, others left alone);
-    one sentence (``ValueError``) otherwise."""
+    empty unless ``overwrite`` (then the weights and the package are replaced, and an
+    older export's ``jaxtrack_controller.py`` removed, others left alone); one sentence
+    (``ValueError``) otherwise."""
     target = Path(out)
     check_new_directory(target, overwrite)
     controller = source if isinstance(source, Controller) else resolve(source)
@@ -178,5 +180,10 @@ def export_numpy(
     tmp = target / (nc.WEIGHTS_FILE + ".tmp.npz")
     np.savez(tmp, **arrays)
     os.replace(tmp, target / nc.WEIGHTS_FILE)
-    shutil.copyfile(nc.__file__, target / nc.MODULE_FILE)
+    package = target / nc.MODULE_DIR
+    if package.is_dir():
+        shutil.rmtree(package)
+    (target / (nc.MODULE_DIR + ".py")).unlink(missing_ok=True)  # an older export's one file
+    source_dir = Path(nc.__file__).parent
+    shutil.copytree(source_dir, package, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     return target

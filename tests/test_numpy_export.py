@@ -52,11 +52,13 @@ def exported(tmp_path_factory):
 
 
 def _load_copied(directory):
-    """The copied ``jaxtrack_controller.py`` of an export, imported from its file."""
+    """The copied ``jaxtrack_controller/`` package of an export, imported from its files
+    (registered first, so its modules' relative imports find it)."""
     spec = importlib.util.spec_from_file_location(
         f"jaxtrack_controller_{directory.name}", directory / nc.MODULE_FILE
     )
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
     spec.loader.exec_module(module)
     return module
 

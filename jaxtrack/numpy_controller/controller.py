@@ -1,0 +1,210 @@
+"""A trained run's actor (ReLU MLP, tanh output), its decoding and held decision, and
+:class:`NumpyController`, which runs any exported controller one control sample at a time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from .laws import (
+    F32,
+    Reference,
+    SMCGains,
+    _clip,
+    error_rates,
+    kanayama_command,
+    lqr_command,
+    pd_command,
+    smc_command,
+    tracking_error,
+)
+from .nnfz import hybrid_command, nnfz_command, nnfz_init_state
+
+
+def actor(layers, obs):
+    """The actor's MLP: ReLU hidden layers, tanh output (jaxtrack.rl.networks.Actor)."""
+    x = obs
+    for kernel, bias in layers[:-1]:
+        x = np.maximum(x @ kernel + bias, 0)
+    kernel, bias = layers[-1]
+    return np.tanh(x @ kernel + bias)
+
+
+def squash(p, a):
+    """An action in [-1, 1] to the gains (``jaxtrack.controllers.structures.squash``)."""
+    a = _clip(a, -1, 1)
+    c = p["ranges_centre"]
+    geometric = c * np.exp(a * np.where(a >= 0, p["log_up"], p["log_down"]))
+    linear = c + a * np.where(a >= 0, p["ranges_high"] - c, c - p["ranges_low"])
+    return np.where(p["ranges_log"], geometric, linear)
+
+
+def observation(p, integral, e, rates, ref):
+    """Eq. 13, scaled (``jaxtrack.tracking.observation``), for the error ``e``, its rates
+    ``rates`` (eq. 7-9 at the measured velocity) and the error integral; non-finite
+    entries become 0."""
+    clip = p["obs_integral_clip"]
+    terms = np.stack(np.broadcast_arrays(ref.v, ref.w, ref.dv, ref.dw), -1)
+    terms = np.broadcast_to(terms, e.shape[:-1] + (4,))
+    obs = np.concatenate(
+        [
+            e / p["obs_error_scale"],
+            rates / p["obs_rate_scale"],
+            _clip(integral, -clip, clip) / clip,
+            terms / p["obs_reference_scale"],
+        ],
+        -1,
+    )
+    return np.where(np.isfinite(obs), obs, F32(0))
+
+
+def _as_f32(x):
+    return np.asarray(x, F32)
+
+
+def _reference(ref) -> Reference:
+    get = ref.get if isinstance(ref, Mapping) else lambda name: getattr(ref, name)
+    try:
+        return Reference(*(_as_f32(get(name)) for name in Reference._fields))
+    except (AttributeError, KeyError, TypeError):
+        raise ValueError(
+            f"reference must have the fields {', '.join(Reference._fields)}, got "
+            f"{type(ref).__name__}."
+        ) from None
+
+
+def _measurement(m) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(m, Mapping):
+        pose, velocity = m.get("pose"), m.get("velocity")
+    elif hasattr(m, "pose"):
+        pose, velocity = m.pose, getattr(m, "velocity", None)
+    else:
+        pose, velocity = m
+    pose, velocity = _as_f32(pose), _as_f32(velocity)
+    if pose.shape[-1:] != (3,) or velocity.shape[-1:] != (2,):
+        raise ValueError(
+            f"measurement needs pose (..., 3) and velocity (..., 2), got {pose.shape} and "
+            f"{velocity.shape}."
+        )
+    return pose, velocity
+
+
+class NumpyController:
+    """A controller loaded from an exported ``.npz`` (:func:`load`).
+
+    ``init(robots=None)`` -> state (a dict of arrays; leading axis ``robots`` if given);
+    ``step(state, measurement, reference) -> (u, state)``, with ``u`` the raw command
+    ``(v, w)`` (float32, ``(2,)`` or ``(robots, 2)``). ``step`` never changes the state it is
+    given."""
+
+    def __init__(self, arrays: dict[str, np.ndarray], path: str = "<arrays>"):
+        self.path = path
+        self.kind = str(arrays["kind"])
+        self.structure = str(arrays["structure"]) if self.kind == "policy" else None
+        self.name = str(arrays["name"]) if "name" in arrays else self.kind
+        p: dict[str, Any] = {}
+        for key, value in arrays.items():
+            if value.dtype.kind == "f":
+                value = value.astype(F32)
+            p[key] = value
+        if "nnfz_scalars" in p:
+            forgetting, p0, p_max, eta0, beta = (F32(x) for x in p["nnfz_scalars"])
+            p.update(forgetting=forgetting, p0=p0, p_max=p_max, eta0=eta0, beta=beta)
+            p["adapt"] = bool(p["nnfz_adapt"])
+        if "ranges_log" in p:
+            log = p["ranges_log"].astype(bool)
+            safe = lambda x: np.where(log, x, F32(1))  # noqa: E731
+            p["ranges_log"] = log
+            p["log_up"] = np.log(safe(p["ranges_high"]) / safe(p["ranges_centre"]))
+            p["log_down"] = np.log(safe(p["ranges_centre"]) / safe(p["ranges_low"]))
+        if "actor_layers" in p:
+            n = int(p["actor_layers"])
+            p["layers"] = [(p[f"actor_kernel_{i}"], p[f"actor_bias_{i}"]) for i in range(n)]
+            p["decision_interval"] = int(p["decision_interval"])
+            p["ts"] = F32(p["ts"])
+        if "lqr_v_floor" in p:
+            p["lqr_v_floor"] = F32(p["lqr_v_floor"])
+        self.params = p
+
+    def __repr__(self) -> str:
+        what = f"policy-{self.structure}" if self.kind == "policy" else self.kind
+        return f"NumpyController({what!r}, from {self.path!r})"
+
+    # The state ---------------------------------------------------------------------------
+
+    def init(self, robots: int | None = None) -> dict[str, np.ndarray]:
+        """The per-robot state (``{}`` for memoryless laws) for one robot, or with a
+        leading axis of ``robots``."""
+        if robots is not None and (not isinstance(robots, int) or robots < 1):
+            raise ValueError(f"robots must be a positive integer or None, got {robots!r}.")
+        shape = () if robots is None else (robots,)
+        p, state = self.params, {}
+        if self.kind in ("nnfz", "hybrid-fixed") or self.structure == "hybrid":
+            state["nnfz"] = nnfz_init_state(p, shape)
+        if self.kind == "policy":
+            zero = np.zeros(shape + (self._action_size(),), F32)
+            state["decoded"] = self._decode(zero)
+            state["integral"] = np.zeros(shape + (3,), F32)
+            state["sample"] = np.zeros(shape, np.int64)
+        return state
+
+    def _action_size(self) -> int:
+        return int(self.params[f"actor_bias_{int(self.params['actor_layers']) - 1}"].shape[0])
+
+    def _decode(self, action):
+        p = self.params
+        if self.structure == "hybrid":
+            return squash(p, action)
+        bound = p["limits"] if self.structure == "td3" else p["bound"]
+        return _clip(action, -1, 1) * bound
+
+    # One control sample ------------------------------------------------------------------
+
+    def step(self, state: dict, measurement: Any, reference: Any) -> tuple[np.ndarray, dict]:
+        """The raw command ``u = (v, w)`` for this sample and the next state."""
+        pose, velocity = _measurement(measurement)
+        ref = _reference(reference)
+        p, kind = self.params, self.kind
+        e = tracking_error(pose, ref)
+        if kind == "kanayama":
+            return kanayama_command(p, e, ref), state
+        if kind == "pd":
+            return pd_command(p["kp"], p["kd"], e, error_rates(e, velocity, ref), ref), state
+        if kind == "smc":
+            return smc_command(p["lam"], p["eta"], p["phi"], e, ref), state
+        if kind == "lqr":
+            return lqr_command(p, e, ref), state
+        if kind == "nnfz":
+            teacher = SMCGains(p["lam"], p["eta"], p["phi"])
+            u, s = nnfz_command(p, state["nnfz"], e, ref, teacher)
+            return u, {**state, "nnfz": s}
+        if kind == "hybrid-fixed":
+            u, s = hybrid_command(p, p["hybrid_gains"], state["nnfz"], e, velocity, ref)
+            return u, {**state, "nnfz": s}
+        return self._policy_step(state, e, velocity, ref)
+
+    def _policy_step(self, state, e, velocity, ref):
+        p = self.params
+        sample = state["sample"]
+        decide = sample % p["decision_interval"] == 0
+        decoded = state["decoded"]
+        rates = error_rates(e, velocity, ref)
+        if np.any(decide):
+            obs = observation(p, state["integral"], e, rates, ref)
+            fresh = self._decode(actor(p["layers"], obs))
+            decoded = np.where(decide[..., None], fresh, decoded) if np.ndim(decide) else fresh
+        new = dict(state)
+        if self.structure == "hybrid":
+            u, new["nnfz"] = hybrid_command(p, decoded, state["nnfz"], e, velocity, ref, rates)
+        elif self.structure == "td3":
+            u = decoded
+        else:
+            u = lqr_command(p, e, ref) + decoded
+        clip = p["obs_integral_clip"]
+        new["integral"] = _clip(state["integral"] + p["ts"] * e, -clip, clip)
+        new["decoded"] = decoded
+        new["sample"] = sample + 1
+        return u, new

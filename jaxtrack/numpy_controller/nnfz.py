@@ -1,0 +1,141 @@
+"""The NNFZ in NumPy: the ANFIS forward pass and its online adaptation (eq. 18-24; local RLS
+on the consequents, the premise gradient step), and the hybrid's SoftMax fusion of PD,
+NNFZ and SMC (eq. 31-32).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from .laws import (
+    F32,
+    Reference,
+    SMCGains,
+    error_rates,
+    feed_forward,
+    pd_command,
+    smc_command,
+    softmax,
+)
+
+#: Packed 4 x 4 symmetric covariance: the upper triangle, row by row (as jaxtrack's RLS).
+PACKED = tuple((i, j) for i in range(4) for j in range(i, 4))
+_UNPACK = np.array([[PACKED.index((min(i, j), max(i, j))) for j in range(4)] for i in range(4)])
+_DIAG = np.array([PACKED.index((i, i)) for i in range(4)])
+_PI_, _PJ_ = np.array([i for i, _ in PACKED]), np.array([j for _, j in PACKED])
+#: Smallest membership-function width, log (jaxtrack.controllers.anfis.MIN_WIDTH = 0.05).
+_LOG_MIN_WIDTH = F32(math.log(0.05))
+
+
+def nnfz_init_state(p, shape=()):
+    """The pre-trained premises and consequents and ``P = p0 I`` (packed), ``k = 0``."""
+    consequents = np.moveaxis(p["nnfz_consequents"], 1, 0)  # (4, 2, R)
+    covariance = np.zeros((len(PACKED),) + consequents.shape[1:], F32)
+    covariance[_DIAG] = p["p0"]
+    tile = lambda x: np.array(np.broadcast_to(x, shape + x.shape))  # noqa: E731
+    return {
+        "centres": tile(p["nnfz_centres"]),
+        "log_widths": tile(p["nnfz_log_widths"]),
+        "consequents": tile(consequents),
+        "covariance": tile(covariance),
+        "k": np.zeros(shape, np.int32),
+    }
+
+
+def _log_firing(log_mu):
+    """Eq. 19 in log space on the grid (first input slowest): ``(..., channels, R)``."""
+    total = log_mu[..., 0, :]
+    for i in range(1, log_mu.shape[-2]):
+        total = (total[..., :, None] + log_mu[..., i, None, :]).reshape(total.shape[:-1] + (-1,))
+    return total
+
+
+def _combine(coefficients, phi):
+    """``sum_i coefficients[i] phi_i``: ``coefficients`` ``(..., 4, 2, R)``, ``phi`` (..., 4)."""
+    return np.einsum("...icr,...i->...cr", coefficients, phi)
+
+
+def nnfz_step(p, s, x, target):
+    """One online step of the ANFIS for scaled errors ``x`` (..., 3) and the teacher's
+    normalised correction ``target`` (..., 2): the a-priori output ``y`` (..., 2), then the
+    local RLS on the consequents and ``premise -= eta(k) dE/dpremise`` (eq. 22-24)."""
+    centres, log_widths, theta = s["centres"], s["log_widths"], s["consequents"]
+    x_rule = x[..., p["nnfz_inputs"]]  # (..., 2, n_in)
+    phi = np.concatenate([np.ones(x.shape[:-1] + (1,), F32), x], -1)  # (..., 4)
+    inv_var = np.exp(-2 * log_widths)
+    offset = x_rule[..., None] - centres
+    wbar = softmax(_log_firing(-0.5 * offset**2 * inv_var))  # (..., 2, R)
+    f = _combine(theta, phi)
+    y = (wbar * f).sum(-1)  # (..., 2), eq. 21
+    if not p["adapt"]:
+        return y, s
+    # Premise gradient of E = 1/2 (target - y)^2 (eq. 23), in closed form.
+    n_in, n_mfs = centres.shape[-2], centres.shape[-1]
+    g = -(target - y)[..., None] * wbar * (f - y[..., None])
+    g = g.reshape(g.shape[:-1] + (n_mfs,) * n_in)
+    axes = [tuple(-n_in + a for a in range(n_in) if a != i) for i in range(n_in)]
+    d_log_mu = np.stack([g.sum(axis=ax) for ax in axes], -2)
+    # Local RLS with forgetting, P_j packed (jaxtrack.controllers.anfis.rls).
+    cov = s["covariance"]  # (..., 10, 2, R)
+    full = cov[..., _UNPACK, :, :]  # (..., 4, 4, 2, R)
+    p_phi = np.einsum("...ijcr,...j->...icr", full, phi)  # (..., 4, 2, R)
+    phi_b = phi[..., :, None, None]
+    forgetting, p_max = p["forgetting"], p["p_max"]
+    scale = wbar / (forgetting + wbar * (p_phi * phi_b).sum(-3))
+    error = target[..., None] - f
+    theta = theta + (scale * error)[..., None, :, :] * p_phi
+    trace = cov[..., _DIAG, :, :].sum(-3) - scale * (p_phi * p_phi).sum(-3)
+    factor = np.minimum(1 / forgetting, 4 * p_max / trace)
+    outer = (factor * scale)[..., None, :, :]
+    cov = factor[..., None, :, :] * cov - outer * p_phi[..., _PI_, :, :] * p_phi[..., _PJ_, :, :]
+    # Eq. 22 with the rate of eq. 24, widths floored.
+    eta = p["eta0"] / (1 + p["beta"] * np.sqrt(s["k"].astype(F32)))
+    eta = eta[..., None, None, None]
+    centres = centres - eta * (d_log_mu * offset * inv_var)
+    log_widths = np.maximum(log_widths - eta * (d_log_mu * offset**2 * inv_var), _LOG_MIN_WIDTH)
+    new = {
+        "centres": centres,
+        "log_widths": log_widths,
+        "consequents": theta,
+        "covariance": cov,
+        "k": s["k"] + 1,
+    }
+    return y, new
+
+
+def nnfz_command(
+    p: dict[str, Any],
+    s: dict[str, np.ndarray],
+    e: np.ndarray,
+    ref: Reference,
+    teacher: SMCGains,
+    ff: np.ndarray | None = None,
+    u_smc: np.ndarray | None = None,
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """``u = (v_d cos e3, w_d) + OUTPUT_SCALES y`` (eq. 21 on the feed-forward) with the
+    teacher SMC's gains ``teacher`` (its command ``u_smc``, if already computed) driving
+    the update of eq. 22-24 (feedback-error learning)."""
+    ff = feed_forward(e, ref) if ff is None else ff
+    out = p["nnfz_output_scales"]
+    u_smc = smc_command(*teacher, e, ref, ff) if u_smc is None else u_smc
+    target = (u_smc - ff) / out
+    y, s = nnfz_step(p, s, e / p["nnfz_input_scales"], target)
+    return ff + out * y, s
+
+
+def hybrid_command(p, gains, s, e, velocity, ref, rates=None):
+    """Eq. 31-32: ``u = softmax(alpha) . (u_TD3, u_NNFZ, u_SMC)`` for the flat gains
+    ``(kp 3, kd 3, lam 2, eta 2, logits 3)`` (eq. 14); the SMC with the agent's
+    ``lambda, eta`` is also the NNFZ's teacher."""
+    kp, kd, lam = gains[..., 0:3], gains[..., 3:6], gains[..., 6:8]
+    eta, logits = gains[..., 8:10], gains[..., 10:13]
+    ff = feed_forward(e, ref)
+    rates = error_rates(e, velocity, ref) if rates is None else rates
+    u_td3 = pd_command(kp, kd, e, rates, ref, ff)
+    u_smc = smc_command(lam, eta, p["phi"], e, ref, ff)
+    u_nnfz, s = nnfz_command(p, s, e, ref, SMCGains(lam, eta, p["phi"]), ff, u_smc)
+    commands = np.stack([u_td3, u_nnfz, u_smc], -2)
+    return (softmax(logits)[..., None, :] @ commands)[..., 0, :], s

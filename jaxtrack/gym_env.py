@@ -42,6 +42,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from jaxtrack import references as refs
+from jaxtrack.checks import positive_int
 from jaxtrack.env import EnvConfig, EnvState, TrackingEnv
 from jaxtrack.seeds import is_int_seed, seed_key
 
@@ -220,8 +221,7 @@ class TrackingVectorEnv(VectorEnv):
         config: EnvConfig | dict | None = None,
         render_mode: str | None = None,
     ):
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}.")
+        num_envs = positive_int(num_envs, "num_envs")
         if render_mode is not None:
             raise ValueError("the vector environment does not render; use TrackingGymEnv.")
         self.env = make_tracking_env(structure, reference, config)

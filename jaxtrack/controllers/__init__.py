@@ -5,7 +5,7 @@
 A trained run becomes a controller one layer up: :func:`jaxtrack.runs.load_controller`."""
 
 from jaxtrack.controllers import registry
-from jaxtrack.controllers.anfis import nnfz
+from jaxtrack.controllers.anfis import NNFZOptions, PretrainOptions, nnfz
 from jaxtrack.controllers.base import Controller
 from jaxtrack.controllers.fusion import fuse, fusion_weights
 from jaxtrack.controllers.hybrid import hybrid_fixed
@@ -20,6 +20,8 @@ REGISTRY = registry.builders()
 
 __all__ = [
     "Controller",
+    "NNFZOptions",
+    "PretrainOptions",
     "REGISTRY",
     "fuse",
     "fusion_weights",

@@ -3,8 +3,7 @@
 Each returns the value as a plain Python number or raises ``ValueError`` with one sentence that
 names the argument (``name``, e.g. ``"robots"`` or ``"--num-envs"``). NumPy scalars are accepted;
 a ``bool`` is never a number here. This module imports only the standard library and NumPy, so
-the JAX-free deployment (:mod:`jaxtrack.numpy_controller`) and the CLIs' checks before JAX
-starts can use it.
+the command lines can run their checks before JAX starts.
 """
 
 from __future__ import annotations

@@ -30,8 +30,8 @@ from flax import struct
 
 from jaxtrack import disturbances as dist
 from jaxtrack.controllers.policy import decision_observation, held_controller
+from jaxtrack.controllers.registry import structure as make_structure
 from jaxtrack.controllers.structures import Structure
-from jaxtrack.controllers.structures import structure as make_structure
 from jaxtrack.env_config import EnvConfig
 from jaxtrack.references import Reference, sample, training_reference
 from jaxtrack.reward import TERMS, IntervalRecord, interval_reward

@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import json
+import sys
+from pathlib import Path
+
+import jax.numpy as jnp
 import pytest
 
 import jaxtrack as jt
 from jaxtrack import evaluation, tuning
 from jaxtrack.controllers import REGISTRY, registry
+from jaxtrack.controllers.base import stateless_init
+from jaxtrack.tracking import feed_forward, tracking_error
 
 
 def test_every_builder_builds_the_controller_of_its_name():
@@ -29,11 +36,14 @@ def test_paper_names_cover_the_paper_rows_once_each():
 
 
 def test_derived_views_follow_the_entries(monkeypatch):
-    """Adding one entry is enough: the builders, the paper names and the tuning builders
-    are all views of ``registry.ENTRIES``."""
+    """Adding one entry is enough: the builders (``controllers.REGISTRY`` too), the paper
+    names, the structures and the tuning builders are all views of ``registry.ENTRIES``."""
     extra = registry.Entry(jt.controllers.kanayama, "Extra", "a test entry")
     monkeypatch.setitem(registry.ENTRIES, "extra", extra)
     assert registry.builders()["extra"] is jt.controllers.kanayama
+    assert REGISTRY["extra"] is jt.controllers.kanayama and "extra" not in registry.STRUCTURES
+    assert set(registry.STRUCTURES) == {"td3", "lqr-rl", "hybrid"}
+    assert registry.structure("td3").name == "td3"
     assert registry.paper_names()["extra"] == "Extra"
     assert tuning.BUILDERS == {name: registry.builders()[name] for name in tuning.GRIDS}
 
@@ -41,3 +51,47 @@ def test_derived_views_follow_the_entries(monkeypatch):
 def test_unknown_controller_name_is_one_sentence():
     with pytest.raises(ValueError, match=r"unknown controller 'nope'; choose from kanayama, "):
         evaluation.sweep(["nope"], robots=1, duration=0.1)
+
+
+def toy(k: float = 1.0) -> jt.controllers.Controller:
+    """A toy proportional law on the feed-forward: ``u = u_ff + k (e1, e2)``."""
+    gain = jnp.float32(k)
+
+    def apply(params, state, measurement, reference):
+        error = tracking_error(measurement.pose, reference)
+        return feed_forward(error, reference) + params * error[:2], state
+
+    return jt.controllers.Controller(gain, stateless_init, apply, "toy")
+
+
+def test_a_new_controller_is_one_entry_and_evaluate_py_runs_it(monkeypatch, tmp_path, capsys):
+    """One entry registers a fixed-gain controller: ``evaluate.py`` builds it by name, takes
+    ``--gain toy.k=...`` for its builder, and reports the numbers the sweep gives for the
+    same controller; without the entry the name is refused."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    import evaluate
+
+    cell = ["--robots", "2", "--duration", "1", "--references", "circle"]
+    cell += ["--variants", "feasible", "--scenarios", "nominal"]
+    assert evaluate.main([*cell, "--controllers", "toy"]) == 2
+    assert "unknown controller 'toy'" in capsys.readouterr().err
+    monkeypatch.setitem(registry.ENTRIES, "toy", registry.Entry(toy, None, "a toy law"))
+    assert "toy" in REGISTRY and "toy" not in registry.STRUCTURES
+    rmse = {}
+    for k in ("1.0", "0.0"):
+        out = tmp_path / f"toy-{k}.json"
+        argv = [*cell, "--controllers", "toy", "--gain", f"toy.k={k}", "--json", str(out)]
+        assert evaluate.main(argv) == 0
+        (entry,) = json.loads(out.read_text())["cells"]
+        rmse[k] = entry["metrics"]["rmse"]["mean"]
+    assert "toy" in capsys.readouterr().out
+    ours = evaluation.sweep(
+        {"toy": toy(1.0)},
+        references=("circle",),
+        variants=("feasible",),
+        scenarios=("nominal",),
+        robots=2,
+        duration=1.0,
+    )
+    assert rmse["1.0"] == pytest.approx(ours.cells[0].metrics["rmse"]["mean"], rel=1e-6)
+    assert rmse["0.0"] != pytest.approx(rmse["1.0"], rel=1e-3)  # the gain reached the law

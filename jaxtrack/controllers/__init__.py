@@ -15,8 +15,8 @@ from jaxtrack.controllers.pd import pd
 from jaxtrack.controllers.smc import smc
 
 #: Controllers that ``evaluate.py`` can build by name, with their documented defaults
-#: (derived from :data:`jaxtrack.controllers.registry.ENTRIES`).
-REGISTRY = registry.builders()
+#: (a view of :data:`jaxtrack.controllers.registry.ENTRIES`, read at each use).
+REGISTRY = registry.BUILDERS
 
 __all__ = [
     "Controller",

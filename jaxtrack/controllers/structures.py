@@ -238,16 +238,3 @@ def lqr_rl_structure(robot: RobotParams | None = None) -> Structure:
     bound = RESIDUAL_FRACTION * jnp.asarray([robot.v_max, robot.w_max], jnp.float32)
     params = LQRRLParams(lqr=lqr(robot=robot).params, bound=bound)
     return Structure(params, _lqr_rl_decode, _stateless, _lqr_rl_command, 2, "lqr-rl")
-
-
-#: Structures by name (``train.py --controller``).
-STRUCTURES = {"hybrid": hybrid_structure, "td3": td3_structure, "lqr-rl": lqr_rl_structure}
-
-
-def structure(name: str, robot: RobotParams | None = None) -> Structure:
-    """The structure called ``name`` (hybrid, td3 or lqr-rl) for ``robot``."""
-    if name not in STRUCTURES:
-        raise ValueError(f"unknown policy structure {name!r}; choose from {', '.join(STRUCTURES)}.")
-    if name == "hybrid":
-        return hybrid_structure()
-    return STRUCTURES[name](robot)

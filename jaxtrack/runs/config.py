@@ -16,7 +16,7 @@ from typing import Any
 
 from jaxtrack.checks import positive_int
 from jaxtrack.controllers import REGISTRY
-from jaxtrack.controllers.structures import STRUCTURES
+from jaxtrack.controllers.registry import STRUCTURES
 from jaxtrack.env import EnvConfig
 from jaxtrack.rl import BATCHING, TD3Config
 from jaxtrack.seeds import MAX_SEED, check_seed

@@ -62,7 +62,7 @@ from jaxtrack.controllers.anfis.rls import (
     rls_local_update,
     unpack_symmetric,
 )
-from jaxtrack.controllers.anfis.structure import (
+from jaxtrack.controllers.anfis.rule_base import (
     INPUT_SCALES,
     MIN_WIDTH,
     N_CHANNELS,

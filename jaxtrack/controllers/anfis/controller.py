@@ -34,7 +34,7 @@ from jaxtrack.controllers.anfis.offline import jang_hybrid_learning, teacher_dat
 from jaxtrack.controllers.anfis.online import NNFZState, adapt_step
 from jaxtrack.controllers.anfis.options import NNFZOptions, PretrainOptions, split_settings
 from jaxtrack.controllers.anfis.rls import pack_symmetric
-from jaxtrack.controllers.anfis.structure import (
+from jaxtrack.controllers.anfis.rule_base import (
     INPUT_SCALES,
     N_CHANNELS,
     OUTPUT_SCALES,

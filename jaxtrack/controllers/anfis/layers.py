@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxtrack.controllers.anfis.structure import Premise, RuleBase
+from jaxtrack.controllers.anfis.rule_base import Premise, RuleBase
 
 Array = jax.Array
 

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxtrack.controllers.anfis.layers import anfis_forward, regressor
-from jaxtrack.controllers.anfis.structure import (
+from jaxtrack.controllers.anfis.rule_base import (
     N_CHANNELS,
     N_INPUTS,
     Premise,

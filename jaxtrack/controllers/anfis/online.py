@@ -28,7 +28,7 @@ from jaxtrack.controllers.anfis.layers import (
     regressor,
 )
 from jaxtrack.controllers.anfis.rls import rls_global_update, rls_local_update
-from jaxtrack.controllers.anfis.structure import N_CHANNELS, Premise, RuleBase, _floor_widths
+from jaxtrack.controllers.anfis.rule_base import N_CHANNELS, Premise, RuleBase, _floor_widths
 
 if TYPE_CHECKING:
     from jaxtrack.controllers.anfis.controller import NNFZParams

@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from jaxtrack.checks import positive_int
+
 
 @struct.dataclass
 class Transition:
@@ -42,8 +44,7 @@ class BufferState:
 
 def buffer_init(example: Any, capacity: int) -> BufferState:
     """An empty buffer for items shaped like ``example`` (one item, no batch axis)."""
-    if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity <= 0:
-        raise ValueError(f"capacity must be a positive integer, got {capacity!r}.")
+    capacity = positive_int(capacity, "capacity")
     data = jax.tree_util.tree_map(
         lambda x: jnp.zeros((capacity,) + jnp.shape(x), jnp.asarray(x).dtype), example
     )

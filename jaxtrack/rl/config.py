@@ -11,6 +11,8 @@ import math
 import numbers
 from typing import Any
 
+from jaxtrack.checks import is_int, positive_int
+
 
 @dataclasses.dataclass(frozen=True)
 class TD3Config:
@@ -78,7 +80,7 @@ class TD3Config:
             widths = tuple(self.hidden_sizes)
         except TypeError:
             widths = ()
-        if not widths or not all(_is_int(h) and h > 0 for h in widths):
+        if not widths or not all(is_int(h) and h > 0 for h in widths):
             raise ValueError(
                 "hidden_sizes must be a non-empty tuple of positive integer widths, got "
                 f"{self.hidden_sizes!r}."
@@ -140,7 +142,7 @@ class TD3Config:
                 "exploration_anneal_fraction must be in [0, 1], got "
                 f"{self.exploration_anneal_fraction!r}."
             )
-        if not _is_int(self.learning_starts) or self.learning_starts < 0:
+        if not is_int(self.learning_starts) or self.learning_starts < 0:
             raise ValueError(
                 f"learning_starts must be an integer >= 0, got {self.learning_starts!r}."
             )
@@ -185,10 +187,6 @@ class TD3Config:
         return cls(**d)
 
 
-def _is_int(value: object) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
 def _real(cfg: TD3Config, name: str) -> None:
     """Check that a setting is a real number (not a bool or a string); store it as float."""
     value = getattr(cfg, name)
@@ -199,7 +197,4 @@ def _real(cfg: TD3Config, name: str) -> None:
 
 def _positive_int(cfg: TD3Config, name: str) -> None:
     """Check a count; NumPy integers are accepted and stored as ``int`` (JSON-friendly)."""
-    value = getattr(cfg, name)
-    if not _is_int(value) or value <= 0:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}.")
-    object.__setattr__(cfg, name, int(value))
+    object.__setattr__(cfg, name, positive_int(getattr(cfg, name), name))

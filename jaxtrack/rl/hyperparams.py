@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jaxtrack.checks import positive_int
 from jaxtrack.rl.config import TD3Config
 
 
@@ -75,8 +76,7 @@ def hyperparams_batch(
     ``hyperparams_batch(config, 3, actor_lr=[1e-3, 3e-4, 1e-4])``. Every agent's values are
     checked by :class:`TD3Config` (one sentence naming the agent and the field).
     """
-    if isinstance(num_agents, bool) or not isinstance(num_agents, int) or num_agents <= 0:
-        raise ValueError(f"num_agents must be a positive integer, got {num_agents!r}.")
+    num_agents = positive_int(num_agents, "num_agents")
     unknown = sorted(set(values) - set(FIELDS))
     if unknown:
         raise ValueError(

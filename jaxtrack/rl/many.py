@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxtrack.checks import positive_int
 from jaxtrack.rl.checkpoint import Checkpointer
 from jaxtrack.rl.config import TD3Config
 from jaxtrack.rl.hyperparams import TD3Hyperparams, check_batch, hyperparams_batch
@@ -72,8 +73,7 @@ class ManyTrainer:
         devices: Sequence[jax.Device] | None = None,
         batching: str = "vmap",
     ) -> None:
-        if isinstance(num_agents, bool) or not isinstance(num_agents, int) or num_agents <= 0:
-            raise ValueError(f"num_agents must be a positive integer, got {num_agents!r}.")
+        num_agents = positive_int(num_agents, "num_agents")
         if batching not in BATCHING:
             raise ValueError(f"batching must be one of {', '.join(BATCHING)}, got {batching!r}.")
         self.trainer = Trainer(config, env)

@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from jaxtrack.checks import positive_int
+
 
 @struct.dataclass
 class PendulumState:
@@ -67,9 +69,7 @@ class Pendulum(struct.PyTreeNode):
     max_speed: float = struct.field(pytree_node=False, default=8.0)
 
     def __post_init__(self) -> None:
-        steps = self.max_episode_steps
-        if isinstance(steps, bool) or not isinstance(steps, int) or steps <= 0:
-            raise ValueError(f"max_episode_steps must be a positive integer, got {steps!r}.")
+        positive_int(self.max_episode_steps, "max_episode_steps")
 
     @staticmethod
     def _obs(th: jax.Array, thdot: jax.Array) -> jax.Array:

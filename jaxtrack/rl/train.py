@@ -28,6 +28,7 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
+from jaxtrack.checks import positive_int
 from jaxtrack.paths import first_existing
 from jaxtrack.rl.buffer import BufferState, Transition, buffer_add, buffer_init, buffer_sample
 from jaxtrack.rl.checkpoint import Checkpointer
@@ -582,10 +583,8 @@ def evaluate(
     pytree ``env`` may hold arrays (e.g. one agent's ``state.env_model``).
     """
     check_environment(env)
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes <= 0:
-        raise ValueError(f"episodes must be a positive integer, got {episodes!r}.")
-    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps <= 0:
-        raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}.")
+    episodes = positive_int(episodes, "episodes")
+    max_steps = positive_int(max_steps, "max_steps")
     actor = actor_from_params(params, env.action_size)
     key = as_raw_key(key)
     if is_pytree(env):

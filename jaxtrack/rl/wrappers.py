@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from jaxtrack.checks import positive_int
 from jaxtrack.rl.protocol import check_environment
 
 
@@ -68,10 +69,8 @@ class BatchedAutoReset:
 
     def __init__(self, env: Any, num_envs: int) -> None:
         check_environment(env)
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs <= 0:
-            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}.")
         self.env = env
-        self.num_envs = num_envs
+        self.num_envs = positive_int(num_envs, "num_envs")
         self.observation_size = int(env.observation_size)
         self.action_size = int(env.action_size)
 

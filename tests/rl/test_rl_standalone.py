@@ -37,8 +37,8 @@ def test_import_jaxtrack_rl_loads_nothing_of_the_tracking_stack() -> None:
     assert first == "False"
     loaded = json.loads(second)
     assert loaded[0] == "jaxtrack"
-    # besides the engine, only the two standard-library utilities it shares with the CLIs
-    shared = {"jaxtrack.paths", "jaxtrack.seeds"}
+    # besides the engine, only the standard-library (and NumPy) utilities it shares with the CLIs
+    shared = {"jaxtrack.checks", "jaxtrack.paths", "jaxtrack.seeds"}
     assert all(m.startswith("jaxtrack.rl") or m in shared for m in loaded[1:]), loaded
 
 

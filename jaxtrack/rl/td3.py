@@ -33,7 +33,7 @@ class AgentState:
     critic_params: Any  # twin critics, stacked on a leading axis of size 2
     target_actor_params: Any
     target_critic_params: Any
-    actor_opt_state: Any
+    actor_opt_state: Any  # Adam's state (the inner state of :data:`OPTIMIZER`)
     critic_opt_state: Any
     critic_updates: jax.Array  # int32: number of critic updates done so far
     actor_updates: jax.Array  # int32: number of (delayed) actor updates done so far
@@ -48,6 +48,34 @@ class UpdateInfo:
     actor_loss: jax.Array
     q_mean: jax.Array
     actor_updated: jax.Array
+
+
+OPTIMIZER = optax.inject_hyperparams(optax.adam)(learning_rate=1e-3)
+"""Adam (Table 2) with its learning rate a hyper-parameter of the optimiser state.
+
+Built once; the ``learning_rate`` given here is a placeholder: every update injects the
+agent's own rate, a leaf of :class:`TD3Hyperparams` (see :func:`adam_update`)."""
+
+
+def adam_update(
+    grads: Any, opt_state: Any, params: Any, learning_rate: jax.Array
+) -> tuple[Any, Any]:
+    """One :data:`OPTIMIZER` update at ``learning_rate`` (a leaf or a constant).
+
+    ``opt_state`` is Adam's own state, the checkpointed one (its tree is the one of
+    ``optax.adam``, so checkpoints of earlier versions still load); it is wrapped in the
+    ``inject_hyperparams`` state here with the agent's learning rate, which lives in
+    :class:`TD3Hyperparams` alone. optax scales by ``-learning_rate`` as a float32 array,
+    so a leaf gives the same bits as the constant.
+    """
+    wrapped = optax.InjectStatefulHyperparamsState(
+        count=jnp.zeros((), jnp.int32),  # counts only schedules' steps; there are none
+        hyperparams={"learning_rate": learning_rate},
+        hyperparams_states={},
+        inner_state=opt_state,
+    )
+    updates, new = OPTIMIZER.update(grads, wrapped, params)
+    return updates, new.inner_state
 
 
 def soft_update(target: Any, online: Any, tau: float | jax.Array) -> Any:
@@ -128,16 +156,6 @@ class TD3:
         )
         self.critic = Critic(hidden_sizes=config.hidden_sizes)
 
-    @staticmethod
-    def optimizer(learning_rate: jax.Array) -> optax.GradientTransformation:
-        """Adam (Table 2) at a learning rate that may be a traced leaf.
-
-        optax scales by ``-learning_rate`` whether it is a float or an array, so a leaf
-        gives the same bits as the constant; the optimiser state has no learning rate in
-        it, which stays in :class:`TD3Hyperparams` alone.
-        """
-        return optax.adam(learning_rate)
-
     def init(self, key: jax.Array, hyperparams: TD3Hyperparams | None = None) -> AgentState:
         """Random online networks, targets equal to them (Algorithm 1, steps 1-2).
 
@@ -154,8 +172,8 @@ class TD3:
             critic_params=critic_params,
             target_actor_params=actor_params,
             target_critic_params=critic_params,
-            actor_opt_state=self.optimizer(hp.actor_lr).init(actor_params),
-            critic_opt_state=self.optimizer(hp.critic_lr).init(critic_params),
+            actor_opt_state=OPTIMIZER.init(actor_params).inner_state,
+            critic_opt_state=OPTIMIZER.init(critic_params).inner_state,
             critic_updates=jnp.zeros((), jnp.int32),
             actor_updates=jnp.zeros((), jnp.int32),
             hyperparams=hp,
@@ -190,8 +208,8 @@ class TD3:
             return critic_loss(q, y), jnp.mean(q)
 
         (closs, q_mean), grads = jax.value_and_grad(c_loss, has_aux=True)(state.critic_params)
-        updates, critic_opt_state = self.optimizer(hp.critic_lr).update(
-            grads, state.critic_opt_state, state.critic_params
+        updates, critic_opt_state = adam_update(
+            grads, state.critic_opt_state, state.critic_params, hp.critic_lr
         )
         critic_params = optax.apply_updates(state.critic_params, updates)
         critic_updates = state.critic_updates + 1
@@ -210,8 +228,8 @@ class TD3:
                 return actor_loss(q1, a, self.config.actor_action_penalty)
 
             aloss, agrads = jax.value_and_grad(a_loss)(s.actor_params)
-            aupd, actor_opt_state = self.optimizer(hp.actor_lr).update(
-                agrads, s.actor_opt_state, s.actor_params
+            aupd, actor_opt_state = adam_update(
+                agrads, s.actor_opt_state, s.actor_params, hp.actor_lr
             )
             actor_params = optax.apply_updates(s.actor_params, aupd)
             s = s.replace(

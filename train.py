@@ -20,7 +20,7 @@ from tyro.constructors import ConstructorRegistry, StructConstructorSpec, Struct
 
 from jaxtrack import distributed
 from jaxtrack.rl import CorruptCheckpointError, TD3Config
-from jaxtrack.rl.train import DamagedMetricsError
+from jaxtrack.rl import DamagedMetricsError
 from jaxtrack.training import DEFAULT_TD3, TrainConfig, prepare, run_plan
 
 #: Why train.py refuses a multi-process run (docs/RL.md, "Several devices").

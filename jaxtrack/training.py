@@ -431,8 +431,7 @@ def check_resumable(run: Path) -> int:
     manifest, and ``metrics.csv`` complete up to it (:func:`jaxtrack.rl.train.metrics_damage`).
     ``ValueError`` (one sentence) if there is no checkpoint, every one is damaged (nothing
     is moved then), or metrics.csv is damaged."""
-    from jaxtrack.rl.checkpoint import verify_step
-    from jaxtrack.rl.train import metrics_damage
+    from jaxtrack.rl import metrics_damage, verify_step
 
     directory = run / "checkpoints"
     names = [p.name for p in directory.iterdir()] if directory.is_dir() else []

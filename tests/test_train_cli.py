@@ -581,10 +581,10 @@ def test_resume_with_a_cut_metrics_csv_is_refused_and_changes_nothing(
 
 
 def test_a_row_cut_after_the_checkpoint_is_dropped_and_one_before_it_refused(tiny_run, tmp_path):
-    """The engine's own guard (jaxtrack.rl.train): a kill while writing the row of a chunk
+    """The engine's own guard (jaxtrack.rl.metrics): a kill while writing the row of a chunk
     after the resumed checkpoint is repaired (the row is written again), a cut row that the
     checkpoint already holds raises DamagedMetricsError and leaves the file as it was."""
-    from jaxtrack.rl import train as engine
+    from jaxtrack.rl import metrics as engine
 
     fields = engine.METRIC_FIELDS + training.VALIDATION_FIELDS
     path = tmp_path / "metrics.csv"
@@ -592,10 +592,10 @@ def test_a_row_cut_after_the_checkpoint_is_dropped_and_one_before_it_refused(tin
     cut_metrics(tmp_path, CHUNKS - 1)  # row 12 cut short
     text = path.read_text()
     with pytest.raises(engine.DamagedMetricsError, match=r"\(row 12 is cut short\)"):
-        engine._rewrite_metrics(path, CHUNKS, fields)
+        engine.rewrite_metrics(path, CHUNKS, fields)
     assert path.read_text() == text
     assert engine.metrics_damage(path, CHUNKS - 1) is None
-    engine._rewrite_metrics(path, CHUNKS - 1, fields)
+    engine.rewrite_metrics(path, CHUNKS - 1, fields)
     assert [int(r["chunk"]) for r in rows_of(tmp_path)] == list(range(1, CHUNKS))
     assert rows_of(tmp_path) == rows_of(tiny_run[0])[: CHUNKS - 1]
 

@@ -14,11 +14,8 @@ the same one program, bitwise each agent's single run.
 
 from __future__ import annotations
 
-import json
 import os
-import time
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 import jax
@@ -27,20 +24,12 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxtrack.checks import positive_int
-from jaxtrack.rl.checkpoint import Checkpointer
 from jaxtrack.rl.config import TD3Config
 from jaxtrack.rl.hyperparams import TD3Hyperparams, check_batch, hyperparams_batch
+from jaxtrack.rl.loop import ChunkMetrics, TrainState
+from jaxtrack.rl.rundir import AgentValues, RunSpec, check_run_dir, drive
 from jaxtrack.rl.td3 import AgentState
-from jaxtrack.rl.train import (
-    METRIC_FIELDS,
-    Trainer,
-    TrainState,
-    _append_metrics,
-    _rewrite_metrics,
-    check_resumed_env,
-    metrics_row,
-    progress_bar,
-)
+from jaxtrack.rl.train import Trainer
 
 AXIS = "agents"
 BATCHING = ("vmap", "loop")
@@ -98,7 +87,8 @@ class ManyTrainer:
                 "with a count that divides them."
             )
         self.mesh = Mesh(np.array(self.devices), (AXIS,))
-        template = jax.eval_shape(self.trainer._init, jax.random.key(0))
+        self.loop = self.trainer.loop
+        template = jax.eval_shape(self.loop.init, jax.random.key(0))
         self.axes = agent_axes(template)
         self.shardings = jax.tree_util.tree_map(
             lambda ax: NamedSharding(
@@ -110,17 +100,17 @@ class ManyTrainer:
         if template.env_model is None:  # a plain environment: nothing to place
             self.shardings = self.shardings.replace(env_model=None)
         per_agent = NamedSharding(self.mesh, PartitionSpec(AXIS))
-        batched_init = jax.vmap(self.trainer._init, in_axes=(0, 0, 0), out_axes=self.axes)
+        batched_init = jax.vmap(self.loop.init, in_axes=(0, 0, 0), out_axes=self.axes)
         self._init = jax.jit(batched_init, out_shardings=self.shardings)
         batched_chunk = (
-            jax.vmap(self.trainer._run_chunk, in_axes=(self.axes,), out_axes=(self.axes, 0))
+            jax.vmap(self.loop.run_chunk, in_axes=(self.axes,), out_axes=(self.axes, 0))
             if batching == "vmap"
             else self._chunk_loop
         )
         self.run_chunk = jax.jit(
             batched_chunk, in_shardings=(self.shardings,), out_shardings=(self.shardings, per_agent)
         )
-        self._run_chunk_donating = jax.jit(
+        self.run_chunk_donated = jax.jit(
             batched_chunk,
             in_shardings=(self.shardings,),
             out_shardings=(self.shardings, per_agent),
@@ -138,7 +128,7 @@ class ManyTrainer:
             state,
             is_leaf=_is_none,
         )
-        out, metrics = jax.lax.map(self.trainer._run_chunk, full)
+        out, metrics = jax.lax.map(self.loop.run_chunk, full)
         out = jax.tree_util.tree_map(
             lambda ax, x: x if ax is not None or x is None else x[0],
             self.axes,
@@ -226,12 +216,31 @@ class ManyTrainer:
             is_leaf=_is_none,
         )
 
-    # -- the Python driver ------------------------------------------------------------
+    # -- the Engine of jaxtrack.rl.rundir.drive (K agents) ----------------------------
+    def split(self, state: TrainState) -> list[TrainState]:
+        """Each agent's state (:meth:`agent_state`)."""
+        return [self.agent_state(state, i) for i in range(self.num_agents)]
+
+    def join(self, states: Sequence[TrainState]) -> TrainState:
+        """The agents' states stacked (:meth:`stack`) and placed on ``self.shardings``."""
+        return jax.device_put(self.stack(states), self.shardings)
+
+    def agent_metrics(self, metrics: ChunkMetrics) -> list[ChunkMetrics]:
+        """Each agent's metrics of one chunk."""
+        return [
+            jax.tree_util.tree_map(lambda x, i=i: x[i], metrics) for i in range(self.num_agents)
+        ]
+
+    def agent_part(self, agent: AgentState, index: int) -> AgentState:
+        """Agent ``index``'s networks and optimiser states of a batch (not its buffer)."""
+        return jax.tree_util.tree_map(
+            lambda ax, x: x if ax is None else x[index], self.axes.agent, agent, is_leaf=_is_none
+        )
+
     def train(
         self,
         keys: jax.Array,
-        hyperparams: TD3Hyperparams | None = None,
-        envs: Any = None,
+        values: AgentValues | None = None,
         *,
         run_dir: str | os.PathLike | None = None,
         resume: bool = False,
@@ -243,144 +252,48 @@ class ManyTrainer:
     ) -> TrainState:
         """Run all chunks for every agent and return the final batch of states.
 
-        With ``run_dir``, agent ``i`` writes ``<run_dir>/<agent_dirs[i]>/`` (default
-        ``agent-<i>``) as one :meth:`Trainer.train` run does (``config.json`` with its own
-        values, ``env.json`` for a pytree environment, ``metrics.csv``, checkpoints of its
-        own state), so each can also be loaded or resumed alone. ``resume=True`` restores
-        the newest checkpoint that all agents hold (later ones, left by a kill between two
-        agents' saves, are deleted: the run writes them again, bit for bit).
-        ``extra_metrics(i, agent, row)`` runs for each agent before its row is written,
-        with agent ``i``'s networks and optimiser states (not its buffer), and returns more
-        columns (names in ``extra_fields``), as in :meth:`Trainer.train`.
+        ``values`` (:class:`AgentValues`): the agents' hyper-parameters and environments,
+        as ``init``'s ``hyperparams`` and ``envs``. With ``run_dir``, agent ``i`` writes
+        ``<run_dir>/<agent_dirs[i]>/`` (default ``agent-<i>``) as one :meth:`Trainer.train`
+        run does (``config.json`` with its own values, ``env.json`` for a pytree
+        environment, ``metrics.csv``, checkpoints of its own state), so each can also be
+        loaded or resumed alone. ``resume=True`` restores the newest checkpoint that all
+        agents hold (later ones, left by a kill between two agents' saves, are deleted: the
+        run writes them again, bit for bit). ``extra_metrics(i, agent, row)`` runs for each
+        agent before its row is written, with agent ``i``'s networks and optimiser states
+        (not its buffer), and returns more columns (names in ``extra_fields``), as in
+        :meth:`Trainer.train`.
         """
+        values = AgentValues() if values is None else values
         cfg = self.config
-        fields = METRIC_FIELDS + tuple(extra_fields)
         names = [f"agent-{i}" for i in range(self.num_agents)] if agent_dirs is None else agent_dirs
         if len(names) != self.num_agents or len(set(names)) != self.num_agents:
             raise ValueError(
                 f"agent_dirs must hold {self.num_agents} distinct names, got {list(names)!r}."
             )
-        hp = hyperparams_batch(cfg, self.num_agents) if hyperparams is None else hyperparams
-        state = self.init(keys, hp, envs)
-        start_chunk = 0
-        wall_offset = 0.0
-        ckpts: list[Checkpointer] = []
-        paths: list[Path] = []
-        try:
-            if run_dir is not None:
-                start_chunk, state, wall_offset, paths = self._open_run(
-                    Path(run_dir), names, state, hp, resume, ckpts, fields
-                )
-            per_agent = cfg.steps_per_chunk * cfg.num_envs
-            bar = progress_bar(
-                cfg, self.num_agents, start_chunk, progress, run_dir if resume else None
-            )
-            t0 = time.perf_counter()
-            try:
-                for chunk in range(start_chunk, cfg.num_chunks):
-                    t_chunk = time.perf_counter()
-                    state, m = self._run_chunk_donating(state)
-                    m = jax.device_get(m)
-                    now = time.perf_counter()
-                    rows = [
-                        metrics_row(
-                            cfg,
-                            chunk + 1,
-                            jax.tree_util.tree_map(lambda x, i=i: x[i], m),
-                            wall_offset + now - t0,
-                            now - t_chunk,
-                        )
-                        for i in range(self.num_agents)
-                    ]
-                    if extra_metrics is not None:
-                        for i, row in enumerate(rows):
-                            agent = jax.tree_util.tree_map(
-                                lambda ax, x, i=i: x if ax is None else x[i],
-                                self.axes.agent,
-                                state.agent,
-                                is_leaf=_is_none,
-                            )
-                            row.update(extra_metrics(i, agent, row))
-                    for path, row in zip(paths, rows, strict=False):  # no paths: no run_dir
-                        _append_metrics(path / "metrics.csv", row, fields)
-                    last = chunk + 1 == cfg.num_chunks
-                    if ckpts and ((chunk + 1) % cfg.checkpoint_every == 0 or last):
-                        for i, ckpt in enumerate(ckpts):
-                            ckpt.save(chunk + 1, self.agent_state(state, i))
-                    if chunk == start_chunk:
-                        bar.set_description("training", refresh=False)
-                    bar.update(per_agent * self.num_agents)
-                    returns = np.array([r["mean_episode_return"] for r in rows])
-                    if not np.all(np.isnan(returns)):
-                        bar.set_postfix(best_ret=f"{np.nanmax(returns):.1f}")
-            finally:
-                bar.close()
-        finally:
-            for ckpt in ckpts:
-                ckpt.close()
-        return state
-
-    def _open_run(
-        self,
-        run: Path,
-        names: Sequence[str],
-        state: TrainState,
-        hp: TD3Hyperparams,
-        resume: bool,
-        ckpts: list[Checkpointer],
-        fields: Sequence[str],
-    ) -> tuple[int, TrainState, float, list[Path]]:
-        """Prepare the agents' directories; opens their checkpointers into ``ckpts``
-        (the caller closes them, also when this raises)."""
-        paths = [run / name for name in names]
-        for path in paths:
-            if ((path / "checkpoints").exists() or (path / "metrics.csv").exists()) and not resume:
-                raise FileExistsError(
-                    f"{path} already holds a training run; pass resume=True to continue it "
-                    "or choose a new run directory."
-                )
-        configs = [hp.agent_config(self.config, i) for i in range(self.num_agents)]
-        for path, config in zip(paths, configs, strict=True):
-            path.mkdir(parents=True, exist_ok=True)
-            ckpts.append(Checkpointer(path, config))
-        fresh = [self.agent_state(state, i) for i in range(self.num_agents)]
-        start_chunk = 0
-        if resume:
-            restored = [c.restore_latest(f) for c, f in zip(ckpts, fresh, strict=True)]
-            steps = [0 if r is None else r[0] for r in restored]
-            start_chunk = min(steps)
-            states = []
-            for i, (ckpt, r) in enumerate(zip(ckpts, restored, strict=True)):
-                if r is not None and r[0] > start_chunk:
-                    ckpt.discard_after(start_chunk)
-                    r = ckpt.restore_latest(fresh[i], at_most=start_chunk) if start_chunk else None
-                if r is not None and r[0] != start_chunk:
-                    raise ValueError(
-                        f"{paths[i]} has no checkpoint at chunk {start_chunk}, the newest that "
-                        "every agent holds; resume the agents separately or start a new run."
-                    )
-                if r is None:
-                    states.append(fresh[i])
-                else:
-                    check_resumed_env(fresh[i].env_model, r[1].env_model, paths[i])
-                    states.append(r[1])
-            if start_chunk:
-                state = jax.device_put(self.stack(states), self.shardings)
-        wall = [_rewrite_metrics(path / "metrics.csv", start_chunk, fields) for path in paths]
-        for i, (path, config) in enumerate(zip(paths, configs, strict=True)):
-            (path / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
-            env_model = fresh[i].env_model
-            if env_model is not None:
-                leaves = jax.tree_util.tree_leaves_with_path(env_model)
-                values = {jax.tree_util.keystr(k): np.asarray(v).tolist() for k, v in leaves}
-                (path / "env.json").write_text(json.dumps(values, indent=2) + "\n")
-        return start_chunk, state, max(wall), paths
+        if run_dir is not None:  # before any compilation
+            check_run_dir(run_dir)
+        hp = values.hyperparams
+        hp = hyperparams_batch(cfg, self.num_agents) if hp is None else hp
+        state = self.init(keys, hp, values.env)
+        spec = RunSpec(
+            run_dir=run_dir,
+            resume=resume,
+            progress=progress,
+            agent_dirs=names,
+            extra_metrics=None
+            if extra_metrics is None
+            else lambda i, s, row: extra_metrics(i, self.agent_part(s.agent, i), row),
+            extra_fields=extra_fields,
+        )
+        configs = [hp.agent_config(cfg, i) for i in range(self.num_agents)]
+        return drive(self, state, configs, spec)
 
     def __call__(
         self, keys: jax.Array, hyperparams: TD3Hyperparams | None = None, envs: Any = None
     ) -> TrainState:
         """``train(keys, hyperparams, envs)`` without a run directory."""
-        return self.train(keys, hyperparams, envs, progress=False)
+        return self.train(keys, AgentValues(hyperparams, envs), progress=False)
 
 
 def make_train_many(

@@ -24,7 +24,7 @@ SCRIPT = """
 import sys
 import jax, numpy as np
 from jaxtrack.rl import Pendulum, TD3Config, make_train
-from jaxtrack.rl.train import METRIC_FIELDS
+from jaxtrack.rl import METRIC_FIELDS
 
 out, devices, run = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 assert jax.device_count() == devices

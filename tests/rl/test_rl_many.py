@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtrack.rl import Pendulum, TD3Config, evaluate, make_train
+from jaxtrack.rl import AgentValues, Pendulum, TD3Config, evaluate, make_train
 from jaxtrack.rl.hyperparams import TD3Hyperparams, hyperparams_batch
 from jaxtrack.rl.many import make_train_many
 
@@ -93,8 +93,7 @@ def _single_run(single, i: int):
         _keys()[i],
         progress=False,
         callback=lambda s, r: rows.append(r),
-        hyperparams=hp,
-        env_model=_envs()[i],
+        values=AgentValues(hp, _envs()[i]),
     )
     return state, rows
 
@@ -214,8 +213,10 @@ def test_hyperparameters_and_env_params_change_the_run(single, single_runs) -> N
     lr_only = jax.tree_util.tree_map(lambda x: x[0], _hyperparams()).replace(
         actor_lr=jnp.float32(3e-3)
     )
-    by_lr = single.train(_keys()[0], progress=False, hyperparams=lr_only)
-    by_torque = single.train(_keys()[0], progress=False, env_model=Pendulum(max_torque=1.0))
+    by_lr = single.train(_keys()[0], progress=False, values=AgentValues(lr_only))
+    by_torque = single.train(
+        _keys()[0], progress=False, values=AgentValues(env=Pendulum(max_torque=1.0))
+    )
     # warm-up transitions: the same actions, but a weaker torque moves the pendulum less
     np.testing.assert_array_equal(by_lr.buffer.data.obs[:100], base.buffer.data.obs[:100])
     assert not np.array_equal(by_torque.buffer.data.next_obs[:100], base.buffer.data.next_obs[:100])
@@ -231,7 +232,7 @@ def _agent_steps(run: Path, i: int) -> list[int]:
 
 def test_batch_run_dirs_and_exact_resume(single, many, batch_result, tmp_path) -> None:
     run = tmp_path / "run"
-    many.train(_keys(), _hyperparams(), _envs(), run_dir=run, progress=False)
+    many.train(_keys(), AgentValues(_hyperparams(), _envs()), run_dir=run, progress=False)
     for i in range(K):
         agent_dir = run / f"agent-{i}"
         rows = (agent_dir / "metrics.csv").read_text().strip().splitlines()
@@ -244,7 +245,9 @@ def test_batch_run_dirs_and_exact_resume(single, many, batch_result, tmp_path) -
     # a kill after agent 0 saved chunk 4 and before agents 1 and 2 did
     for i in (1, 2):
         shutil.rmtree(run / f"agent-{i}" / "checkpoints" / "4")
-    resumed = many.train(_keys(), _hyperparams(), _envs(), run_dir=run, resume=True, progress=False)
+    resumed = many.train(
+        _keys(), AgentValues(_hyperparams(), _envs()), run_dir=run, resume=True, progress=False
+    )
     for a, b in zip(
         jax.tree_util.tree_leaves(resumed), jax.tree_util.tree_leaves(batch_result), strict=True
     ):
@@ -257,8 +260,7 @@ def test_batch_run_dirs_and_exact_resume(single, many, batch_result, tmp_path) -
     alone = single.train(
         _keys()[1],
         progress=False,
-        hyperparams=jax.tree_util.tree_map(lambda x: x[1], _hyperparams()),
-        env_model=_envs()[1],
+        values=AgentValues(jax.tree_util.tree_map(lambda x: x[1], _hyperparams()), _envs()[1]),
         run_dir=run / "agent-1",
         resume=True,
     )
@@ -271,9 +273,11 @@ def test_batch_run_dirs_and_exact_resume(single, many, batch_result, tmp_path) -
     # resuming with other environment parameters is refused
     other = [Pendulum(max_torque=1.0)] * K
     with pytest.raises(ValueError, match="other environment parameters"):
-        many.train(_keys(), _hyperparams(), other, run_dir=run, resume=True, progress=False)
+        many.train(
+            _keys(), AgentValues(_hyperparams(), other), run_dir=run, resume=True, progress=False
+        )
     with pytest.raises(FileExistsError, match="resume=True"):
-        many.train(_keys(), _hyperparams(), _envs(), run_dir=run, progress=False)
+        many.train(_keys(), AgentValues(_hyperparams(), _envs()), run_dir=run, progress=False)
 
 
 def test_bad_batches_get_one_sentence(many) -> None:

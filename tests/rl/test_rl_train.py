@@ -136,7 +136,7 @@ def test_a_subclass_env_is_never_run_with_its_parents_compiled_program(monkeypat
     parent's program for the subclass whenever the lookup landed in the same bucket: the
     suite once saw the non-terminating return (-1556) for ``_UprightEndsPendulum`` (-157).
     ``evaluate`` passes the class as a static argument, which keys the program by it."""
-    import jaxtrack.rl.train as train_module
+    import jaxtrack.rl.evaluation as train_module
 
     plain, upright = Pendulum(max_episode_steps=200), _UprightEndsPendulum(max_episode_steps=200)
     assert jax.tree_util.tree_structure(plain) == jax.tree_util.tree_structure(upright)
@@ -197,3 +197,31 @@ def test_evaluate_rejects_bad_counts() -> None:
         evaluate(Pendulum(), params, jax.random.key(0), episodes=0)
     with pytest.raises(ValueError, match="^max_steps must be a positive integer, got -1\\.$"):
         evaluate(Pendulum(), params, jax.random.key(0), max_steps=-1)
+
+
+def test_pure_train_vmapped_over_two_keys_equals_the_two_single_runs() -> None:
+    """``make_train(config, env)`` is PureJaxRL's pure ``train(key)``: with no run
+    directory and no progress bar, ``jax.jit(jax.vmap(train))(keys)`` runs the whole
+    schedule for two keys at once, and each agent's state equals its own single run
+    ``train(key)``. Compared with ``chex.assert_trees_all_close`` at rtol = atol = 1e-5 on
+    every leaf of the final :class:`TrainState` (networks, optimisers, buffer, keys,
+    counters), since the batched matrix products may sum in another order; the integer
+    leaves (counters, keys, buffer position) then match exactly."""
+    cfg = tiny_config(total_steps=400, hidden_sizes=(16, 16))
+    train = make_train(cfg, Pendulum())
+    keys = jax.random.split(jax.random.key(21), 2)
+    batch = jax.jit(jax.vmap(train))(keys)
+    assert batch.env_steps.shape == (2,) and batch.chunk.tolist() == [cfg.num_chunks] * 2
+    for i in range(2):
+        alone = train(keys[i])
+        assert int(alone.agent.critic_updates) > 100
+        agent = jax.tree_util.tree_map(lambda x, i=i: x[i], batch)
+        chex.assert_trees_all_close(agent, alone, rtol=1e-5, atol=1e-5)
+    # the two agents really differ (their keys do), by far more than the tolerance
+    with pytest.raises(AssertionError):
+        chex.assert_trees_all_close(
+            batch.agent.actor_params,
+            jax.tree_util.tree_map(lambda x: x[::-1], batch.agent.actor_params),
+            rtol=1e-2,
+            atol=1e-2,
+        )

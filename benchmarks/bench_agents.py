@@ -13,7 +13,7 @@ script, wall clock from construction on (compilation included, as a user runs it
 * **sequential, one config each**: ``make_train(config_i, env_i).train(key_i)`` per agent,
   so each run compiles its own program, as sixteen separate runs do;
 * **sequential, one trainer**: one ``make_train(config, env)`` whose compiled chunk is
-  reused through ``train(key_i, hyperparams=..., env_model=...)``.
+  reused through ``train(key_i, values=AgentValues(...))``.
 
 It also reports how far each vmapped agent is from its own sequential run (docs/RL.md,
 "Many agents", explains why they are not bitwise equal).
@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxtrack.rl import Pendulum, TD3Config, make_train
+from jaxtrack.rl import AgentValues, Pendulum, TD3Config, make_train
 from jaxtrack.rl.hyperparams import hyperparams_batch
 from jaxtrack.rl.many import make_train_many
 
@@ -104,7 +104,7 @@ def main() -> None:
     for i in range(k):
         hp_i = jax.tree_util.tree_map(lambda x, i=i: x[i], hp)
         singles.append(
-            block(trainer.train(keys[i], progress=False, hyperparams=hp_i, env_model=envs[i]))
+            block(trainer.train(keys[i], progress=False, values=AgentValues(hp_i, envs[i])))
         )
     t_one = time.perf_counter() - t
 

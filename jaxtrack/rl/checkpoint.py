@@ -113,7 +113,7 @@ def verify_step(step_dir: Path) -> None:
 
 
 class Checkpointer:
-    """Save and restore :class:`~jaxtrack.rl.train.TrainState` pytrees for one config."""
+    """Save and restore :class:`~jaxtrack.rl.loop.TrainState` pytrees for one config."""
 
     def __init__(self, run_dir: str | os.PathLike, config: TD3Config) -> None:
         self.run_dir = Path(run_dir)

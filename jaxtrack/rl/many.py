@@ -1,15 +1,16 @@
 """Many independent TD3 agents in one jitted program (docs/RL.md, "Many agents").
 
 ``make_train_many(config, env, num_agents)`` returns a :class:`ManyTrainer`: the chunk of
-:class:`~jaxtrack.rl.train.Trainer` under ``vmap`` over a batch of
-:class:`~jaxtrack.rl.train.TrainState` s, one per agent, which differ in their seeds, their
+the pure loop (:meth:`jaxtrack.rl.loop.Loop.run_chunk`) under ``vmap`` over a batch of
+:class:`~jaxtrack.rl.loop.TrainState` s, one per agent, which differ in their seeds, their
 hyper-parameter leaves (:class:`~jaxtrack.rl.hyperparams.TD3Hyperparams`) and, for a pytree
 environment, its leaves (e.g. reward weights). The step and update counters and the replay
 buffer's fill count are the same for every agent (one schedule), so they are kept once,
 unbatched: the warm-up and ``policy_delay`` branches then stay real branches instead of
 both being computed for every agent. The agent axis is sharded over devices.
 ``batching="loop"`` instead runs the single chunk for each agent in turn (``lax.map``), in
-the same one program, bitwise each agent's single run.
+the same one program, bitwise each agent's single run. :meth:`ManyTrainer.train` drives
+the chunks through the same run-directory layer as one agent (:func:`jaxtrack.rl.rundir.drive`).
 """
 
 from __future__ import annotations

@@ -50,11 +50,14 @@ class UpdateInfo:
     actor_updated: jax.Array
 
 
-OPTIMIZER = optax.inject_hyperparams(optax.adam)(learning_rate=1e-3)
+OPTIMIZER = optax.inject_hyperparams(optax.adam, static_args=("b1", "b2", "eps", "eps_root"))(
+    learning_rate=1e-3
+)
 """Adam (Table 2) with its learning rate a hyper-parameter of the optimiser state.
 
 Built once; the ``learning_rate`` given here is a placeholder: every update injects the
-agent's own rate, a leaf of :class:`TD3Hyperparams` (see :func:`adam_update`)."""
+agent's own rate, a leaf of :class:`TD3Hyperparams` (see :func:`adam_update`). Adam's
+``b1``, ``b2``, ``eps`` and ``eps_root`` stay static Python constants (optax's defaults)."""
 
 
 def adam_update(

@@ -75,9 +75,9 @@ def nnfz_batches(args) -> None:
     import jax.numpy as jnp
 
     import jaxtrack as jt
+    from jaxtrack import batch, metrics
     from jaxtrack import disturbances as dist
     from jaxtrack import evaluation as ev
-    from jaxtrack import metrics
     from jaxtrack import rollout as ro
 
     controller, robot, robots, steps = (
@@ -96,28 +96,22 @@ def nnfz_batches(args) -> None:
     def inputs(groups):
         n = groups * robots
         scenarios = jax.tree_util.tree_map(lambda x: jnp.repeat(x[None], n, 0), scenario)
-        offsets = ro.random_offsets(jax.random.key(0), n)
-        keys = jax.random.split(jax.random.key(1), n)
-        return ev._stack([member] * groups), *ro.shard_robots((scenarios, offsets, keys), n)
+        request = batch.Request(
+            duration=steps * robot.ts,
+            scenario=scenarios,
+            initial_offset=ro.random_offsets(jax.random.key(0), n),
+            robots=n,
+            robot=robot,
+            robot_keys=jax.random.split(jax.random.key(1), n),
+            axes=batch.Axes(reference="groups", scenario=True),
+            groups=groups,
+        )
+        return batch.build_spec(controller, ev._stack([member] * groups), request)
 
-    def run(groups, calls, args_):
+    def run(groups, calls, spec):
         for _ in range(calls):
-            out = ro.run_batch(
-                controller,
-                args_[0],
-                args_[1],
-                robot,
-                args_[2],
-                args_[3],
-                steps=steps,
-                plant="dynamic",
-                output="stream",
-                batched=(False, "groups", True, False),
-                groups=groups,
-                trace=4,
-                metric_config=config,
-                robots=groups * robots,  # the rest is shard_robots' padding
-            )
+            # The spec holds the padding of shard_robots; the runner leaves it out.
+            out = batch.run_batch(spec, batch.Streaming(config, trace=4))
             jax.block_until_ready(out)
 
     plans = {20: 1, 4: 5, 1: 20}

@@ -3,8 +3,8 @@ the Lyapunov value (paper eq. 14, 18-21, 31-33, 36; docs/DESIGN.md, "The hierarc
 the environment").
 
 :func:`trace` runs the same closed loop as :func:`jaxtrack.rollout.simulate` (it calls
-:func:`jaxtrack.rollout.init_robot` and :func:`jaxtrack.rollout.control_step`, jitted as
-one ``lax.scan`` of a ``vmap``), with the same per-robot draws for the same key, and
+the one batch runner, :func:`jaxtrack.batch.run`, with the :class:`jaxtrack.batch.Traces`
+output and an observe hook), with the same per-robot draws for the same key, and
 records at every sample what the hybrid used: the 10 gains of eq. 14 and the 3 fusion
 logits in force (a trained policy's decoded decision, or ``hybrid-fixed``'s constants),
 the fusion weights ``softmax(alpha)`` (eq. 32), the normalised NNFZ rule activations
@@ -17,8 +17,10 @@ too. The notebook ``notebooks/learned_gains.ipynb`` and the figures of
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from functools import partial
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -26,24 +28,24 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jaxtrack import batch
 from jaxtrack import disturbances as dist
+from jaxtrack.checks import positive_int
+from jaxtrack.controllers import REGISTRY
 from jaxtrack.controllers.anfis import NNFZParams, NNFZState, Premise, RuleBase, anfis_forward
 from jaxtrack.controllers.base import Controller
 from jaxtrack.controllers.hybrid import HybridParams
 from jaxtrack.controllers.policy import PolicyParams
 from jaxtrack.controllers.structures import GAIN_FIELDS, GAIN_SIZES, HybridStructureParams
-from jaxtrack.metrics import lyapunov_candidate
-from jaxtrack.references import Reference, sample
+from jaxtrack.env import EnvConfig, scenario_table
+from jaxtrack.metrics import lyapunov_candidate, summarize
+from jaxtrack.records import Rollout
+from jaxtrack.references import Reference
 from jaxtrack.robot import RobotParams
-from jaxtrack.rollout import (
-    HEADING_OFFSET,
-    OFFSET_RADIUS,
-    Rollout,
-    control_step,
-    init_robot,
-    random_offsets,
-)
+from jaxtrack.rollout import simulate
+from jaxtrack.sharding import unpad_robots
 from jaxtrack.tracking import tracking_error
+from jaxtrack.training import RUN_FILE, TrainConfig, load_run, train
 
 Array = jax.Array
 
@@ -126,60 +128,39 @@ def _nnfz_parts(nnfz: NNFZParams, state: Any) -> tuple[Premise, Any, int | None]
     return nnfz.premise, nnfz.consequents, 1
 
 
-@partial(jax.jit, static_argnames=("steps", "plant"))
-def _trace_batch(
-    controller: Controller,
-    reference: Reference,
-    scenario: dist.Scenario,
-    robot: RobotParams,
-    offsets: Array,
-    keys: Array,
-    *,
-    steps: int,
-    plant: str,
-) -> tuple[Any, dict[str, Array]]:
+def _observe(controller: Controller, scenario: dist.Scenario, robot: RobotParams, obs):
+    """The :class:`jaxtrack.batch.Traces` hook of :func:`trace`: what the hybrid used at
+    one sample of one robot (gains in force, NNFZ rule activations of the measured error,
+    external force, eq. 33)."""
     nnfz, view = _view(controller)
-    duration = steps * robot.ts
-    states = jax.vmap(init_robot, in_axes=(None, None, None, None, 0, 0, None))(
-        controller, reference, scenario, robot, offsets, keys, duration
-    )
+    state, ref = obs.before, obs.reference
+    t = state.step.astype(jnp.float32) * robot.ts
+    premise, consequents, axis = _nnfz_parts(nnfz, view(state.controller)[1])
+    x = tracking_error(obs.measured, ref) / nnfz.input_scales
+    _, firing = anfis_forward(premise, consequents, x, nnfz.rules, coefficient_axis=axis)
+    gains = view(obs.after.controller)[0]  # the decision taken at this sample is in force
+    if scenario.force:
+        force = jnp.linalg.norm(dist.world_force(scenario, state.disturbance, t)[0])
+    else:
+        force = jnp.zeros((), jnp.float32)
+    ref_vel = jnp.stack([ref.v, ref.w])
+    return {
+        "gains": gains,
+        "firing": firing,
+        "force": force,
+        "lyapunov": lyapunov_candidate(obs.error, state.plant.velocity, ref_vel),
+    }
 
-    def one(state, ref):
-        t = state.step.astype(jnp.float32) * robot.ts
-        premise, consequents, axis = _nnfz_parts(nnfz, view(state.controller)[1])
-        measured = dist.measure(scenario, state.disturbance, state.plant.pose, state.step)
-        x = tracking_error(measured, ref) / nnfz.input_scales
-        _, firing = anfis_forward(premise, consequents, x, nnfz.rules, coefficient_axis=axis)
-        velocity = state.plant.velocity
-        new, u, error = control_step(controller, scenario, robot, plant, state, ref)
-        gains = view(new.controller)[0]  # the decision taken at this sample is in force
-        if scenario.force:
-            force = jnp.linalg.norm(dist.world_force(scenario, state.disturbance, t)[0])
-        else:
-            force = jnp.zeros((), jnp.float32)
-        ref_vel = jnp.stack([ref.v, ref.w])
-        out = {
-            "pose": state.plant.pose,
-            "reference": ref.pose,
-            "reference_velocity": ref_vel,
-            "command": u,
-            "error": error,
-            "velocity": velocity,
-            "gains": gains,
-            "firing": firing,
-            "force": force,
-            "lyapunov": lyapunov_candidate(error, velocity, ref_vel),
-        }
-        return new, out
 
-    step_all = jax.vmap(one, in_axes=(0, None))
+TRACES = batch.Traces(_observe)
 
-    def body(states, k):
-        ref = sample(reference, k.astype(jnp.float32) * robot.ts)
-        return step_all(states, ref)
 
-    final, out = jax.lax.scan(body, states, jnp.arange(steps))
-    return final, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), out)
+@dataclass(frozen=True)
+class TraceOptions:
+    """The keyword options of :func:`trace`: the ``plant`` and the robot's parameters."""
+
+    plant: str = "dynamic"
+    robot: RobotParams | None = None
 
 
 def trace(
@@ -190,37 +171,26 @@ def trace(
     robots: int = 8,
     key: Array | None = None,
     initial_offset: Any = None,
-    plant: str = "dynamic",
-    robot: RobotParams | None = None,
+    **options: Any,
 ) -> Trace:
     """Simulate ``robots`` robots with a hybrid ``controller`` (a trained ``hybrid`` policy
     or ``hybrid_fixed()``) and record the :class:`Trace`. ``key``, ``initial_offset``
     (``None``: the random offsets of :func:`jaxtrack.rollout.simulate`), ``scenario`` and
-    ``plant`` mean what they mean for ``simulate``, which gives the same rollout."""
-    robot = RobotParams() if robot is None else robot
+    the options (:class:`TraceOptions`: ``plant``, ``robot``) mean what they mean for
+    ``simulate``, which gives the same rollout."""
+    o = TraceOptions(**options)
+    robot = RobotParams() if o.robot is None else o.robot
     nnfz, _ = _view(controller)
     if isinstance(scenario, str):
         scenario = dist.scenario(scenario)
     scenario = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), scenario)
-    if plant not in ("kinematic", "dynamic"):
-        raise ValueError(f"unknown plant {plant!r}; choose 'kinematic' or 'dynamic'.")
-    if scenario.needs_dynamics and plant != "dynamic":
-        raise ValueError(
-            f"scenario {scenario.name!r} acts on forces and masses and needs plant='dynamic'."
-        )
-    if isinstance(robots, bool) or not isinstance(robots, int) or robots < 1:
-        raise ValueError(f"robots must be a positive integer, got {robots!r}.")
+    robots = positive_int(robots, "robots")
     ok = isinstance(duration, int | float) and not isinstance(duration, bool)
     if not (ok and math.isfinite(duration) and duration >= robot.ts):
         raise ValueError(
             f"duration must be a number of seconds >= one sample ({robot.ts} s), got {duration!r}."
         )
-    steps = int(round(duration / robot.ts))
-    key = jax.random.key(0) if key is None else key
-    k_offset, k_robots = jax.random.split(key)
-    if initial_offset is None:
-        offsets = random_offsets(k_offset, robots, OFFSET_RADIUS, HEADING_OFFSET)
-    else:
+    if initial_offset is not None:
         offsets = jnp.asarray(initial_offset, jnp.float32)
         if offsets.shape == (3,):
             offsets = jnp.tile(offsets, (robots, 1))
@@ -229,17 +199,24 @@ def trace(
                 "initial_offset must be finite (dx, dy, dtheta) or an array of shape "
                 f"({robots}, 3), got shape {tuple(offsets.shape)}."
             )
-    keys = jax.random.split(k_robots, robots)
-    final, out = _trace_batch(
-        controller, reference, scenario, robot, offsets, keys, steps=steps, plant=plant
+        initial_offset = offsets
+    spec = batch.build_spec(
+        controller,
+        reference,
+        batch.Request(
+            duration=duration,
+            plant=o.plant,
+            scenario=scenario,
+            initial_offset=initial_offset,
+            robots=robots,
+            key=jax.random.key(0) if key is None else key,
+            robot=robot,
+        ),
     )
+    steps = spec.steps
+    final, (record, out) = batch.run(spec, TRACES)
     rollout = Rollout(
-        pose=out["pose"],
-        reference=out["reference"],
-        reference_velocity=out["reference_velocity"],
-        command=out["command"],
-        error=out["error"],
-        velocity=out["velocity"],
+        **vars(record),
         time=jnp.arange(steps, dtype=jnp.float32) * robot.ts,
         diverged=final.diverged,
         ts=float(robot.ts),
@@ -254,7 +231,7 @@ def trace(
             lambda x: jnp.broadcast_to(x, (robots, *x.shape)), premise_after
         )
         consequents_after = jnp.broadcast_to(consequents_after, (robots, *consequents_after.shape))
-    v_d, w_d = out["reference_velocity"][..., 0], out["reference_velocity"][..., 1]
+    v_d, w_d = rollout.reference_velocity[..., 0], rollout.reference_velocity[..., 1]
     logits = out["gains"][..., GAIN_SLICES["logits"]]
     return Trace(
         rollout=rollout,
@@ -264,7 +241,7 @@ def trace(
         force=out["force"],
         curvature=w_d / jnp.maximum(jnp.abs(v_d), 1e-6),
         lyapunov=out["lyapunov"],
-        offsets=offsets,
+        offsets=unpad_robots(spec.offsets, robots),
         premise_before=nnfz.premise,
         premise_after=premise_after,
         consequents_before=nnfz.consequents,
@@ -277,8 +254,6 @@ def scenarios() -> dict[str, dist.Scenario]:
     """The five scenarios of section 5.4 as one superset scenario each (every component
     on, the inactive ones at magnitude zero, as the tracking environment draws them), so
     one compilation of :func:`trace` serves all five."""
-    from jaxtrack.env import scenario_table
-
     table = scenario_table()
     return {
         name: jax.tree_util.tree_map(lambda x, i=i: x[i], table)
@@ -306,10 +281,6 @@ def best_baseline(
     """The fixed-gain registry controller among ``names`` with the lowest mean RMSE
     (``jaxtrack.metrics``) on ``reference``, with the same draws as :func:`trace` for
     the same arguments: its name, its rollout and every candidate's mean RMSE (m)."""
-    from jaxtrack.controllers import REGISTRY
-    from jaxtrack.metrics import summarize
-    from jaxtrack.rollout import simulate
-
     unknown = [n for n in names if n not in REGISTRY]
     if unknown or not names:
         raise ValueError(
@@ -341,8 +312,7 @@ def binned(x: Any, y: Any, bins: int = 12) -> tuple[np.ndarray, np.ndarray, np.n
     y = np.asarray(y, np.float64).reshape(x.size, -1)
     keep = np.isfinite(x) & np.all(np.isfinite(y), axis=1)
     x, y = x[keep], y[keep]
-    if isinstance(bins, bool) or not isinstance(bins, int) or bins < 1:
-        raise ValueError(f"bins must be a positive integer, got {bins!r}.")
+    bins = positive_int(bins, "bins")
     if x.size < bins:
         raise ValueError(f"binned needs at least {bins} finite samples, got {x.size}.")
     order = np.argsort(x, kind="stable")
@@ -398,12 +368,6 @@ def small_train_config(out: Any, tiny: bool = False) -> Any:
     """A small ``hybrid`` :class:`jaxtrack.training.TrainConfig` writing to ``out``: about
     a minute on 2 CPU cores (``tiny``: a few seconds of training, for the test suite). Its
     policy is barely trained; it shows the machinery, not the trained agent."""
-    import dataclasses
-    from pathlib import Path
-
-    from jaxtrack.env import EnvConfig
-    from jaxtrack.training import TrainConfig
-
     envs, chunks, chunk = (4, 2, 10) if tiny else (32, 30, 50)
     base = TrainConfig()
     return TrainConfig(
@@ -430,8 +394,6 @@ def small_train_config(out: Any, tiny: bool = False) -> Any:
 
 
 def _repo_root() -> Any:
-    from pathlib import Path
-
     return Path(__file__).resolve().parents[1]
 
 
@@ -441,11 +403,6 @@ def run_to_inspect(run_dir: Any = None, tiny: bool = False, log: Any = print) ->
     repository) that holds a run, else a small run trained now into
     ``runs/notebook-small`` of the repository (:func:`small_train_config`; reused while
     it loads, ``runs/notebook-tiny`` with ``tiny``)."""
-    import dataclasses
-    from pathlib import Path
-
-    from jaxtrack.training import RUN_FILE, load_run, train
-
     if run_dir is not None:
         if not (Path(run_dir) / RUN_FILE).is_file():
             raise ValueError(f"{run_dir} is not a training run (it has no {RUN_FILE}).")

@@ -7,7 +7,7 @@ both paths (docs/EVALUATION.md, "Metrics"):
 
 * streaming, inside the rollout's ``lax.scan`` (``jaxtrack.evaluate_metrics``, the sweep):
   nothing per time step is stored;
-* recorded, :func:`summarize` on a :class:`~jaxtrack.rollout.Rollout`: the same
+* recorded, :func:`summarize` on a :class:`~jaxtrack.records.Rollout`: the same
   accumulator scanned over the stored arrays.
 
 :func:`aggregate` reports a mean with a 95 % confidence interval over robots (Student's
@@ -33,6 +33,7 @@ import numpy as np
 from flax import struct
 
 from jaxtrack.controllers.smc import SMCGains, sliding_surface
+from jaxtrack.records import Rollout
 from jaxtrack.references import ReferenceSample
 
 Array = jax.Array
@@ -296,12 +297,10 @@ def _batch_metrics(samples: MetricSample, config: MetricConfig) -> dict[str, Arr
     return jax.vmap(finalize, in_axes=(0, None))(acc, config)
 
 
-def summarize(rollout: Any, threshold: float = THRESHOLD, transient: float = TRANSIENT) -> dict:
+def summarize(rollout: Rollout, threshold: float = THRESHOLD, transient: float = TRANSIENT) -> dict:
     """Per-robot metrics of a recorded rollout: ``{name: array (robots,)}`` plus
     ``diverged``; the same accumulators as the streaming path, scanned over the stored
     arrays."""
-    from jaxtrack.rollout import Rollout
-
     if not isinstance(rollout, Rollout):
         raise ValueError(
             "summarize needs a Rollout from jt.simulate(..., record=True), got "

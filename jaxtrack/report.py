@@ -19,7 +19,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from jaxtrack import comparison, evaluation, floor
+from jaxtrack import comparison, evaluation, floor, inspection
 from jaxtrack.robot import RobotParams
 from jaxtrack.rollout import initial_pose
 
@@ -272,7 +272,7 @@ def gain_figures(
     (:func:`jaxtrack.inspection.trace`, :func:`jaxtrack.inspection_plots.gains_over_time`)."""
     import matplotlib.pyplot as plt
 
-    from jaxtrack import inspection
+    # matplotlib is optional: the figure module that needs it is imported with it.
     from jaxtrack.inspection_plots import gains_over_time
 
     robot = RobotParams() if robot is None else robot

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import jaxtrack as jt
-from jaxtrack import evaluation, metrics
+from jaxtrack import batch, evaluation, metrics
 
 DURATION, ROBOTS, TRANSIENT = 3.0, 4, 1.0
 CONTROLLERS = {
@@ -74,20 +74,22 @@ def test_mean_curves_and_traces_from_the_scan_equal_those_of_stored_trajectories
     offsets = np.concatenate([d[0] for d in draws])
     keys = jax.numpy.concatenate([d[1] for d in draws])
     scenario = jt.rollout.resolve_scenario("noise", "dynamic")
-    final, stream = jt.rollout.run_batch(
+    spec = batch.build_spec(
         controller,
         evaluation._stack(members),
-        scenario,
-        robot,
-        offsets,
-        keys,
-        steps=steps,
-        plant="dynamic",
-        output="stream",
-        batched=(True, "groups", False, False),
-        groups=2,
-        trace=trace,
-        metric_config=metrics.MetricConfig(robot.ts, steps),
+        batch.Request(
+            duration=steps * robot.ts,
+            scenario=scenario,
+            initial_offset=offsets,
+            robots=2 * ROBOTS,
+            robot=robot,
+            robot_keys=keys,
+            axes=batch.Axes(controller=True, reference="groups"),
+            groups=2,
+        ),
+    )
+    final, stream = batch.run_batch(
+        spec, batch.Streaming(metrics.MetricConfig(robot.ts, steps), trace=trace)
     )
     assert np.asarray(final.diverged).tolist() == [False, True] + [False] * (2 * ROBOTS - 2)
     for g, reference in enumerate(refs):
@@ -149,15 +151,14 @@ def test_sweep_does_not_depend_on_how_cells_are_batched_and_matches_per_cell_sim
     controllers = {"smc": jt.controllers.smc()}
     together = _cells(evaluation.sweep(controllers, **SWEEP))
     # A budget that fits about two cells per compiled batch.
-    per_cell = jt.rollout.memory_estimate(
+    per_cell = batch.estimate(
         controllers["smc"],
         jt.references.circle(),
         jt.rollout.resolve_scenario("combined", "dynamic"),
         jt.RobotParams(),
         ROBOTS,
         200,
-        "stream",
-        trace=evaluation.TRACE_ROBOTS,
+        batch.Streaming(metrics.MetricConfig(0.01, 200), trace=evaluation.TRACE_ROBOTS),
     )
     assert evaluation.plan_batches(12, per_cell, 2.5 * per_cell / 2**30) == [2] * 6
     assert evaluation.plan_batches(20, 1, None, evaluation.BATCH_STATE_BYTES // 7) == [5] * 4

@@ -8,10 +8,7 @@ evaluation curve) with its own initial offset and disturbance draws, the same fo
 point (paired), on the dynamic plant; the score is the mean RMSE over robots and
 scenarios. The defaults of :mod:`jaxtrack.controllers` come from it.
 
-``check``: the controllers on the evaluation's feasible cells with the evaluation's own
-cell keys (:func:`jaxtrack.evaluation.cell_key`), so the numbers are those of
-``evaluate.py`` with the same seed and robots, plus the count of robots that lose the
-reference (steady-state RMSE above ``threshold``, docs/EVALUATION.md).
+``check`` (:mod:`jaxtrack.gain_check`): the tuned gains on the evaluation's cells.
 
     python -m jaxtrack.tuning search          # the table in docs/TUNING.md
     python -m jaxtrack.tuning check --robots 1024
@@ -27,7 +24,7 @@ import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import partial
-from typing import Annotated
+from typing import Annotated, Any
 
 import jax
 import jax.numpy as jnp
@@ -36,11 +33,20 @@ import tyro
 
 from jaxtrack import disturbances as dist
 from jaxtrack import metrics
+from jaxtrack.checks import positive_int
 from jaxtrack.controllers import registry
 from jaxtrack.controllers.base import Controller
-from jaxtrack.evaluation import cell_key, reference_variant, validate_names
+from jaxtrack.evaluation import validate_names
+from jaxtrack.gain_check import (  # noqa: F401  (the check, importable from here)
+    LOST_THRESHOLD,
+    CheckConfig,
+    CheckRow,
+    check,
+    check_table,
+    run_check,
+    split_names,
+)
 from jaxtrack.references import TRAINING_FAMILIES, Reference, sample, training_reference
-from jaxtrack.robot import RobotParams
 from jaxtrack.rollout import random_offsets, simulate
 
 #: Gain grids per controller: ``{argument: one tuple of candidates per component}``; the
@@ -79,8 +85,6 @@ PHYSICAL_EDGES = {("smc", "eta", 0, "low"), ("lqr", "q", 2, "low")}
 BUILDERS = {name: registry.ENTRIES[name].builder for name in GRIDS}
 #: Robots simulated per compiled call of the search (padded to this shape).
 CHUNK = 2048
-#: Steady-state RMSE above which a robot counts as having lost the reference (m).
-LOST_THRESHOLD = 0.05
 #: Relative score margin by which a grid point must beat the shipped defaults to replace
 #: them: on the ridges of these grids (e.g. SMC's ``eta2/phi2``) many points tie to 0.1 %.
 TIE = 0.005
@@ -183,8 +187,7 @@ def _validate_search(
 ) -> None:
     validate_names("controllers", names, tuple(GRIDS))
     validate_names("scenarios", scenarios, dist.SCENARIOS)
-    if not isinstance(robots_per_point, int) or robots_per_point < 1:
-        raise ValueError(f"robots per point must be a positive integer, got {robots_per_point}.")
+    positive_int(robots_per_point, "robots per point")
     if not (math.isfinite(duration) and duration > metrics.TRANSIENT):
         raise ValueError(
             f"duration must be a number of seconds above the {metrics.TRANSIENT:g} s transient "
@@ -259,6 +262,14 @@ def keeps_default(
     return default_lost <= best_lost and default_score <= (1 + TIE) * best_score
 
 
+@dataclass(frozen=True)
+class SearchOptions:
+    """The keyword options of :func:`search`: ``chunk``, the robots simulated per compiled
+    call (padded to this shape)."""
+
+    chunk: int = CHUNK
+
+
 def search(
     name: str,
     robots_per_point: int = 128,
@@ -268,18 +279,18 @@ def search(
     screen_robots: int = 24,
     finalists: int = 8,
     final_duration: float = 60.0,
-    chunk: int = CHUNK,
+    **options: Any,
 ) -> SearchResult:
     """Two-stage grid search of ``GRIDS[name]`` (see :class:`SearchResult`): screening on
     the training mixture for ``duration`` s, the final stage on draws at their largest
     feasible time scale for ``final_duration`` s. The best point has the lowest mean RMSE
-    among the finalists that lose no robot (the fewest lost if every one loses some)."""
+    among the finalists that lose no robot (the fewest lost if every one loses some).
+    ``options`` are the fields of :class:`SearchOptions` (``chunk``)."""
+    chunk = SearchOptions(**options).chunk
     _validate_search([name], robots_per_point, duration, scenarios)
     _validate_search([name], robots_per_point, final_duration, scenarios)
-    if not isinstance(screen_robots, int) or screen_robots < 1:
-        raise ValueError(f"screen robots must be a positive integer, got {screen_robots}.")
-    if not isinstance(finalists, int) or finalists < 1:
-        raise ValueError(f"finalists must be a positive integer, got {finalists}.")
+    positive_int(screen_robots, "screen robots")
+    positive_int(finalists, "finalists")
     start = time.perf_counter()
     points = grid_points(name)
     controllers = [BUILDERS[name](**p) for p in points]
@@ -376,106 +387,6 @@ def finalist_table(results: list[SearchResult]) -> str:
 
 
 # --------------------------------------------------------------------------------------
-# Check on the evaluation cells
-# --------------------------------------------------------------------------------------
-
-
-@dataclass
-class CheckRow:
-    """One controller on one feasible evaluation cell: per-robot arrays."""
-
-    controller: str
-    reference: str
-    scenario: str
-    rmse: np.ndarray
-    steady: np.ndarray
-    diverged: np.ndarray
-
-    def lost(self, threshold: float = LOST_THRESHOLD) -> int:
-        """Robots that diverged or whose steady-state RMSE exceeds ``threshold``."""
-        return int(np.sum(self.diverged | ~(self.steady <= threshold)))
-
-
-def check(
-    controllers: Sequence[str] = ("kanayama", "smc", "lqr"),
-    robots: int = 1024,
-    duration: float = 60.0,
-    seed: int = 0,
-    scenarios: Sequence[str] = ("nominal", "noise"),
-    references: Sequence[str] = ("circle", "figure_eight"),
-    robot: RobotParams | None = None,
-) -> list[CheckRow]:
-    """The registry's default ``controllers`` on the feasible evaluation cells, with
-    ``evaluation.sweep``'s keys and scenario handling (the same draws as ``evaluate.py
-    --seed SEED --robots ROBOTS --scenarios SCENARIOS``)."""
-    validate_names("controllers", controllers, tuple(registry.builders()))
-    validate_names("scenarios", scenarios, dist.SCENARIOS)
-    if not isinstance(robots, int) or robots < 1:
-        raise ValueError(f"robots must be a positive integer, got {robots}.")
-    if not (math.isfinite(duration) and duration > metrics.TRANSIENT):
-        raise ValueError(
-            f"duration must be a number of seconds above the {metrics.TRANSIENT:g} s transient "
-            f"that the steady-state RMSE leaves out, got {duration}."
-        )
-    robot = RobotParams() if robot is None else robot
-    chosen = [dist.scenario(s) for s in scenarios]
-    template = dist.union_flags(chosen)
-    rows = []
-    for name in controllers:
-        controller = registry.builders()[name]()
-        for rname in references:
-            reference = reference_variant(rname, "feasible", robot)
-            for sc in chosen:
-                rollout = simulate(
-                    controller,
-                    reference,
-                    duration=duration,
-                    plant="dynamic",
-                    scenario=dist.as_superset(sc, template),
-                    robots=robots,
-                    key=cell_key(seed, rname, "feasible", sc.name),
-                    robot=robot,
-                )
-                s = metrics.summarize(rollout)
-                rows.append(
-                    CheckRow(
-                        name,
-                        rname,
-                        sc.name,
-                        np.asarray(s["rmse"]),
-                        np.asarray(s["steady_rmse"]),
-                        np.asarray(s["diverged"]),
-                    )
-                )
-    return rows
-
-
-def check_table(rows: list[CheckRow], threshold: float = LOST_THRESHOLD) -> str:
-    """Per cell and controller: mean RMSE, mean and max steady-state RMSE, lost robots,
-    and the ratio of the mean RMSE to the best other controller's in that cell."""
-    lines = [
-        "| reference | scenario | controller | RMSE (m) | steady RMSE (m) | max steady (m) "
-        f"| lost (> {threshold * 1000:g} mm) | RMSE / best other |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    cells: dict[tuple[str, str], list[CheckRow]] = {}
-    for row in rows:
-        cells.setdefault((row.reference, row.scenario), []).append(row)
-    for (rname, scenario), group in cells.items():
-        means = {r.controller: float(np.mean(r.rmse[~r.diverged])) for r in group}
-        for r in group:
-            others = [m for c, m in means.items() if c != r.controller]
-            ratio = f"{means[r.controller] / min(others):.3f}" if others else "-"
-            ok = ~r.diverged
-            lines.append(
-                f"| {rname} | {scenario} | {r.controller} | {means[r.controller]:.4f} "
-                f"| {np.mean(r.steady[ok]):.4f} | {np.max(r.steady[ok]):.4f} "
-                f"| {r.lost(threshold)} of {r.rmse.size} | {ratio} |"
-            )
-    return "\n".join(lines)
-
-
-# --------------------------------------------------------------------------------------
 # Command line
 # --------------------------------------------------------------------------------------
 
@@ -504,32 +415,10 @@ class SearchConfig:
     """Disturbance scenarios the score averages over."""
 
 
-@dataclass
-class CheckConfig:
-    """The default gains on the feasible evaluation cells, with the evaluation's keys."""
-
-    controllers: tuple[str, ...] = ("kanayama", "smc", "lqr")
-    """Controllers to check (registry names)."""
-    robots: int = 1024
-    """Robots per cell."""
-    duration: float = 60.0
-    """Episode length in seconds (the evaluation's)."""
-    seed: int = 0
-    """The evaluation's root seed."""
-    scenarios: tuple[str, ...] = ("nominal", "noise")
-    """Disturbance scenarios."""
-    threshold: float = LOST_THRESHOLD
-    """Steady-state RMSE (m) above which a robot counts as lost."""
-
-
-def _split(values: Sequence[str]) -> list[str]:
-    return [v for value in values for v in value.split(",") if v]
-
-
 def run_search(config: SearchConfig) -> str:
     """Run the search of ``config`` and return its report (Markdown)."""
-    names = _split(config.controllers)
-    scenarios = _split(config.scenarios)
+    names = split_names(config.controllers)
+    scenarios = split_names(config.scenarios)
     _validate_search(names, config.robots_per_point, config.duration, scenarios)
     start = time.perf_counter()
     results = [
@@ -554,20 +443,6 @@ def run_search(config: SearchConfig) -> str:
         f"total wall time {time.perf_counter() - start:.0f} s",
     ]
     return "\n\n".join(parts)
-
-
-def run_check(config: CheckConfig) -> str:
-    """Run the check of ``config`` and return its table (Markdown)."""
-    if not (math.isfinite(config.threshold) and config.threshold > 0):
-        raise ValueError(f"threshold must be a positive number of metres, got {config.threshold}.")
-    rows = check(
-        _split(config.controllers),
-        config.robots,
-        config.duration,
-        config.seed,
-        _split(config.scenarios),
-    )
-    return check_table(rows, config.threshold)
 
 
 def main(argv: list[str] | None = None) -> int:

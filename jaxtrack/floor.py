@@ -34,6 +34,7 @@ import numpy as np
 from flax import struct
 
 from jaxtrack import disturbances as dist
+from jaxtrack.checks import positive_int, positive_seconds
 from jaxtrack.references import Reference
 from jaxtrack.robot import (
     BodyLoad,
@@ -398,12 +399,10 @@ def certified_floor(
     robot = RobotParams() if robot is None else robot
     validate_robot(robot)
     scenario = _scenario(scenario)
-    if not (isinstance(duration, int | float) and math.isfinite(duration) and duration > 0):
-        raise ValueError(f"duration must be a positive number of seconds, got {duration!r}.")
+    duration = positive_seconds(duration, "duration")
     steps = int(round(duration / robot.ts))
     _check_steps(steps)
-    if not isinstance(iterations, int) or isinstance(iterations, bool) or iterations < 1:
-        raise ValueError(f"iterations must be a positive integer, got {iterations!r}.")
+    iterations = positive_int(iterations, "iterations")
     starts = np.asarray(start_positions, np.float64)
     if starts.ndim != 2 or starts.shape[1] != 2 or starts.shape[0] < 1:
         raise ValueError(

@@ -13,7 +13,6 @@ optima, warm-started from the commands of the best baseline rollout of each robo
 
 from __future__ import annotations
 
-import math
 from functools import partial
 
 import jax
@@ -23,6 +22,7 @@ import optax
 from flax import struct
 
 from jaxtrack import metrics
+from jaxtrack.checks import positive_int, positive_seconds
 from jaxtrack.controllers import REGISTRY
 from jaxtrack.controllers.base import Controller
 from jaxtrack.references import Reference, sample
@@ -144,10 +144,8 @@ def oracle_plan(
     ``offsets`` ``(robots, 3)`` (as ``simulate``'s ``initial_offset``), nominal scenario."""
     robot = RobotParams() if robot is None else robot
     validate_robot(robot)
-    if not (isinstance(duration, int | float) and math.isfinite(duration) and duration > 0):
-        raise ValueError(f"duration must be a positive number of seconds, got {duration!r}.")
-    if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
-        raise ValueError(f"steps must be a positive integer, got {steps!r}.")
+    duration = positive_seconds(duration, "duration")
+    steps = positive_int(steps, "steps")
     offsets = jnp.asarray(offsets, jnp.float32)
     if offsets.ndim != 2 or offsets.shape[1] != 3 or offsets.shape[0] < 1:
         raise ValueError(f"offsets must have shape (robots, 3), got shape {tuple(offsets.shape)}.")

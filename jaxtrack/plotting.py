@@ -7,13 +7,14 @@ backend and shows :func:`trajectory_figure`. Programs that only write files (the
 
 from __future__ import annotations
 
-import numbers
 from pathlib import Path
 
 import chex
 import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
+
+from jaxtrack.checks import positive_int
 
 
 def use_file_backend() -> None:
@@ -88,8 +89,7 @@ def _save(fig, path: Path) -> Path:
 def trajectory_figure(rollout, robots: int = 8, ax=None):
     """Quick look at a :class:`~jaxtrack.rollout.Rollout`: the paths of its first
     ``robots`` robots over the reference."""
-    if isinstance(robots, bool) or not isinstance(robots, numbers.Integral) or robots < 1:
-        raise ValueError(f"robots must be a positive integer, got {robots!r}.")
+    robots = positive_int(robots, "robots")
     try:
         chex.assert_rank([rollout.pose, rollout.reference], 3)
         chex.assert_equal_shape([rollout.pose, rollout.reference])

@@ -20,6 +20,7 @@ from jaxtrack.controllers.policy import decision_observation
 from jaxtrack.references import feasible_variant, figure_eight, sample
 from jaxtrack.rl.networks import Actor
 from jaxtrack.rollout import simulate
+from jaxtrack.runs import notebook_run
 from jaxtrack.tracking import Measurement, clip_integral
 
 matplotlib.use("Agg")
@@ -165,7 +166,7 @@ def test_bad_input_is_one_sentence(tmp_path):
     with pytest.raises(
         ValueError, match=r"is not a training run \(it has no train_config\.json\)\.$"
     ):
-        ins.run_to_inspect(tmp_path)
+        notebook_run.run_to_inspect(tmp_path)
 
 
 def test_every_figure_is_labelled(setup):
@@ -202,6 +203,6 @@ def test_the_users_own_run_comes_before_the_shipped_one(tmp_path, monkeypatch):
         (tmp_path / where).mkdir(parents=True)
         (tmp_path / where / RUN_FILE).write_text("{}")
     monkeypatch.chdir(tmp_path)
-    assert ins.run_to_inspect() == tmp_path / "runs" / "hybrid-seed0"
+    assert notebook_run.run_to_inspect() == tmp_path / "runs" / "hybrid-seed0"
     (tmp_path / "runs" / "hybrid-seed0" / RUN_FILE).unlink()
-    assert ins.run_to_inspect() == tmp_path / "models" / "hybrid-seed0"
+    assert notebook_run.run_to_inspect() == tmp_path / "models" / "hybrid-seed0"

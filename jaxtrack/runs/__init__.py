@@ -8,7 +8,8 @@ with the TD3 engine of :mod:`jaxtrack.rl` on the tracking environment of :mod:`j
 * :mod:`~jaxtrack.runs.store`: the run directory (checks, :func:`load_run`,
   :func:`load_controller`, :func:`export_model`);
 * :mod:`~jaxtrack.runs.validation`: the validation RMSE during training;
-* :mod:`~jaxtrack.runs.driver`: :func:`train` (``prepare`` then ``run_plan``).
+* :mod:`~jaxtrack.runs.driver`: :func:`train` (``prepare`` then ``run_plan``);
+* :mod:`~jaxtrack.runs.notebook_run`: the run a notebook inspects (a small one if none).
 
 A finished (or interrupted) run is a controller: ``load_controller(run_dir)`` returns it,
 and ``evaluate.py --controllers runs/hybrid-seed0`` takes the directory like a name.

@@ -17,8 +17,13 @@ from typing import Any
 import numpy as np
 
 from jaxtrack import numpy_controller as nc
+from jaxtrack.controllers import REGISTRY
 from jaxtrack.controllers.base import Controller
+from jaxtrack.controllers.lqr import table_axes
+from jaxtrack.controllers.policy import PolicyParams
+from jaxtrack.controllers.structures import HybridStructureParams, LQRRLParams
 from jaxtrack.paths import check_new_directory
+from jaxtrack.runs import load_controller
 
 #: Baselines that export by name (``python -m jaxtrack.export smc OUT --format numpy``).
 BASELINES = ("kanayama", "smc", "lqr", "pd", "nnfz", "hybrid-fixed")
@@ -50,8 +55,6 @@ def _nnfz_arrays(params: Any) -> dict[str, np.ndarray]:
 
 
 def _lqr_arrays(params: Any) -> dict[str, np.ndarray]:
-    from jaxtrack.controllers.lqr import table_axes
-
     if params.schedule != "table":
         raise ValueError(
             "the NumPy export takes the LQR's gain table; build it with schedule='table'."
@@ -70,8 +73,6 @@ def _hybrid_layers(layers: Any) -> dict[str, np.ndarray]:
 
 
 def _policy_arrays(params: Any) -> dict[str, np.ndarray]:
-    from jaxtrack.controllers.structures import HybridStructureParams, LQRRLParams
-
     structure = params.held.structure
     out: dict[str, np.ndarray] = {"structure": np.asarray(structure.name)}
     layers = params.actor_params["params"]
@@ -113,8 +114,6 @@ def controller_arrays(controller: Controller) -> dict[str, np.ndarray]:
     Takes ``kanayama``, the corrected ``smc``, ``lqr`` (gain table), ``pd``, ``nnfz`` (local
     RLS), ``hybrid-fixed`` and trained policies (``hybrid``, ``td3``, ``lqr-rl``); refuses
     anything else with one sentence."""
-    from jaxtrack.controllers.policy import PolicyParams
-
     if not isinstance(controller, Controller):
         raise ValueError(f"expected a jaxtrack Controller, got {type(controller).__name__}.")
     name, p = controller.name, controller.params
@@ -153,9 +152,6 @@ def controller_arrays(controller: Controller) -> dict[str, np.ndarray]:
 
 def resolve(source: str | os.PathLike) -> Controller:
     """A baseline name of :data:`BASELINES` (default gains) or a run directory."""
-    from jaxtrack.controllers import REGISTRY
-    from jaxtrack.runs import load_controller
-
     text = str(source)
     if text in BASELINES and not Path(text).exists():
         return REGISTRY[text]()

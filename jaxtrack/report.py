@@ -20,6 +20,7 @@ import jax
 import numpy as np
 
 from jaxtrack import comparison, evaluation, floor, inspection
+from jaxtrack.inspection_plots import gains_over_time
 from jaxtrack.robot import RobotParams
 from jaxtrack.rollout import initial_pose
 
@@ -271,9 +272,6 @@ def gain_figures(
     hybrid ``controller`` chose over time along one rollout of the feasible ``reference``
     (:func:`jaxtrack.inspection.trace`, :func:`jaxtrack.inspection_plots.gains_over_time`)."""
     import matplotlib.pyplot as plt
-
-    # matplotlib is optional: the figure module that needs it is imported with it.
-    from jaxtrack.inspection_plots import gains_over_time
 
     robot = RobotParams() if robot is None else robot
     path = evaluation.reference_variant(reference, "feasible", robot)

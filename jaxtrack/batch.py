@@ -1,5 +1,5 @@
 """One door into the simulation: a frozen spec of a batch, built by one function, and one
-runner whose output is chosen by a value (docs/DESIGN_scan_section.md, "The batch spec and
+runner whose output is chosen by a value (docs/DESIGN.md, "The batch spec and
 the runner").
 
 * :func:`build_spec` turns a :class:`Request` (what ``simulate`` is asked for) into a

@@ -4,7 +4,7 @@ final states) and :func:`evaluate_metrics` (the streaming metrics).
 Both build one :class:`~jaxtrack.batch.BatchSpec` (:func:`jaxtrack.batch.build_spec`) and
 call the one runner (:func:`jaxtrack.batch.run`): a ``lax.scan`` over time of the
 ``vmap``-ed per-robot step of :mod:`jaxtrack.closed_loop` (docs/DESIGN.md, "The hierarchy
-and the environment"; docs/DESIGN_scan_section.md, "The batch spec and the runner").
+and the environment"; docs/DESIGN.md, "The batch spec and the runner").
 
 What a run keeps (docs/EVALUATION.md, "Memory"): everything per step (a :class:`Rollout`:
 60 bytes per robot-step, checked against a memory budget, :mod:`jaxtrack.sharding`), the

@@ -44,6 +44,7 @@ DESIGN_SECTIONS = (
     "Layers",
     "Scope",
     "Conventions",
+    "The batch spec and the runner",
     "Robot",
     "References",
     "Tracking error and observation",

@@ -46,7 +46,10 @@ MAX_SAMPLES = 2**31 - 1
 
 @dataclass
 class EvaluateConfig:
-    """Command-line options of ``evaluate.py``. Lists take space- or comma-separated names."""
+    """Command-line options of ``evaluate.py``. Lists take space- or comma-separated names.
+
+    The default names are written out because this module may not import JAX before it
+    sets the device count; tests/test_registry.py checks them against the registries."""
 
     controllers: tuple[str, ...] = ("kanayama", "smc", "lqr", "nnfz")
     """Controllers to evaluate: registry names (jaxtrack.controllers.REGISTRY) or run
@@ -55,7 +58,7 @@ class EvaluateConfig:
     references: tuple[str, ...] = ("circle", "figure_eight")
     """Evaluation references: circle (eq. 41), figure_eight (eq. 42), and rose, a stress
     cell that no controller was trained or tuned on (docs/EVALUATION.md, "Stress cells")."""
-    variants: tuple[str, ...] = ("paper", "feasible")
+    variants: tuple[str, ...] = ("paper", "feasible")  # evaluation.VARIANTS
     """paper: eq. 41-42 exactly (infeasible for the Waffle Pi); feasible: time-scaled."""
     scenarios: tuple[str, ...] = ("nominal", "force", "params", "noise", "combined")
     """Disturbance scenarios of section 5.4, and the stress cells latency-2, latency-5, lag

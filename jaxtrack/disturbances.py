@@ -92,37 +92,38 @@ class Scenario:
         )
 
 
-#: The scenarios of section 5.4.
-SCENARIOS = ("nominal", "force", "params", "noise", "combined")
-#: Stress cells beyond the paper (module docstring; docs/EVALUATION.md, "Stress cells").
-STRESS_SCENARIOS = ("latency-2", "latency-5", "lag", "heavy")
-#: Every name :func:`scenario` knows.
-ALL_SCENARIOS = SCENARIOS + STRESS_SCENARIOS
 #: Stress values: command latency (samples), actuator lag time constant (s), and the
 #: heavy robot's mass and inertia factor.
 STRESS_LATENCIES = (2, 5)
 STRESS_LAG = 0.1
 STRESS_HEAVY = 1.3
 
-_NAMED = {
-    "nominal": {},
-    "force": {"force": True},
-    "params": {"params": True},
-    "noise": {"noise": True},
-    "combined": {"force": True, "params": True, "noise": True},
-    **{f"latency-{n}": {"latency_steps": n} for n in STRESS_LATENCIES},
-    "lag": {"actuator_lag": STRESS_LAG},
-    "heavy": {"mass_factor": STRESS_HEAVY, "inertia_factor": STRESS_HEAVY},
+#: The one registry of named scenarios: ``name -> (is a stress cell beyond the paper,
+#: the Scenario's settings)``. Every list of scenario names is a view of it.
+NAMED_SCENARIOS: dict[str, tuple[bool, dict]] = {
+    "nominal": (False, {}),
+    "force": (False, {"force": True}),
+    "params": (False, {"params": True}),
+    "noise": (False, {"noise": True}),
+    "combined": (False, {"force": True, "params": True, "noise": True}),
+    **{f"latency-{n}": (True, {"latency_steps": n}) for n in STRESS_LATENCIES},
+    "lag": (True, {"actuator_lag": STRESS_LAG}),
+    "heavy": (True, {"mass_factor": STRESS_HEAVY, "inertia_factor": STRESS_HEAVY}),
 }
-assert tuple(_NAMED) == ALL_SCENARIOS
+#: The scenarios of section 5.4.
+SCENARIOS = tuple(name for name, (stress, _) in NAMED_SCENARIOS.items() if not stress)
+#: Stress cells beyond the paper (module docstring; docs/EVALUATION.md, "Stress cells").
+STRESS_SCENARIOS = tuple(name for name, (stress, _) in NAMED_SCENARIOS.items() if stress)
+#: Every name :func:`scenario` knows.
+ALL_SCENARIOS = tuple(NAMED_SCENARIOS)
 
 
 def scenario(name: str) -> Scenario:
     """A named scenario: those of section 5.4 (:data:`SCENARIOS`) or a stress cell
     (:data:`STRESS_SCENARIOS`)."""
-    if name not in _NAMED:
-        raise ValueError(f"unknown scenario {name!r}; choose from {', '.join(_NAMED)}.")
-    return Scenario(name=name, **_NAMED[name])
+    if name not in NAMED_SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; choose from {', '.join(NAMED_SCENARIOS)}.")
+    return Scenario(name=name, **NAMED_SCENARIOS[name][1])
 
 
 def true_robot(scenario_: Scenario, robot: RobotParams) -> RobotParams:

@@ -33,10 +33,8 @@ from jaxtrack.distributed import gather
 from jaxtrack.references import (
     Reference,
     check_feasibility,
-    circle,
     feasible_variant,
-    figure_eight,
-    rose,
+    named_references,
     sample,
 )
 from jaxtrack.robot import RobotParams
@@ -57,14 +55,11 @@ from jaxtrack.sweep_tables import (  # noqa: F401  (the sweep's tables, importab
 )
 
 #: Evaluation references: the paper's eq. 41 and 42, and the unseen ``rose`` (a stress
-#: cell: no controller was trained or tuned on it; docs/EVALUATION.md, "Stress cells").
-REFERENCES: dict[str, Callable[[], Reference]] = {
-    "circle": circle,
-    "figure_eight": figure_eight,
-    "rose": rose,
-}
+#: cell: no controller was trained or tuned on it; docs/EVALUATION.md, "Stress cells"), from
+#: the registry :data:`jaxtrack.references.REFERENCES`.
+REFERENCES: dict[str, Callable[[], Reference]] = named_references("paper", "stress")
 #: The paper's references, the sweep's default.
-PAPER_REFERENCES = ("circle", "figure_eight")
+PAPER_REFERENCES = tuple(named_references("paper"))
 #: ``paper``: exact eq. 41-42 (infeasible); ``feasible``: time-scaled to 90 % of the limits.
 VARIANTS = ("paper", "feasible")
 #: Robots whose traces are kept per cell for the figures.

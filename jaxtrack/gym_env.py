@@ -61,12 +61,12 @@ def _config(config: EnvConfig | dict | None) -> EnvConfig:
 def _reference(reference: Any, robot: Any) -> refs.Reference | None:
     if reference is None or isinstance(reference, refs.Reference):
         return reference
-    named = {"circle": refs.circle, "figure_eight": refs.figure_eight}
+    named = refs.named_references("paper")
     if isinstance(reference, str) and reference in named:
         return refs.feasible_variant(named[reference](), robot)
+    choices = ", ".join(repr(n) for n in named)
     raise ValueError(
-        f"reference must be None, 'circle', 'figure_eight' or a jaxtrack Reference, got "
-        f"{reference!r}."
+        f"reference must be None, {choices} or a jaxtrack Reference, got {reference!r}."
     )
 
 

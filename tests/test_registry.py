@@ -95,3 +95,18 @@ def test_a_new_controller_is_one_entry_and_evaluate_py_runs_it(monkeypatch, tmp_
     )
     assert rmse["1.0"] == pytest.approx(ours.cells[0].metrics["rmse"]["mean"], rel=1e-6)
     assert rmse["0.0"] != pytest.approx(rmse["1.0"], rel=1e-3)  # the gain reached the law
+
+
+def test_evaluate_py_defaults_are_the_registries_views():
+    """evaluate.py writes its defaults out (it may not import JAX before it sets the device
+    count); they must be what the registries say."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    import evaluate
+
+    config = evaluate.EvaluateConfig()
+    assert config.references == evaluation.PAPER_REFERENCES
+    assert config.scenarios == jt.disturbances.SCENARIOS
+    assert config.variants == evaluation.VARIANTS
+    assert set(config.controllers) <= set(REGISTRY)
+    evaluated = jt.references.named_references("paper", "stress")
+    assert evaluation.REFERENCES.keys() == evaluated.keys() == {"circle", "figure_eight", "rose"}

@@ -11,7 +11,8 @@ One module per job; every public name is re-exported here, so
 * :mod:`.sampling`: :class:`Reference`, :class:`ReferenceSample` and :func:`sample`;
 * :mod:`.curves`: :func:`circle` (eq. 41), :func:`figure_eight` (eq. 42), :func:`line`,
   :func:`lemniscate`, :func:`random_smooth`, :func:`rose` (never used in training or
-  tuning), :func:`custom` for any jittable ``t -> (x, y)``, and :data:`BUILTIN`;
+  tuning), :func:`custom` for any jittable ``t -> (x, y)``, and :data:`REFERENCES`, the one
+  registry of named references (:func:`named_references` gives its views);
 * :mod:`.distribution`: :func:`training_reference` draws one reference of the training
   distribution (a mixture of the five families, always feasible; docs/TUNING.md);
 * :mod:`.feasibility`: :func:`check_feasibility` compares the peaks with the robot's
@@ -20,16 +21,18 @@ One module per job; every public name is re-exported here, so
 """
 
 from jaxtrack.references.curves import (
-    BUILTIN,
     FINITE_CHECK_SAMPLES,
     FINITE_CHECK_SPAN,
     RANDOM_TERMS,
+    REFERENCES,
     ROSE_PETALS,
+    NamedReference,
     circle,
     custom,
     figure_eight,
     lemniscate,
     line,
+    named_references,
     random_smooth,
     rose,
 )
@@ -57,7 +60,9 @@ from jaxtrack.references.feasibility import (
 from jaxtrack.references.sampling import Array, Curve, Reference, ReferenceSample, sample
 
 __all__ = [
-    "BUILTIN",
+    "REFERENCES",
+    "NamedReference",
+    "named_references",
     "EXCLUDED_CIRCLE_RADIUS",
     "EXCLUDED_FIGURE_EIGHT_ASPECT",
     "FEASIBLE_MARGIN",

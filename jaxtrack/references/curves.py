@@ -1,13 +1,15 @@
 """The built-in reference curves (docs/DESIGN.md, "References"): :func:`circle` (eq. 41),
 :func:`figure_eight` (eq. 42), :func:`line`, :func:`lemniscate`, :func:`rose` (never used
 in training or tuning), :func:`random_smooth` and :func:`custom` for any jittable
-``t -> (x, y)``; :data:`BUILTIN` names the constructors with the paper's defaults.
+``t -> (x, y)``; :data:`REFERENCES` names the constructors with the paper's defaults and
+says which the evaluation uses.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
@@ -223,11 +225,28 @@ def custom(
     return Reference({"time_scale": _f32(time_scale)}, lambda p, s: fn(s), name, period)
 
 
-#: Built-in references by name (constructors with the paper's defaults).
-BUILTIN = {
-    "circle": circle,
-    "figure_eight": figure_eight,
-    "line": line,
-    "lemniscate": lemniscate,
-    "rose": rose,
+@dataclass(frozen=True)
+class NamedReference:
+    """A reference by name: its constructor with the paper's defaults, and where it is
+    used: ``"paper"`` (eq. 41-42: the evaluation's cells and the paper's tables),
+    ``"stress"`` (evaluated, never trained or tuned on; docs/EVALUATION.md, "Stress cells")
+    or ``None`` (a curve of the library, e.g. a training family)."""
+
+    build: Callable[[], Reference]
+    role: str | None
+
+
+#: The one registry of named references; every list of reference names is a view of it.
+REFERENCES: dict[str, NamedReference] = {
+    "circle": NamedReference(circle, "paper"),
+    "figure_eight": NamedReference(figure_eight, "paper"),
+    "rose": NamedReference(rose, "stress"),
+    "line": NamedReference(line, None),
+    "lemniscate": NamedReference(lemniscate, None),
 }
+
+
+def named_references(*roles: str) -> dict[str, Callable[[], Reference]]:
+    """``{name: constructor}`` of the registered references with one of ``roles`` (in
+    registry order)."""
+    return {name: r.build for name, r in REFERENCES.items() if r.role in roles}

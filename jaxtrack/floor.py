@@ -442,7 +442,7 @@ def uncertified_reason(robot: RobotParams, steps: int, scenario: str | dist.Scen
     return "; ".join(reasons)
 
 
-def floor_certified(
+def is_certified_for(
     scenario: str | dist.Scenario, robot: RobotParams | None = None, duration: float = 60.0
 ) -> bool:
     """Whether :func:`certified_floor` is a certified bound for a cell of ``scenario``

@@ -153,7 +153,7 @@ def test_budget_orders_the_scenarios():
     # Stress cells: latency and lag keep the nominal budget (docs/BOUNDS.md).
     for name in ("latency-5", "lag"):
         np.testing.assert_array_equal(floor.distance_budget(ROBOT, steps, name), nominal)
-    assert all(floor.floor_certified(name, duration=8.0) for name in dist.ALL_SCENARIOS)
+    assert all(floor.is_certified_for(name, duration=8.0) for name in dist.ALL_SCENARIOS)
 
 
 def test_the_lagged_plant_covers_less_than_the_nominal_budget():

@@ -12,12 +12,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxtrack.controllers.base import (
-    GAIN_CEILING_FACTOR,
-    Controller,
-    gain_array,
-    stateless_init,
-)
+from jaxtrack.controllers.base import GAIN_CEILING_FACTOR, Controller, gain_array, stateless_init
 from jaxtrack.references import ReferenceSample
 from jaxtrack.tracking import Measurement, feed_forward, tracking_error
 

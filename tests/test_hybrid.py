@@ -9,12 +9,12 @@ import pytest
 import jaxtrack as jt
 from jaxtrack.controllers import fusion_weights, nnfz, pd, smc
 from jaxtrack.controllers.hybrid import DEFAULT_GAINS, DEFAULT_PHI, hybrid_fixed
+from jaxtrack.controllers.registry import structure
 from jaxtrack.controllers.structures import (
     RESIDUAL_FRACTION,
     hybrid_structure,
     lqr_rl_structure,
     squash,
-    structure,
     td3_structure,
 )
 

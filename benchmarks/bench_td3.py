@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxtrack.rl import TD3, BatchedAutoReset, Pendulum, TD3Config, evaluate, make_train
+from jaxtrack.rl import TD3, BatchedAutoReset, Pendulum, TD3Config, make_train, mean_return
 from jaxtrack.rl.buffer import Transition, buffer_add, buffer_init, buffer_sample
 
 
@@ -130,7 +130,9 @@ def ours_time_to_return(cfg: TD3Config, seed: int, args: argparse.Namespace) -> 
         train_s = t_eval - t0 - eval_time
         if row["env_steps"] % args.eval_every:
             return False
-        ret = evaluate(env, state.actor_params, jax.random.key(10_000 + seed), args.eval_episodes)
+        ret = mean_return(
+            env, state.actor_params, jax.random.key(10_000 + seed), args.eval_episodes
+        )
         eval_time += time.perf_counter() - t_eval
         log.append([row["env_steps"], round(train_s, 2), round(ret, 1)])
         if ret >= args.threshold and reached is None:

@@ -231,6 +231,6 @@ def test_short_training_raises_the_return():
     initial = trainer.init(key).actor_params
     final = trainer(key).actor_params
     eval_key = jax.random.key(123)
-    before = jt.rl.evaluate(env, initial, eval_key, episodes=16, max_steps=20)
-    after = jt.rl.evaluate(env, final, eval_key, episodes=16, max_steps=20)
+    before = jt.rl.mean_return(env, initial, eval_key, episodes=16, max_steps=20)
+    after = jt.rl.mean_return(env, final, eval_key, episodes=16, max_steps=20)
     assert after > before + 0.1 * abs(before), (before, after)

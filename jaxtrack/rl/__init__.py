@@ -5,13 +5,12 @@ jaxtrack is imported here. Modules: :mod:`~jaxtrack.rl.loop` (the pure loop),
 :mod:`~jaxtrack.rl.train` (one agent), :mod:`~jaxtrack.rl.many` (K agents),
 :mod:`~jaxtrack.rl.rundir` (the run-directory layer), :mod:`~jaxtrack.rl.metrics`
 (``metrics.csv``), :mod:`~jaxtrack.rl.progress`, :mod:`~jaxtrack.rl.checkpoint`,
-:mod:`~jaxtrack.rl.evaluation`.
+:mod:`~jaxtrack.rl.returns`.
 """
 
 from jaxtrack.rl.buffer import BufferState, Transition, buffer_add, buffer_init, buffer_sample
 from jaxtrack.rl.checkpoint import Checkpointer, CorruptCheckpointError, quiet_orbax, verify_step
 from jaxtrack.rl.config import TD3Config
-from jaxtrack.rl.evaluation import evaluate
 from jaxtrack.rl.hyperparams import TD3Hyperparams, hyperparams_batch
 from jaxtrack.rl.loop import ChunkMetrics, Loop, TrainState
 from jaxtrack.rl.many import BATCHING, ManyTrainer, make_train_many
@@ -20,6 +19,7 @@ from jaxtrack.rl.networks import Actor
 from jaxtrack.rl.pendulum import Pendulum, PendulumState
 from jaxtrack.rl.progress import progress_bar
 from jaxtrack.rl.protocol import Environment, check_environment
+from jaxtrack.rl.returns import mean_return
 from jaxtrack.rl.rundir import AgentValues, RunSpec
 from jaxtrack.rl.td3 import TD3, AgentState
 from jaxtrack.rl.train import Trainer, make_train
@@ -55,10 +55,10 @@ __all__ = [
     "buffer_init",
     "buffer_sample",
     "check_environment",
-    "evaluate",
     "hyperparams_batch",
     "make_train",
     "make_train_many",
+    "mean_return",
     "metrics_damage",
     "progress_bar",
     "quiet_orbax",

@@ -124,21 +124,27 @@ class Loop:
             env_model=env_model,
         )
 
-    def agent_step(self, ts: TrainState, _: Any) -> tuple[TrainState, dict[str, jax.Array]]:
+    def agent_step(
+        self, train_state: TrainState, _: Any
+    ) -> tuple[TrainState, dict[str, jax.Array]]:
         """One agent step in every environment, its transitions stored, its updates done."""
         cfg = self.config
-        key, k_rand, k_noise, k_upd = jax.random.split(ts.key, 4)
-        obs = ts.env.obs
+        key, k_rand, k_noise, k_upd = jax.random.split(train_state.key, 4)
+        obs = train_state.env.obs
         shape = (cfg.num_envs, self.env.action_size)
         # Algorithm 1, step 7: a = pi(s) + eps, after a warm-up of uniform random actions.
-        std = exploration_std(ts.env_steps, cfg, ts.agent.hyperparams)
-        noisy = self.td3.act(ts.agent.actor_params, obs) + std * jax.random.normal(k_noise, shape)
+        std = exploration_std(train_state.env_steps, cfg, train_state.agent.hyperparams)
+        noisy = self.td3.act(train_state.agent.actor_params, obs) + std * jax.random.normal(
+            k_noise, shape
+        )
         random = jax.random.uniform(k_rand, shape, jnp.float32, -1.0, 1.0)
-        action = jnp.where(ts.env_steps < cfg.learning_starts, random, jnp.clip(noisy, -1, 1))
+        action = jnp.where(
+            train_state.env_steps < cfg.learning_starts, random, jnp.clip(noisy, -1, 1)
+        )
         # Steps 8-9: execute, store (s, a, r, s', terminated); s' is the true final obs.
-        env_state, res = self.batched_env(ts.env_model).step(ts.env, action)
+        env_state, res = self.batched_env(train_state.env_model).step(train_state.env, action)
         buffer = buffer_add(
-            ts.buffer,
+            train_state.buffer,
             Transition(
                 obs=obs,
                 action=action,
@@ -147,7 +153,7 @@ class Loop:
                 terminated=res.terminated,
             ),
         )
-        env_steps = ts.env_steps + cfg.num_envs
+        env_steps = train_state.env_steps + cfg.num_envs
         can_learn = (env_steps >= cfg.learning_starts) & (buffer.size >= cfg.batch_size)
 
         def learn(agent: AgentState) -> tuple[AgentState, jax.Array]:
@@ -173,7 +179,7 @@ class Loop:
         def no_learning(agent: AgentState) -> tuple[AgentState, jax.Array]:
             return agent, jnp.zeros((5,), jnp.float32)
 
-        agent, learn_stats = jax.lax.cond(can_learn, learn, no_learning, ts.agent)
+        agent, learn_stats = jax.lax.cond(can_learn, learn, no_learning, train_state.agent)
         done = res.done
         step_stats = {
             "return_sum": jnp.sum(done * res.episode_return),
@@ -184,23 +190,27 @@ class Loop:
             "q_sum": learn_stats[3],
             "updates": learn_stats[4],
         }
-        ts = ts.replace(agent=agent, buffer=buffer, env=env_state, key=key, env_steps=env_steps)
-        return ts, step_stats
+        train_state = train_state.replace(
+            agent=agent, buffer=buffer, env=env_state, key=key, env_steps=env_steps
+        )
+        return train_state, step_stats
 
-    def run_chunk(self, ts: TrainState) -> tuple[TrainState, ChunkMetrics]:
+    def run_chunk(self, train_state: TrainState) -> tuple[TrainState, ChunkMetrics]:
         """``steps_per_chunk`` agent steps (one ``lax.scan``) and their aggregates."""
-        ts, stats = jax.lax.scan(self.agent_step, ts, None, length=self.config.steps_per_chunk)
+        train_state, stats = jax.lax.scan(
+            self.agent_step, train_state, None, length=self.config.steps_per_chunk
+        )
         s = jax.tree_util.tree_map(jnp.sum, stats)
         metrics = ChunkMetrics(
-            env_steps=ts.env_steps,
-            updates=ts.agent.critic_updates,
+            env_steps=train_state.env_steps,
+            updates=train_state.agent.critic_updates,
             mean_episode_return=_safe_mean(s["return_sum"], s["episodes"]),
             episodes=s["episodes"],
             critic_loss=_safe_mean(s["critic_loss_sum"], s["updates"]),
             actor_loss=_safe_mean(s["actor_loss_sum"], s["actor_updates"]),
             mean_q=_safe_mean(s["q_sum"], s["updates"]),
         )
-        return ts.replace(chunk=ts.chunk + 1), metrics
+        return train_state.replace(chunk=train_state.chunk + 1), metrics
 
     def run(
         self,
@@ -211,8 +221,8 @@ class Loop:
         """The whole run from ``init(key, ...)``: the final state and every chunk's metrics
         (leading axis ``num_chunks``). Pure, so it can be jitted and vmapped over keys."""
 
-        def chunk(ts: TrainState, _: Any) -> tuple[TrainState, ChunkMetrics]:
-            return self.run_chunk(ts)
+        def chunk(train_state: TrainState, _: Any) -> tuple[TrainState, ChunkMetrics]:
+            return self.run_chunk(train_state)
 
         start = self.init(key, hyperparams, env_model)
         return jax.lax.scan(chunk, start, None, length=self.config.num_chunks)

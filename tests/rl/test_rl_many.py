@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtrack.rl import AgentValues, Pendulum, TD3Config, evaluate, make_train
+from jaxtrack.rl import AgentValues, Pendulum, TD3Config, make_train, mean_return
 from jaxtrack.rl.hyperparams import TD3Hyperparams, hyperparams_batch
 from jaxtrack.rl.many import make_train_many
 
@@ -378,8 +378,8 @@ def test_plain_environment_and_evaluating_an_agents_env(many, batch_result) -> N
     # an agent's own environment (array leaves) evaluates like the equal Python object
     agent = many.agent_state(batch_result, 1)
     key = jax.random.key(5)
-    got = evaluate(agent.env_model, agent.actor_params, key, episodes=2, max_steps=20)
-    want = evaluate(_envs()[1], agent.actor_params, key, episodes=2, max_steps=20)
+    got = mean_return(agent.env_model, agent.actor_params, key, episodes=2, max_steps=20)
+    want = mean_return(_envs()[1], agent.actor_params, key, episodes=2, max_steps=20)
     assert got == pytest.approx(want, rel=1e-6)
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from conftest import tiny_config
 
-from jaxtrack.rl import Pendulum, PendulumState, TrainState, evaluate, make_train
+from jaxtrack.rl import Pendulum, PendulumState, TrainState, make_train, mean_return
 from jaxtrack.rl.networks import Actor
 from jaxtrack.rl.pendulum import angle_normalize
 
@@ -136,7 +136,7 @@ def test_a_subclass_env_is_never_run_with_its_parents_compiled_program(monkeypat
     parent's program for the subclass whenever the lookup landed in the same bucket: the
     suite once saw the non-terminating return (-1556) for ``_UprightEndsPendulum`` (-157).
     ``evaluate`` passes the class as a static argument, which keys the program by it."""
-    import jaxtrack.rl.evaluation as train_module
+    import jaxtrack.rl.returns as train_module
 
     plain, upright = Pendulum(max_episode_steps=200), _UprightEndsPendulum(max_episode_steps=200)
     assert jax.tree_util.tree_structure(plain) == jax.tree_util.tree_structure(upright)
@@ -152,8 +152,8 @@ def test_a_subclass_env_is_never_run_with_its_parents_compiled_program(monkeypat
         jax.random.key(42), jnp.zeros((3,), jnp.float32)
     )
     key = jax.random.key(9)
-    first = evaluate(plain, params, key, episodes=6, max_steps=1000)
-    second = evaluate(upright, params, key, episodes=6, max_steps=1000)
+    first = mean_return(plain, params, key, episodes=6, max_steps=1000)
+    second = mean_return(upright, params, key, episodes=6, max_steps=1000)
     assert [args[6] for args in seen] == [Pendulum, _UprightEndsPendulum]
     assert second != first
 
@@ -186,17 +186,17 @@ def test_evaluate_equals_a_numpy_rollout(
     if upright_ends:
         assert len({n for _, n in runs}) > 2, runs  # the episodes really end apart
     expected = np.mean([r for r, _ in runs])
-    got = evaluate(env, params, key, episodes=episodes, max_steps=max_steps)
+    got = mean_return(env, params, key, episodes=episodes, max_steps=max_steps)
     assert got == pytest.approx(expected, rel=1e-5)  # float32 vs float64: about 3e-7
-    assert got == evaluate(env, params, key, episodes=episodes, max_steps=max_steps)
+    assert got == mean_return(env, params, key, episodes=episodes, max_steps=max_steps)
 
 
 def test_evaluate_rejects_bad_counts() -> None:
     params = Actor(hidden_sizes=(4,), action_size=1).init(jax.random.key(0), jnp.zeros((3,)))
     with pytest.raises(ValueError, match="^episodes must be a positive integer, got 0\\.$"):
-        evaluate(Pendulum(), params, jax.random.key(0), episodes=0)
+        mean_return(Pendulum(), params, jax.random.key(0), episodes=0)
     with pytest.raises(ValueError, match="^max_steps must be a positive integer, got -1\\.$"):
-        evaluate(Pendulum(), params, jax.random.key(0), max_steps=-1)
+        mean_return(Pendulum(), params, jax.random.key(0), max_steps=-1)
 
 
 def test_pure_train_vmapped_over_two_keys_equals_the_two_single_runs() -> None:

@@ -1,4 +1,4 @@
-"""Evaluation of a trained actor: the mean return of the deterministic policy pi(s)."""
+"""The mean return of a trained actor's deterministic policy pi(s) (:func:`mean_return`)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from jaxtrack.rl.protocol import check_environment
 from jaxtrack.rl.wrappers import as_raw_key
 
 
-def evaluate(
+def mean_return(
     env: Any, params: Any, key: jax.Array, episodes: int = 16, max_steps: int = 1000
 ) -> float:
     """Mean undiscounted return of the deterministic policy pi(s) over ``episodes`` episodes.

@@ -2,7 +2,7 @@
 
 It sees only the environment protocol of :mod:`jaxtrack.rl.protocol`; nothing else of
 jaxtrack is imported here. Modules: :mod:`~jaxtrack.rl.loop` (the pure loop),
-:mod:`~jaxtrack.rl.train` (one agent), :mod:`~jaxtrack.rl.many` (K agents),
+:mod:`~jaxtrack.rl.trainer` (one agent), :mod:`~jaxtrack.rl.many` (K agents),
 :mod:`~jaxtrack.rl.rundir` (the run-directory layer), :mod:`~jaxtrack.rl.metrics`
 (``metrics.csv``), :mod:`~jaxtrack.rl.progress`, :mod:`~jaxtrack.rl.checkpoint`,
 :mod:`~jaxtrack.rl.returns`.
@@ -22,7 +22,7 @@ from jaxtrack.rl.protocol import Environment, check_environment
 from jaxtrack.rl.returns import mean_return
 from jaxtrack.rl.rundir import AgentValues, RunSpec
 from jaxtrack.rl.td3 import TD3, AgentState
-from jaxtrack.rl.train import Trainer, make_train
+from jaxtrack.rl.trainer import Trainer, make_train
 from jaxtrack.rl.wrappers import BatchedAutoReset, BatchState, StepResult
 
 __all__ = [

@@ -30,7 +30,7 @@ from jaxtrack.rl.hyperparams import TD3Hyperparams, check_batch, hyperparams_bat
 from jaxtrack.rl.loop import ChunkMetrics, TrainState
 from jaxtrack.rl.rundir import AgentValues, RunSpec, check_run_dir, drive
 from jaxtrack.rl.td3 import AgentState
-from jaxtrack.rl.train import Trainer
+from jaxtrack.rl.trainer import Trainer
 
 AXIS = "agents"
 BATCHING = ("vmap", "loop")

@@ -1,6 +1,6 @@
 """The run-directory layer around the pure loop: one driver for K >= 1 agents.
 
-:func:`drive` runs the chunks of a :class:`Engine` (one :class:`~jaxtrack.rl.train.Trainer`,
+:func:`drive` runs the chunks of a :class:`Engine` (one :class:`~jaxtrack.rl.trainer.Trainer`,
 K = 1, or a :class:`~jaxtrack.rl.many.ManyTrainer`) from Python, and around each chunk
 writes what :class:`RunSpec` asks for: ``config.json``, a ``metrics.csv`` row and orbax
 checkpoints per agent, the progress bar; it resumes a run exactly (docs/RL.md,

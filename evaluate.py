@@ -198,8 +198,8 @@ def is_run(name: str) -> bool:
 
 def build_controllers(names: list[str], gains: dict[str, dict]):
     from jaxtrack.controllers import REGISTRY
+    from jaxtrack.learned import load_controller
     from jaxtrack.robot import RobotParams
-    from jaxtrack.runs import load_controller
 
     built = {}
     for name in names:
@@ -343,7 +343,7 @@ def report_figures(path: Path) -> Path:
 def paper_names(controllers: list[str]) -> dict[str, str]:
     """The paper's row name of each controller: a run's by its policy structure."""
     from jaxtrack.evaluation import PAPER_NAMES
-    from jaxtrack.runs import RUN_FILE
+    from jaxtrack.learned import RUN_FILE
 
     names = {}
     for c in controllers:

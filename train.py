@@ -6,7 +6,7 @@
     python evaluate.py --controllers runs/hybrid-seed0 kanayama smc lqr nnfz hybrid-fixed
 
 Writes the run directory (train_config.json, metrics.csv, checkpoints/, learning_curve.png,
-summary.json; see jaxtrack/runs/store.py) and prints the trained policy against the tuned
+summary.json; see jaxtrack/learned/store.py) and prints the trained policy against the tuned
 baselines with paired RMSE ratios.
 """
 
@@ -17,8 +17,8 @@ import sys
 import tyro
 
 from jaxtrack import distributed
+from jaxtrack.learned import TrainConfig, prepare, run_plan
 from jaxtrack.rl import CorruptCheckpointError, DamagedMetricsError
-from jaxtrack.runs import TrainConfig, prepare, run_plan
 
 #: Why train.py refuses a multi-process run (docs/RL.md, "Several devices").
 MULTI_PROCESS_MISSING = (

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from jaxtrack.comparison import ratio_text
-from jaxtrack.runs import RUN_FILE, SUMMARY_FILE, TrainConfig
+from jaxtrack.learned import RUN_FILE, SUMMARY_FILE, TrainConfig
 
 
 def changed_settings(config: dict) -> list[str]:

@@ -1,4 +1,4 @@
-"""Export trained runs in their small, loadable form (:func:`jaxtrack.runs.export_model`), or any
+"""Export trained runs in their small, loadable form (:func:`jaxtrack.learned.export_model`), or any
 controller as NumPy code plus weights (``--format numpy``, docs/DEPLOY.md).
 
     python -m jaxtrack.export runs/hybrid-seeds0-2/seed-0 models/hybrid-seed0
@@ -8,8 +8,8 @@ controller as NumPy code plus weights (``--format numpy``, docs/DEPLOY.md).
 ``--format jax`` (the default) writes the run's ``train_config.json`` and its actor
 parameters (``actor.msgpack``; no replay buffer, critics or optimiser states: a few kB to a
 few hundred kB). The directory it writes is a controller like the run: ``evaluate.py
---controllers models/hybrid-seed0``, :func:`jaxtrack.runs.load_controller` and
-:func:`jaxtrack.runs.load_run` take it.
+--controllers models/hybrid-seed0``, :func:`jaxtrack.learned.load_controller` and
+:func:`jaxtrack.learned.load_run` take it.
 
 ``--format numpy`` writes ``controller.npz`` (the controller's arrays, with a format
 version) and ``jaxtrack_controller/`` (the package :mod:`jaxtrack.numpy_controller`,
@@ -26,9 +26,9 @@ from typing import Annotated, Literal
 
 import tyro
 
+from jaxtrack.learned import export_model
 from jaxtrack.numpy_export import export_numpy
 from jaxtrack.paths import check_new_directory
-from jaxtrack.runs import export_model
 
 
 @dataclass

@@ -114,7 +114,7 @@ def _view(controller: Controller) -> tuple[NNFZParams, Any]:
     if isinstance(p, HybridParams):
         return p.layers.nnfz, lambda s: (flat_gains(p.gains), s)
     raise ValueError(
-        "trace needs a trained hybrid policy (jaxtrack.runs.load_controller of a 'hybrid' run) "
+        "trace needs a trained hybrid policy (jaxtrack.learned.load_controller of a 'hybrid' run) "
         f"or hybrid_fixed(), got the controller {controller.name!r}."
     )
 

@@ -1,7 +1,7 @@
 """A controller as arrays for :mod:`jaxtrack.numpy_controller` (docs/DEPLOY.md).
 
 :func:`controller_arrays` turns a JAX :class:`~jaxtrack.controllers.base.Controller`
-(a baseline by name, or a trained run through :func:`jaxtrack.runs.load_controller`) into the
+(a baseline by name, or a trained run through :func:`jaxtrack.learned.load_controller`) into the
 flat ``{name: array}`` layout of ``numpy_controller.FORMAT_VERSION``; :func:`export_numpy`
 writes it to ``OUT/controller.npz`` with a copy of the NumPy-only package as
 ``OUT/jaxtrack_controller/``. ``python -m jaxtrack.export RUN OUT --format numpy`` calls it.
@@ -22,8 +22,8 @@ from jaxtrack.controllers.base import Controller
 from jaxtrack.controllers.lqr import table_axes
 from jaxtrack.controllers.policy import PolicyParams
 from jaxtrack.controllers.structures import HybridStructureParams, LQRRLParams
+from jaxtrack.learned import load_controller
 from jaxtrack.paths import check_new_directory
-from jaxtrack.runs import load_controller
 
 #: Baselines that export by name (``python -m jaxtrack.export smc OUT --format numpy``).
 BASELINES = ("kanayama", "smc", "lqr", "pd", "nnfz", "hybrid-fixed")

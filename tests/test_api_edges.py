@@ -13,7 +13,7 @@ import pytest
 
 import jaxtrack as jt
 from jaxtrack import plotting
-from jaxtrack.runs import load_controller
+from jaxtrack.learned import load_controller
 
 
 @pytest.mark.parametrize(

@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 
 from jaxtrack import inspection as ins
+from jaxtrack import learned
 from jaxtrack import metrics as M
-from jaxtrack import runs
 from jaxtrack.controllers import hybrid_fixed, kanayama
 from jaxtrack.controllers.policy import decision_observation
+from jaxtrack.learned import notebook_run
 from jaxtrack.references import feasible_variant, figure_eight, sample
 from jaxtrack.rl.networks import Actor
 from jaxtrack.rollout import simulate
-from jaxtrack.runs import notebook_run
 from jaxtrack.tracking import Measurement, clip_integral
 
 matplotlib.use("Agg")
@@ -32,11 +32,11 @@ ROBOTS, DURATION = 3, 0.6  # 60 samples, 6 decisions
 def setup():
     """A hybrid policy with random actor weights (its actions vary with the state) and
     its trace on the figure-eight under the force scenario."""
-    base = runs.TrainConfig()
+    base = learned.TrainConfig()
     config = dataclasses.replace(base, td3=dataclasses.replace(base.td3, hidden_sizes=(16, 16)))
     actor = Actor(hidden_sizes=(16, 16), action_size=13)
     params = actor.init(jax.random.key(3), jnp.zeros((13,)))
-    policy = runs.policy_from_params(config, params)
+    policy = learned.policy_from_params(config, params)
     ref = feasible_variant(figure_eight())
     scen = ins.scenarios()["force"]
     tr = ins.trace(policy, ref, scen, DURATION, ROBOTS, key=jax.random.key(0))
@@ -55,7 +55,7 @@ def test_gains_are_the_decoded_actions_of_the_recorded_states(setup):
     observation rebuilt from the recorded errors (the force scenario has no noise, so
     measured = true pose); between decisions they are held."""
     config, actor, params, policy, ref, _, tr = setup
-    env = runs.make_env(config)
+    env = learned.make_env(config)
     robot, scales, ts = env.robot, env.config.scales(), env.robot.ts
     interval = env.config.decision_interval
     error, pose, velocity = (
@@ -197,7 +197,7 @@ def test_every_figure_is_labelled(setup):
 
 
 def test_the_users_own_run_comes_before_the_shipped_one(tmp_path, monkeypatch):
-    from jaxtrack.runs import RUN_FILE
+    from jaxtrack.learned import RUN_FILE
 
     for where in ("models/hybrid-seed0", "runs/hybrid-seed0"):
         (tmp_path / where).mkdir(parents=True)

@@ -30,8 +30,8 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 import train  # noqa: E402
-from jaxtrack import runs  # noqa: E402
-from jaxtrack.runs import driver  # noqa: E402
+from jaxtrack import learned  # noqa: E402
+from jaxtrack.learned import driver  # noqa: E402
 
 CHUNKS = 12
 TINY = [
@@ -108,17 +108,17 @@ def rows_of(run: Path) -> list[dict[str, str]]:
 
 def test_tiny_run_writes_the_run_directory(tiny_run):
     run, stdout = tiny_run
-    config = runs.TrainConfig.from_dict(json.loads((run / "train_config.json").read_text()))
+    config = learned.TrainConfig.from_dict(json.loads((run / "train_config.json").read_text()))
     assert (config.controller, config.num_envs, config.td3.hidden_sizes) == ("td3", 4, (16, 16))
     assert config.env.episode_seconds == 2.0
     rows = rows_of(run)
     assert [int(r["chunk"]) for r in rows] == list(range(1, CHUNKS + 1))
-    assert set(runs.VALIDATION_FIELDS) <= set(rows[0])
+    assert set(learned.VALIDATION_FIELDS) <= set(rows[0])
     validated = [int(r["chunk"]) for r in rows if r["val_rmse"]]
     assert validated == [6, 12]  # every --validate-every chunks and after the last
     for r in rows:
         if r["val_rmse"]:
-            parts = [float(r[f"val_rmse_{s}"]) for s in runs.VALIDATION_SCENARIOS]
+            parts = [float(r[f"val_rmse_{s}"]) for s in learned.VALIDATION_SCENARIOS]
             assert float(r["val_rmse"]) == pytest.approx(np.mean(parts), rel=1e-6)
             assert all(0 < p < 10 for p in parts)
     png = (run / "learning_curve.png").read_bytes()
@@ -127,7 +127,7 @@ def test_tiny_run_writes_the_run_directory(tiny_run):
     assert summary["env_steps"] == CHUNKS * 10 * 4 == int(rows[-1]["env_steps"])
     assert summary["updates"] == int(rows[-1]["updates"]) > 0
     zero = summary["zero_action_validation"]  # the dashed line of the learning curve
-    assert set(zero) == set(runs.VALIDATION_FIELDS) and 0 < zero["val_rmse"] < 10
+    assert set(zero) == set(learned.VALIDATION_FIELDS) and 0 < zero["val_rmse"] < 10
     cells = {(c["reference"], c["scenario"]) for c in summary["comparison"]}
     assert cells == {(r, s) for r in ("circle", "figure_eight") for s in ("nominal", "noise")}
     for cell in summary["comparison"]:
@@ -147,9 +147,9 @@ def test_tiny_run_writes_the_run_directory(tiny_run):
 
 def test_load_run_gives_the_final_actor_and_evaluate_py_runs_it(tiny_run, tmp_path, capsys):
     run, _ = tiny_run
-    loaded = runs.load_run(run)
+    loaded = learned.load_run(run)
     assert loaded.step == CHUNKS and loaded.config.controller == "td3"
-    controller = runs.load_controller(run)
+    controller = learned.load_controller(run)
     assert controller.name.startswith("policy")
     import evaluate
 
@@ -215,7 +215,7 @@ def test_resume_after_kill_9_ends_with_the_uninterrupted_parameters(tiny_run, tm
     start = json.loads((out / "summary.json").read_text())["start_chunk"]
     assert 1 <= start <= done
     assert f"resumed {out} at chunk {start} of {CHUNKS} " in resumed.stderr
-    a, b = runs.load_run(reference), runs.load_run(out)
+    a, b = learned.load_run(reference), learned.load_run(out)
     assert a.step == b.step == CHUNKS
     chex.assert_trees_all_equal(a.actor_params, b.actor_params)
     keep = ("env_steps", "updates", "critic_loss", "actor_loss", "mean_q", "val_rmse")
@@ -264,10 +264,10 @@ def test_seeds_trains_each_agent_as_its_own_run(tiny_run, seeds_run, tmp_path, c
     group, stdout = seeds_run
     single = tiny_run[0]
     assert json.loads((group / "train_group.json").read_text())["seeds"] == 2
-    first, second = (runs.load_run(group / f"seed-{s}") for s in (0, 1))
+    first, second = (learned.load_run(group / f"seed-{s}") for s in (0, 1))
     assert (first.config.seed, second.config.seed, first.config.seeds) == (0, 1, 1)
     # one agent of the group is its single run: the same actor and metrics, bit for bit
-    chex.assert_trees_all_equal(first.actor_params, runs.load_run(single).actor_params)
+    chex.assert_trees_all_equal(first.actor_params, learned.load_run(single).actor_params)
     assert without_wall_time(rows_of(group / "seed-0")) == without_wall_time(rows_of(single))
     gap = jax.tree_util.tree_map(
         lambda a, b: float(jnp.max(jnp.abs(a - b))), first.actor_params, second.actor_params
@@ -284,7 +284,7 @@ def test_seeds_trains_each_agent_as_its_own_run(tiny_run, seeds_run, tmp_path, c
         assert f"run: {group / f'seed-{s}'}" in stdout
         assert f"\nVerdict: td3-seed{s} is " in stdout
     with pytest.raises(ValueError, match="holds 2 runs trained together .* e.g. .*seed-0"):
-        runs.load_run(group)
+        learned.load_run(group)
     # the group's own directory is what --resume and --overwrite check (the batch resume
     # itself is tests/rl/test_rl_many.py's); nothing is written by a refused command
     copy = tmp_path / "group"
@@ -295,8 +295,8 @@ def test_seeds_trains_each_agent_as_its_own_run(tiny_run, seeds_run, tmp_path, c
     fails([*args, "--out", str(copy)], "already holds a training run; pass --resume", capsys)
     fails([*TINY, "--out", str(copy), "--resume"], "holds no training run (no train_config", capsys)
     assert fingerprint(copy) == before
-    stored = runs.TrainConfig.from_dict(json.loads((copy / "train_group.json").read_text()))
-    plan = runs.prepare(dataclasses.replace(stored, out=copy, resume=True))
+    stored = learned.TrainConfig.from_dict(json.loads((copy / "train_group.json").read_text()))
+    plan = learned.prepare(dataclasses.replace(stored, out=copy, resume=True))
     assert plan.trainer.num_agents == 2 and plan.run_dir == copy  # every agent's checkpoint fits
 
 
@@ -378,7 +378,7 @@ def test_missing_corrupt_or_foreign_checkpoints_are_refused(tiny_run, tmp_path, 
     shutil.rmtree(missing / "checkpoints")
     fails([*TINY, "--out", str(missing), "--resume"], "holds no checkpoint", capsys)
     with pytest.raises(ValueError, match="holds no checkpoint"):
-        runs.load_run(missing)
+        learned.load_run(missing)
 
     foreign = tmp_path / "foreign"
     shutil.copytree(tiny, foreign)
@@ -402,7 +402,7 @@ def test_missing_corrupt_or_foreign_checkpoints_are_refused(tiny_run, tmp_path, 
                 f.write_bytes(bytes(data))
     with pytest.warns(RuntimeWarning, match="truncated or corrupt"):
         with pytest.raises(ValueError, match="no valid checkpoint is left"):
-            runs.load_run(corrupt)
+            learned.load_run(corrupt)
 
 
 def test_help_lists_each_option_once():
@@ -442,7 +442,7 @@ def test_an_exported_model_loads_like_its_run_and_refuses_damage(tiny_run, tmp_p
     model = tmp_path / "model"
     assert export.main([str(run), str(model)]) == 0, capsys.readouterr().err
     assert sorted(p.name for p in model.iterdir()) == ["actor.msgpack", "train_config.json"]
-    loaded, original = runs.load_run(model), runs.load_run(run)
+    loaded, original = learned.load_run(model), learned.load_run(run)
     chex.assert_trees_all_equal(loaded.actor_params, original.actor_params)
     assert loaded.config == dataclasses.replace(original.config, out=None)
     assert loaded.step == original.step == CHUNKS
@@ -453,14 +453,14 @@ def test_an_exported_model_loads_like_its_run_and_refuses_damage(tiny_run, tmp_p
     shutil.copytree(model, damaged)
     (damaged / "actor.msgpack").write_bytes((model / "actor.msgpack").read_bytes()[:100])
     with pytest.raises(ValueError, match="is not a readable actor of this run"):
-        runs.load_run(damaged)
+        learned.load_run(damaged)
     foreign = tmp_path / "foreign"
     shutil.copytree(model, foreign)
     stored = json.loads((foreign / "train_config.json").read_text())
     stored["td3"]["hidden_sizes"] = [8, 8]
     (foreign / "train_config.json").write_text(json.dumps(stored))
     with pytest.raises(ValueError, match="does not fit a 'td3' run"):
-        runs.load_run(foreign)
+        learned.load_run(foreign)
 
 
 def test_a_run_for_another_robot_is_refused_by_evaluate(tiny_run, tmp_path, capsys):
@@ -472,7 +472,7 @@ def test_a_run_for_another_robot_is_refused_by_evaluate(tiny_run, tmp_path, caps
     assert stored["env"]["robot"]["mass"] == 1.8  # the run records the robot it trained for
     stored["env"]["robot"]["mass"] = 2.4
     (other / "train_config.json").write_text(json.dumps(stored))
-    assert runs.load_run(other).config.env.robot_params().mass == 2.4
+    assert learned.load_run(other).config.env.robot_params().mass == 2.4
     args = ["--controllers", str(other), "smc", "--robots", "2", "--duration", "1"]
     assert evaluate.main(args) == 2
     err = capsys.readouterr().err.strip()
@@ -557,7 +557,7 @@ def test_json_files_have_the_mode_of_the_other_files(tiny_run, tmp_path):
         assert (run / name).stat().st_mode & 0o777 == mode, name
     os.umask(0o027)  # another umask, in this process: export writes with it
     try:
-        runs.write_json_atomic(tmp_path / "x.json", {"a": 1})
+        learned.write_json_atomic(tmp_path / "x.json", {"a": 1})
     finally:
         os.umask(umask)
     assert (tmp_path / "x.json").stat().st_mode & 0o777 == 0o640
@@ -599,7 +599,7 @@ def test_a_row_cut_after_the_checkpoint_is_dropped_and_one_before_it_refused(tin
     checkpoint already holds raises DamagedMetricsError and leaves the file as it was."""
     from jaxtrack.rl import metrics as engine
 
-    fields = engine.METRIC_FIELDS + runs.VALIDATION_FIELDS
+    fields = engine.METRIC_FIELDS + learned.VALIDATION_FIELDS
     path = tmp_path / "metrics.csv"
     shutil.copy(tiny_run[0] / "metrics.csv", path)
     cut_metrics(tmp_path, CHUNKS - 1)  # row 12 cut short
@@ -668,7 +668,7 @@ def test_what_is_wrong_with_a_run_or_a_model_is_named_right(tiny_run, tmp_path, 
     assert evaluate.main(["--controllers", str(note), *cell]) == 2
     assert capsys.readouterr().err.strip() == f"error: {note} is a file, not a run directory."
     with pytest.raises(ValueError, match=r"file.txt is a file, not a run directory\.$"):
-        runs.load_run(note)
+        learned.load_run(note)
     assert export.main([str(run), str(note)]) == 2
     assert capsys.readouterr().err.strip() == (
         f"error: {note} is a file; choose a new directory for the model."
@@ -676,7 +676,7 @@ def test_what_is_wrong_with_a_run_or_a_model_is_named_right(tiny_run, tmp_path, 
     missing = tmp_path / "stopped"
     shutil.copytree(run, missing, ignore=shutil.ignore_patterns("checkpoints"))
     with pytest.raises(ValueError, match=r"before its first one\); start it again with train.py"):
-        runs.load_run(missing)
+        learned.load_run(missing)
 
     model = tmp_path / "model"
     assert export.main([str(run), str(model)]) == 0, capsys.readouterr().err

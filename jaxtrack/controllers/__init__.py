@@ -2,7 +2,7 @@
 ``init(params, key) -> state`` and
 ``apply(params, state, measurement, reference_sample) -> (u, state)``.
 
-A trained run becomes a controller one layer up: :func:`jaxtrack.runs.load_controller`."""
+A trained run becomes a controller one layer up: :func:`jaxtrack.learned.load_controller`."""
 
 from jaxtrack.controllers import registry
 from jaxtrack.controllers.anfis import NNFZOptions, PretrainOptions, nnfz

@@ -8,9 +8,9 @@ from pathlib import Path
 from typing import Any
 
 from jaxtrack.env import EnvConfig
-from jaxtrack.runs.config import TrainConfig
-from jaxtrack.runs.driver import train
-from jaxtrack.runs.store import RUN_FILE, load_run
+from jaxtrack.learned.config import TrainConfig
+from jaxtrack.learned.driver import train
+from jaxtrack.learned.store import RUN_FILE, load_run
 
 #: Where the notebook looks for a trained hybrid, in order: the user's own run, which the
 #: README's main command (``python train.py --num-envs 512``) writes, then the shipped one.
@@ -18,7 +18,7 @@ DEFAULT_RUNS = ("runs/hybrid-seed0", "models/hybrid-seed0")
 
 
 def small_train_config(out: Any, tiny: bool = False) -> TrainConfig:
-    """A small ``hybrid`` :class:`jaxtrack.runs.TrainConfig` writing to ``out``: about
+    """A small ``hybrid`` :class:`jaxtrack.learned.TrainConfig` writing to ``out``: about
     a minute on 2 CPU cores (``tiny``: a few seconds of training, for the test suite). Its
     policy is barely trained; it shows the machinery, not the trained agent."""
     envs, chunks, chunk = (4, 2, 10) if tiny else (32, 30, 50)

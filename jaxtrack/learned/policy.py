@@ -12,8 +12,8 @@ from typing import Any
 from jaxtrack.controllers.base import Controller
 from jaxtrack.controllers.policy import policy_controller
 from jaxtrack.env import TrackingEnv
+from jaxtrack.learned.config import TrainConfig
 from jaxtrack.rl import Actor
-from jaxtrack.runs.config import TrainConfig
 
 
 def make_env(config: TrainConfig) -> TrackingEnv:

@@ -16,10 +16,10 @@ import numpy as np
 
 from jaxtrack import disturbances as dist
 from jaxtrack import metrics
+from jaxtrack.learned.config import TrainConfig
+from jaxtrack.learned.policy import policy_builder
 from jaxtrack.references import training_reference
 from jaxtrack.rollout import random_offsets, simulate
-from jaxtrack.runs.config import TrainConfig
-from jaxtrack.runs.policy import policy_builder
 
 #: Columns added to the engine's metrics.csv: mean and per-scenario validation RMSE (m).
 VALIDATION_FIELDS = ("val_rmse", "val_rmse_nominal", "val_rmse_noise")

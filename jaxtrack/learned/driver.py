@@ -2,9 +2,9 @@
 
 :func:`prepare` checks everything (options, the run directory, a resumable checkpoint)
 before anything is written; :func:`run_plan` trains with the TD3 engine of
-:mod:`jaxtrack.rl`, validates every few chunks (:mod:`jaxtrack.runs.validation`), compares
+:mod:`jaxtrack.rl`, validates every few chunks (:mod:`jaxtrack.learned.validation`), compares
 the trained policy with the tuned baselines (:func:`jaxtrack.comparison.compare_all`) and
-writes the run directory (:mod:`jaxtrack.runs.store`). ``--seeds K`` trains K agents in one
+writes the run directory (:mod:`jaxtrack.learned.store`). ``--seeds K`` trains K agents in one
 program (:func:`jaxtrack.rl.make_train_many`), each into its own run ``seed-<s>/``.
 """
 
@@ -25,11 +25,9 @@ import numpy as np
 
 from jaxtrack import comparison
 from jaxtrack.evaluation import strict_json
-from jaxtrack.plotting import plot_learning_curve
-from jaxtrack.rl import ManyTrainer, Trainer, make_train, make_train_many
-from jaxtrack.runs.config import TrainConfig, check_config
-from jaxtrack.runs.policy import make_env, policy_from_params
-from jaxtrack.runs.store import (
+from jaxtrack.learned.config import TrainConfig, check_config
+from jaxtrack.learned.policy import make_env, policy_from_params
+from jaxtrack.learned.store import (
     CURVE_FILE,
     GROUP_FILE,
     RUN_FILE,
@@ -43,7 +41,9 @@ from jaxtrack.runs.store import (
     state_template,
     write_json_atomic,
 )
-from jaxtrack.runs.validation import VALIDATION_FIELDS, make_validator
+from jaxtrack.learned.validation import VALIDATION_FIELDS, make_validator
+from jaxtrack.plotting import plot_learning_curve
+from jaxtrack.rl import ManyTrainer, Trainer, make_train, make_train_many
 
 
 @dataclasses.dataclass

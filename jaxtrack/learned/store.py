@@ -33,6 +33,8 @@ import orbax.checkpoint as ocp
 from flax import serialization
 
 from jaxtrack.controllers.base import Controller
+from jaxtrack.learned.config import RUNTIME_FIELDS, TrainConfig, check_config
+from jaxtrack.learned.policy import make_env, policy_from_params
 from jaxtrack.paths import check_creatable, check_new_directory, write_atomic
 from jaxtrack.rl import (
     Checkpointer,
@@ -44,8 +46,6 @@ from jaxtrack.rl import (
     verify_step,
 )
 from jaxtrack.robot import RobotParams
-from jaxtrack.runs.config import RUNTIME_FIELDS, TrainConfig, check_config
-from jaxtrack.runs.policy import make_env, policy_from_params
 
 #: Marks a run directory: the resolved configuration.
 RUN_FILE = "train_config.json"

@@ -21,7 +21,8 @@ from jaxtrack.env import EnvConfig
 from jaxtrack.rl import BATCHING, TD3Config
 from jaxtrack.seeds import MAX_SEED, check_seed
 
-#: Keys an exported model adds to its train_config.json (:func:`jaxtrack.runs.store.export_model`).
+#: Keys an exported model adds to its train_config.json
+#: (:func:`jaxtrack.learned.store.export_model`).
 EXPORT_FIELDS = ("exported_from", "exported_from_chunk")
 #: Fields of TrainConfig that say how to run and evaluate, not what is trained: they
 #: may differ between a run and its --resume.

@@ -3,22 +3,22 @@
 One run trains one policy structure (``hybrid``, ``td3`` or ``lqr-rl``, docs/HYBRID.md)
 with the TD3 engine of :mod:`jaxtrack.rl` on the tracking environment of :mod:`jaxtrack.env`:
 
-* :mod:`~jaxtrack.runs.config`: :class:`TrainConfig` and its checks;
-* :mod:`~jaxtrack.runs.policy`: the environment and the policy controller of a config;
-* :mod:`~jaxtrack.runs.store`: the run directory (checks, :func:`load_run`,
+* :mod:`~jaxtrack.learned.config`: :class:`TrainConfig` and its checks;
+* :mod:`~jaxtrack.learned.policy`: the environment and the policy controller of a config;
+* :mod:`~jaxtrack.learned.store`: the run directory (checks, :func:`load_run`,
   :func:`load_controller`, :func:`export_model`);
-* :mod:`~jaxtrack.runs.validation`: the validation RMSE during training;
-* :mod:`~jaxtrack.runs.driver`: :func:`train` (``prepare`` then ``run_plan``);
-* :mod:`~jaxtrack.runs.notebook_run`: the run a notebook inspects (a small one if none).
+* :mod:`~jaxtrack.learned.validation`: the validation RMSE during training;
+* :mod:`~jaxtrack.learned.driver`: :func:`train` (``prepare`` then ``run_plan``);
+* :mod:`~jaxtrack.learned.notebook_run`: the run a notebook inspects (a small one if none).
 
 A finished (or interrupted) run is a controller: ``load_controller(run_dir)`` returns it,
 and ``evaluate.py --controllers runs/hybrid-seed0`` takes the directory like a name.
 """
 
-from jaxtrack.runs.config import DEFAULT_TD3, TrainConfig, check_config
-from jaxtrack.runs.driver import Plan, RunResult, prepare, run_plan, train
-from jaxtrack.runs.policy import make_env, policy_builder, policy_from_params
-from jaxtrack.runs.store import (
+from jaxtrack.learned.config import DEFAULT_TD3, TrainConfig, check_config
+from jaxtrack.learned.driver import Plan, RunResult, prepare, run_plan, train
+from jaxtrack.learned.policy import make_env, policy_builder, policy_from_params
+from jaxtrack.learned.store import (
     ACTOR_FILE,
     CURVE_FILE,
     GROUP_FILE,
@@ -31,7 +31,7 @@ from jaxtrack.runs.store import (
     read_metrics,
     write_json_atomic,
 )
-from jaxtrack.runs.validation import VALIDATION_FIELDS, VALIDATION_SCENARIOS, make_validator
+from jaxtrack.learned.validation import VALIDATION_FIELDS, VALIDATION_SCENARIOS, make_validator
 
 __all__ = [
     "ACTOR_FILE",

@@ -314,7 +314,7 @@ def test_seeds_that_the_devices_do_not_divide_are_refused(env_vars, tmp_path):
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["--controller", "pid"], "unknown controller 'pid'; choose from hybrid, td3, lqr-rl."),
+        (["--controller", "pid"], "unknown controller 'pid'; choose from td3, lqr-rl, hybrid."),
         (["--seeds", "0"], "--seeds must be a positive integer, got 0."),
         (
             ["--seeds", "2", "--batching", "scan"],
@@ -360,7 +360,8 @@ def test_an_occupied_out_is_never_overwritten_by_mistake(tiny_run, tmp_path, cap
     before = fingerprint(run)
     fails([*TINY, "--out", str(run)], "already holds a training run; pass --resume", capsys)
     fails([*TINY, "--seed", "1", "--out", str(run), "--resume"], "seed: 0 vs 1", capsys)
-    fails([*TINY, "--num-envs", "0", "--out", str(run), "--overwrite"], "--num-envs", capsys)
+    assert train.main([*TINY, "--num-envs", "0", "--out", str(run), "--overwrite"]) == 2
+    assert "num_envs must be a positive integer, got 0." in capsys.readouterr().err
     assert fingerprint(run) == before
     mine = tmp_path / "mine"
     mine.mkdir()

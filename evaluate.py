@@ -38,6 +38,7 @@ from typing import Annotated
 import tyro
 
 from jaxtrack import distributed
+from jaxtrack.paths import write_atomic
 from jaxtrack.seeds import check_seed
 
 #: Most control samples per episode: time indices are 32-bit integers.
@@ -159,13 +160,6 @@ def check_output(path: Path | None, overwrite: bool, directory: bool = False) ->
     exists = any(path.iterdir()) if directory else path.exists()
     if exists and not overwrite:
         raise ValueError(f"{path} already exists; pass --overwrite to replace it.")
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write via a temporary file and rename, so a crash never leaves half a file."""
-    with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
-        f.write(text)
-    os.replace(f.name, path)
 
 
 def unique_controllers(names: list[str]) -> list[str]:

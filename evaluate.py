@@ -37,7 +37,7 @@ from typing import Annotated
 
 import tyro
 
-from jaxtrack import distributed
+from jaxtrack import compile_cache, distributed
 from jaxtrack.paths import write_atomic
 from jaxtrack.seeds import check_seed
 
@@ -400,6 +400,7 @@ def main(argv: list[str] | None = None) -> int:
     use_all_cores()
     try:
         distributed.join(config.distributed)  # before anything else uses JAX
+        compile_cache.enable()
         return run(config, sys.argv[1:] if argv is None else argv)
     except (ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)

@@ -16,7 +16,7 @@ import sys
 
 import tyro
 
-from jaxtrack import distributed
+from jaxtrack import compile_cache, distributed
 from jaxtrack.learned import TrainConfig, prepare, run_plan
 from jaxtrack.rl import CorruptCheckpointError, DamagedMetricsError
 
@@ -38,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
             config = tyro.cli(TrainConfig, args=argv, description=__doc__.split("\n\n")[0])
         except SystemExit as done:  # --help (0), or tyro's box on stderr (2)
             return int(done.code or 0)
+        compile_cache.enable()
         plan = prepare(config)
     except (ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)

@@ -26,6 +26,7 @@ from typing import Annotated, Literal
 
 import tyro
 
+from jaxtrack import compile_cache
 from jaxtrack.learned import export_model
 from jaxtrack.numpy_export import export_numpy
 from jaxtrack.paths import check_new_directory
@@ -52,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         # the output directory first, before the heavy imports and the load
         check_new_directory(config.out, config.overwrite if config.format == "numpy" else None)
+        compile_cache.enable()
         if config.format == "numpy":
             out = export_numpy(config.run, config.out, overwrite=config.overwrite)
         else:

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
+from jaxtrack import compile_cache
 from jaxtrack import disturbances as dist
 from jaxtrack import metrics
 from jaxtrack.checks import positive_int
@@ -456,6 +457,7 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__.split("\n\n")[0],
     )
     try:
+        compile_cache.enable()
         text = run_search(config) if isinstance(config, SearchConfig) else run_check(config)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)

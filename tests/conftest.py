@@ -1,16 +1,17 @@
 """Shared test setup: JAX's persistent compilation cache (compilation dominates short
-tests) and small, fixed shapes so compiled rollouts are reused across tests."""
+tests; jaxtrack.compile_cache) and small, fixed shapes so compiled rollouts are reused across tests."""
 
+import os
 from pathlib import Path
 
-import jax
 import pytest
 
-jax.config.update(
-    "jax_compilation_cache_dir", str(Path(__file__).resolve().parent.parent / ".jax_cache")
-)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+from jaxtrack import compile_cache
+
+# The suite's cache is the checkout's .jax_cache, never the user's; the command lines the tests
+# start as subprocesses inherit the variable and share it.
+os.environ[compile_cache.ENV] = str(Path(__file__).resolve().parent.parent / ".jax_cache")
+compile_cache.enable()
 
 import jaxtrack as jt  # noqa: E402
 

@@ -128,6 +128,22 @@ def test_lqr_gain_table_interpolation_is_close_to_the_exact_schedule():
     assert float(rel.max()) < 1e-3, float(rel.max())
 
 
+def test_lqr_gain_table_is_solved_once_per_weights_and_in_place_when_traced():
+    from jaxtrack.controllers.lqr import gain_table
+
+    first, again = jt.controllers.lqr(), jt.controllers.lqr()
+    assert again.params.table is first.params.table  # the cached solve
+    p = first.params
+    chex.assert_trees_all_close(
+        first.params.table, gain_table(p.q, p.r, ts=p.ts, v_floor=p.v_floor), rtol=1e-6
+    )
+    other = jt.controllers.lqr(q=(1.0, 1.0, 1.0))
+    assert other.params.table is not first.params.table
+    assert float(jnp.abs(other.params.table - first.params.table).max()) > 1e-3
+    traced = jax.jit(lambda q: jt.controllers.lqr(q=q).params.table)(jnp.asarray(p.q))
+    chex.assert_trees_all_close(traced, first.params.table, rtol=1e-5, atol=1e-6)
+
+
 def test_lqr_tracks_both_feasible_references(feasible_references):
     for ref in feasible_references.values():
         run = jt.simulate(

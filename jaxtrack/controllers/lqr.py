@@ -23,7 +23,7 @@ rest); the schedule uses ``max(v_d, v_floor)``.
 
 from __future__ import annotations
 
-from functools import partial
+from functools import lru_cache, partial
 
 import jax
 import jax.numpy as jnp
@@ -119,6 +119,21 @@ def gain_table(q: Array, r: Array, ts: float, v_floor: float) -> Array:
     return jax.vmap(lambda v: jax.vmap(lambda w: solve(v, w))(ws))(vs)
 
 
+@lru_cache(maxsize=64)
+def _cached_table(q: tuple[float, ...], r: tuple[float, ...], ts: float, v_floor: float) -> Array:
+    return gain_table(jnp.asarray(q), jnp.asarray(r), ts=ts, v_floor=v_floor)
+
+
+def table_for(q: Array, r: Array, ts: float, v_floor: float) -> Array:
+    """:func:`gain_table`, solved once per process for each concrete set of weights (a
+    table costs a few tenths of a second on a CPU; the sweep and the gain search build the
+    same controller many times); traced weights (a ``vmap`` over gains) are solved in place."""
+    if any(isinstance(x, jax.core.Tracer) for x in (q, r)):
+        return gain_table(q, r, ts=ts, v_floor=v_floor)
+    as_key = lambda x: tuple(float(v) for v in jnp.ravel(x))  # noqa: E731
+    return _cached_table(as_key(q), as_key(r), ts, v_floor)
+
+
 def interpolate_gain(params: LQRParams, v_d: Array, w_d: Array) -> Array:
     """Bilinear interpolation of the gain table at ``(v_d, w_d)`` (clamped to the grid)."""
     vs, ws = table_axes(params.v_floor)
@@ -182,6 +197,6 @@ def lqr(
         for name, value, size in (("q", q, 3), ("r", r, 2))
     )
     ts, v_floor = float(robot.ts), float(v_floor)
-    table = gain_table(q, r, ts=ts, v_floor=v_floor) if schedule == "table" else jnp.zeros(())
+    table = table_for(q, r, ts, v_floor) if schedule == "table" else jnp.zeros(())
     params = LQRParams(q=q, r=r, table=table, ts=ts, v_floor=v_floor, schedule=schedule)
     return Controller(params, stateless_init, _apply, "lqr")

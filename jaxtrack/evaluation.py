@@ -142,18 +142,29 @@ def as_member(reference: Reference, branch: int, curve: SwitchedCurve, names) ->
 
 
 def plan_batches(
-    cells: int, cell_bytes: int, max_memory_gb: float | None, cell_state_bytes: int = 0
+    cells: int,
+    cell_bytes: int,
+    max_memory_gb: float | None,
+    cell_state_bytes: int = 0,
+    devices: int = 1,
 ) -> list[int]:
     """Cells per compiled batch, all batches the same size (one compile): the largest
-    divisor of ``cells`` whose batch fits the memory budget and keeps the robots' states
-    within :data:`BATCH_STATE_BYTES` (a scan whose carry outgrows the CPU caches runs
-    slower per robot-step: measured for the adapting NNFZ, 2.9 KiB per robot)."""
+    divisor of ``cells`` whose batch fits the memory budget and keeps each device's part of
+    the robots' states within :data:`BATCH_STATE_BYTES` (a scan whose carry outgrows the CPU
+    caches runs slower per robot-step: measured for the adapting NNFZ, 2.9 KiB per robot).
+
+    With several ``devices``, a size that is a multiple of the device count is preferred
+    whenever one fits: the cells are consecutive blocks of the sharded robot axis, so each
+    device then holds whole cells and the per-cell mean curves need no collective inside
+    the scan (docs/EVALUATION.md, "How the sweep runs")."""
     limit = cells
     if max_memory_gb is not None:
         limit = min(limit, int(max_memory_gb * 2**30 // max(cell_bytes, 1)))
     if cell_state_bytes:
-        limit = min(limit, BATCH_STATE_BYTES // cell_state_bytes)
-    size = max(d for d in range(1, cells + 1) if cells % d == 0 and d <= max(limit, 1))
+        limit = min(limit, devices * BATCH_STATE_BYTES // cell_state_bytes)
+    fitting = [d for d in range(1, cells + 1) if cells % d == 0 and d <= max(limit, 1)]
+    whole = [d for d in fitting if d % devices == 0]
+    size = max(whole or fitting)
     return [size] * (cells // size)
 
 
@@ -272,7 +283,9 @@ def sweep(
                 cell_bytes, o.max_memory_gb, f"one sweep cell of {robots} robots for {steps} steps"
             )
             state_bytes = cell_bytes // CARRY_COPIES
-            plans[cname, change] = plan_batches(len(grid), cell_bytes, o.max_memory_gb, state_bytes)
+            plans[cname, change] = plan_batches(
+                len(grid), cell_bytes, o.max_memory_gb, state_bytes, jax.device_count()
+            )
     cells: list[Cell] = []
     total = sum(len(p) for p in plans.values())
     done = 0

@@ -31,9 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from jaxtrack import compile_cache
+from jaxtrack import compile_cache, metrics
 from jaxtrack import disturbances as dist
-from jaxtrack import metrics
 from jaxtrack.checks import positive_int
 from jaxtrack.controllers import registry
 from jaxtrack.controllers.base import Controller

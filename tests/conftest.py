@@ -1,5 +1,6 @@
 """Shared test setup: JAX's persistent compilation cache (compilation dominates short
-tests; jaxtrack.compile_cache) and small, fixed shapes so compiled rollouts are reused across tests."""
+tests; jaxtrack.compile_cache) and small, fixed shapes so compiled rollouts are reused
+across tests."""
 
 import os
 from pathlib import Path

@@ -162,6 +162,12 @@ def test_sweep_does_not_depend_on_how_cells_are_batched_and_matches_per_cell_sim
     )
     assert evaluation.plan_batches(12, per_cell, 2.5 * per_cell / 2**30) == [2] * 6
     assert evaluation.plan_batches(20, 1, None, evaluation.BATCH_STATE_BYTES // 7) == [5] * 4
+    # two devices: the state limit is per device, and whole cells per device are preferred
+    state = evaluation.BATCH_STATE_BYTES // 7
+    assert evaluation.plan_batches(20, 1, None, state, devices=2) == [10] * 2
+    assert evaluation.plan_batches(20, 1, None, 2 * evaluation.BATCH_STATE_BYTES // 5, 2) == [4] * 5
+    assert evaluation.plan_batches(15, 1, None, state, devices=2) == [5] * 3  # no even divisor
+    assert evaluation.plan_batches(20, 1, None, evaluation.BATCH_STATE_BYTES, 2) == [2] * 10
     apart = _cells(evaluation.sweep(controllers, max_memory_gb=2.5 * per_cell / 2**30, **SWEEP))
     assert together.keys() == apart.keys() and len(together) == 12
     for key, (summary, curve) in together.items():

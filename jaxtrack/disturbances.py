@@ -40,6 +40,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from jaxtrack.robot import BodyLoad, RobotParams, wrap_angle
@@ -73,6 +74,20 @@ class Scenario:
     latency_steps: int = struct.field(pytree_node=False, default=0)
     actuator_lag: float = struct.field(pytree_node=False, default=0.0)
     name: str = struct.field(pytree_node=False, default="custom")
+
+    def __post_init__(self) -> None:
+        """Impulses never overlap: each lasts at most the shortest gap between two starts
+        (:func:`world_force` finds the one active impulse by index). Checked where the
+        duration is a number; a traced one (inside ``jit`` or ``vmap``) is not checked."""
+        duration = self.force_duration
+        if isinstance(duration, jax.core.Tracer):
+            return
+        longest = float(np.max(np.asarray(duration)))
+        if longest > float(self.force_interval[0]):
+            raise ValueError(
+                f"force_duration {longest:g} s is longer than the shortest gap between "
+                f"impulses ({float(self.force_interval[0]):g} s); impulses must not overlap."
+            )
 
     @property
     def needs_dynamics(self) -> bool:
@@ -219,15 +234,21 @@ def draw(scenario_: Scenario, key: Array, duration: float) -> DisturbanceDraw:
 
 
 def world_force(scenario_: Scenario, d: DisturbanceDraw, t: Array) -> tuple[Array, Array]:
-    """World-frame force ``(Fx, Fy)`` and its lateral offset at time ``t``."""
+    """World-frame force ``(Fx, Fy)`` and its lateral offset at time ``t``.
+
+    The impulses start in increasing order and never overlap (:class:`Scenario`), so the
+    only one that can be active is the last to have started: it is found by index, and one
+    cosine and sine are evaluated per step instead of one per scheduled impulse."""
     if not scenario_.force:
         zero = jnp.zeros((), jnp.float32)
         return jnp.stack([zero, zero]), zero
-    active = (t >= d.impulse_start) & (t < d.impulse_start + scenario_.force_duration)
+    last = jnp.maximum(jnp.sum(t >= d.impulse_start) - 1, 0)
+    start = d.impulse_start[last]
+    active = (t >= start) & (t < start + scenario_.force_duration)
     magnitude = scenario_.force_magnitude * active
-    fx = jnp.sum(magnitude * jnp.cos(d.impulse_direction))
-    fy = jnp.sum(magnitude * jnp.sin(d.impulse_direction))
-    return jnp.stack([fx, fy]), jnp.sum(active * d.impulse_offset)
+    direction = d.impulse_direction[last]
+    force = jnp.stack([magnitude * jnp.cos(direction), magnitude * jnp.sin(direction)])
+    return force, active * d.impulse_offset[last]
 
 
 def body_load(

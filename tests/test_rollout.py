@@ -1,5 +1,6 @@
 """The rollout: batching, determinism, divergence flags, scenario handling."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -100,6 +101,35 @@ def test_disturbances_change_the_run_and_impulses_follow_the_schedule(feasible_r
     assert float(jnp.linalg.norm(force)) == pytest.approx(5.0, rel=1e-5)
     force, _ = dist.world_force(dist.scenario("force"), d, d.impulse_start[0] + 0.15)
     assert float(jnp.linalg.norm(force)) == 0.0
+
+
+def test_the_active_impulse_found_by_index_is_the_sum_over_every_impulse():
+    """``world_force`` against its definition: the sum over every scheduled impulse of the
+    ones active at ``t`` (at most one, since impulses never overlap), at times before,
+    inside, between and after the impulses of several draws."""
+    scenario = dist.scenario("force")
+
+    def by_sum(d, t):
+        active = (t >= d.impulse_start) & (t < d.impulse_start + scenario.force_duration)
+        magnitude = scenario.force_magnitude * active
+        force = jnp.stack(
+            [
+                jnp.sum(magnitude * jnp.cos(d.impulse_direction)),
+                jnp.sum(magnitude * jnp.sin(d.impulse_direction)),
+            ]
+        )
+        return force, jnp.sum(active * d.impulse_offset)
+
+    times = jnp.concatenate([jnp.arange(0.0, 65.0, 0.01, dtype=jnp.float32), jnp.zeros(1)])
+    for seed in range(3):
+        d = dist.draw(scenario, jax.random.key(seed), 60.0)
+        ours = jax.jit(jax.vmap(lambda t, d=d: dist.world_force(scenario, d, t)))(times)
+        reference = jax.jit(jax.vmap(lambda t, d=d: by_sum(d, t)))(times)
+        chex.assert_trees_all_close(ours, reference, rtol=1e-6, atol=1e-6)
+        pushed = np.asarray(jnp.linalg.norm(ours[0], axis=-1) > 0)
+        assert 0.02 < pushed.mean() < 0.07  # 0.1 s in every 2-3 s
+    with pytest.raises(ValueError, match="must not overlap"):
+        dist.Scenario(force=True, force_duration=2.5)
 
 
 def test_nan_state_is_flagged_and_left_out_of_the_averages(feasible_references):

@@ -271,6 +271,8 @@ def run(config: EvaluateConfig, argv: list[str] | None = None) -> int:
                     f"Pi ({report.describe()}); its 'paper' rows saturate the actuators.",
                     file=sys.stderr,
                 )
+    cells = len(built) * len(references) * len(variants) * len(scenarios)
+    bar = CellBar(main_process, cells)
     result = evaluation.sweep(
         built,
         references,
@@ -280,17 +282,13 @@ def run(config: EvaluateConfig, argv: list[str] | None = None) -> int:
         duration=config.duration,
         seed=config.seed,
         progress=(
-            (
-                lambda line: print(
-                    f"  {line}; {time.perf_counter() - started:.0f} s elapsed",
-                    file=sys.stderr,
-                    flush=True,
-                )
-            )
+            (lambda line: bar.write(f"  {line}; {time.perf_counter() - started:.0f} s elapsed"))
             if main_process
             else None
         ),
+        cells_done=lambda done, total: bar.update_to(done, total),
     )
+    bar.close()
     wall = time.perf_counter() - started
     if not main_process:
         return 0
@@ -384,6 +382,30 @@ def write_report(
         wall_s=time.perf_counter() - started,
     )
     write_atomic(config.report, text)
+
+
+class CellBar:
+    """The sweep's progress over cells on stderr: a tqdm bar with the time left, shown on a
+    terminal only (elsewhere, as in a log file, the per-rollout lines alone)."""
+
+    def __init__(self, shown: bool, total: int) -> None:
+        from tqdm.auto import tqdm
+
+        disable = None if shown else True  # None: tqdm's own test for a terminal
+        self.bar = tqdm(total=total, unit="cell", file=sys.stderr, disable=disable)
+        self.shown = shown
+
+    def write(self, line: str) -> None:
+        if self.shown:
+            self.bar.write(line, file=sys.stderr)
+            sys.stderr.flush()
+
+    def update_to(self, done: int, total: int) -> None:
+        self.bar.total = total
+        self.bar.update(done - self.bar.n)
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def use_all_cores() -> None:

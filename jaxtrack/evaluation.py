@@ -188,10 +188,13 @@ def progress_line(
 class SweepOptions:
     """The keyword options of :func:`sweep`: the robot's parameters (default
     ``RobotParams()``), a ``progress`` callback given one line per compiled rollout
-    (:func:`progress_line`) and the memory budget ``max_memory_gb`` (``None``: no limit)."""
+    (:func:`progress_line`) before it runs, a ``cells_done`` callback given ``(cells done,
+    cells in the sweep)`` after it ran (for a progress bar over cells), and the memory
+    budget ``max_memory_gb`` (``None``: no limit)."""
 
     robot: RobotParams | None = None
     progress: Callable[[str], None] | None = None
+    cells_done: Callable[[int, int], None] | None = None
     max_memory_gb: float | None = MEMORY_BUDGET_GB
 
 
@@ -221,7 +224,7 @@ def sweep(
 ) -> SweepResult:
     """Run the sweep; ``controllers`` are registry names or ``{name: Controller}``;
     ``options`` are the fields of :class:`SweepOptions` (``robot``, ``progress``,
-    ``max_memory_gb``).
+    ``cells_done``, ``max_memory_gb``).
 
     Per controller and reference, the cells of every variant and scenario run as ONE
     compiled streaming rollout (docs/EVALUATION.md, "How the sweep runs"): the cells
@@ -299,6 +302,8 @@ def sweep(
                 if o.progress:
                     o.progress(progress_line(done, total, cname, cells_batch, robots, steps))
                 cells.extend(_run_cells(controller, cname, cells_batch, plan))
+                if o.cells_done:
+                    o.cells_done(len(cells), len(controllers) * sum(map(len, grids.values())))
     result_config = {
         "controllers": list(controllers),
         "references": list(references),

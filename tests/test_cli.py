@@ -1,6 +1,7 @@
 """evaluate.py: bad input ends with one sentence and exit code 2; a tiny sweep works."""
 
 import errno
+import io
 import json
 import os
 import subprocess
@@ -217,9 +218,20 @@ def test_tiny_sweep_of_every_registered_controller_writes_json_and_figures(tmp_p
     ]
 
 
-def test_stress_cells_and_the_unseen_reference_are_accepted(capsys):
+class Terminal(io.StringIO):
+    """A stderr that says it is a terminal (tqdm shows its bar only on one)."""
+
+    def isatty(self) -> bool:
+        return True
+
+
+def test_stress_cells_and_the_unseen_reference_are_accepted(capsys, monkeypatch):
     """docs/EVALUATION.md, "Stress cells": the stress scenarios and the rose reference run
-    in the same Table 6 as the paper's scenarios."""
+    in the same Table 6 as the paper's scenarios. On a terminal, a bar counts the cells
+    (three compiled rollouts here: the stress cells change the plant) under the lines that
+    name each rollout."""
+    terminal = Terminal()
+    monkeypatch.setattr(sys, "stderr", terminal)
     argv = ["--controllers", "kanayama", "--references", "rose", "--variants", "feasible"]
     argv += ["--scenarios", "nominal", "latency-5", "heavy", "--robots", "2", "--duration", "1"]
     assert evaluate.main(argv) == 0
@@ -227,6 +239,9 @@ def test_stress_cells_and_the_unseen_reference_are_accepted(capsys):
     table = out.split("### Table 6: RMSE (m) by scenario, rose, feasible variant")[1]
     for scenario in ("nominal", "latency-5", "heavy"):
         assert f"| {scenario} |" in table
+    shown = terminal.getvalue()
+    assert "[1/3] kanayama: rose feasible: nominal (1 cells" in shown
+    assert " 0/3 " in shown and " 3/3 " in shown and "cell" in shown
 
 
 def test_unknown_flag_is_rejected_by_the_parser():

@@ -169,3 +169,36 @@ def test_adapt_step_equals_the_reference_to_float32_rounding(rules, rls):
         chex.assert_trees_all_close(got, expected, rtol=1e-5, atol=1e-6)
         # The draw exercises the step: the consequents move.
         assert not np.allclose(np.asarray(got[1].consequents[0]), np.asarray(state.consequents[0]))
+
+
+@pytest.mark.parametrize("rules", ["channel", "full"])
+@pytest.mark.parametrize("scale", [1.0, 30.0, 1000.0])
+def test_normalized_grid_firing_equals_the_softmax_over_the_grid(rules, scale):
+    """Eq. 19-20 factorised over the inputs equals the softmax over the whole grid, in and
+    far outside the membership range (where every ``w_j`` underflows in linear space):
+    finite, non-negative, summing to one. Both round ``log mu`` to float32, so they agree
+    to ``exp``'s condition number times that rounding, ``eps |log mu|`` relative (1e-5 where
+    ``|log mu|`` is of order one, looser far outside where it is 1e3-1e8)."""
+    rng = np.random.default_rng(3)
+    rb = anfis.rule_base(rules)
+    premise, _, _ = random_premise_f32(rng, rb)
+    for _ in range(5):
+        x = jnp.asarray(scale * rng.uniform(-1.5, 1.5, 3), jnp.float32)
+        offset = x[np.asarray(rb.inputs)][..., None] - premise.centres
+        log_mu = -0.5 * offset**2 * jnp.exp(-2 * premise.log_widths)
+        got = jax.vmap(anfis.normalized_grid_firing)(log_mu)
+        expected = jax.vmap(lambda m: anfis.normalized_firing(anfis.log_firing(m)))(log_mu)
+        assert np.all(np.isfinite(got)) and np.all(np.asarray(got) >= 0)
+        np.testing.assert_allclose(np.sum(got, axis=-1), 1.0, rtol=1e-5)
+        rtol = max(1e-5, 8 * np.finfo(np.float32).eps * float(jnp.max(jnp.abs(log_mu))))
+        chex.assert_trees_all_close(got, expected, rtol=rtol, atol=1e-7)
+
+
+def random_premise_f32(rng: np.random.Generator, rules):
+    shape = (anfis.N_CHANNELS, rules.n_in, rules.n_mfs)
+    centres = rng.uniform(-1.2, 1.2, shape)
+    widths = rng.uniform(0.06, 0.8, shape)
+    premise = anfis.Premise(
+        jnp.asarray(centres, jnp.float32), jnp.asarray(np.log(widths), jnp.float32)
+    )
+    return premise, centres, widths

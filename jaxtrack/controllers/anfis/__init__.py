@@ -28,6 +28,7 @@ from jaxtrack.controllers.anfis.layers import (
     log_firing,
     log_memberships,
     normalized_firing,
+    normalized_grid_firing,
     regressor,
 )
 from jaxtrack.controllers.anfis.offline import (
@@ -115,6 +116,7 @@ __all__ = [
     "nnfz_from_settings",
     "nnfz_init",
     "normalized_firing",
+    "normalized_grid_firing",
     "pack_symmetric",
     "premise_gradient",
     "premise_step",

@@ -13,6 +13,8 @@
 
 from __future__ import annotations
 
+import functools
+import operator
 from collections.abc import Sequence
 
 import jax
@@ -41,6 +43,24 @@ def log_firing(log_mu: Array) -> Array:
 def normalized_firing(log_w: Array) -> Array:
     """Eq. 20, ``wbar_j = w_j / sum_k w_k``, as ``softmax(log w)`` (finite for any input)."""
     return jax.nn.softmax(log_w)
+
+
+def normalized_grid_firing(log_mu: Array) -> Array:
+    """Eq. 19-20 on the grid in one pass: since ``log w_j = sum_i log mu_{i, j_i}``, the
+    normalisation factorises, ``wbar_j = prod_i e_{i, j_i} / prod_i sum_k e_ik`` with
+    ``e_ik = exp(log mu_ik - max_k log mu_ik)``. Equal to
+    ``normalized_firing(log_firing(log_mu))`` to rounding and finite for any input, with
+    ``n_in * n_mfs`` exponentials instead of ``n_mfs^n_in`` and no reduction over the
+    grid (the max and sums over the few MFs unrolled: XLA's CPU backend runs library
+    reductions over such short axes far slower)."""
+    n_in, n_mfs = log_mu.shape
+    peak = functools.reduce(jnp.maximum, [log_mu[:, k] for k in range(n_mfs)])
+    e = jnp.exp(log_mu - peak[:, None])
+    sums = [functools.reduce(operator.add, [e[i, k] for k in range(n_mfs)]) for i in range(n_in)]
+    grid = e[0]
+    for i in range(1, n_in):
+        grid = (grid[:, None] * e[i][None, :]).reshape(-1)
+    return grid / functools.reduce(operator.mul, sums)
 
 
 def regressor(x: Array) -> Array:

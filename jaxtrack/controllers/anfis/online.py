@@ -23,8 +23,7 @@ from flax import struct
 from jaxtrack.controllers.anfis.layers import (
     _combine,
     _rule_inputs,
-    log_firing,
-    normalized_firing,
+    normalized_grid_firing,
     regressor,
 )
 from jaxtrack.controllers.anfis.rls import rls_global_update, rls_local_update
@@ -86,7 +85,7 @@ def _channel_premise_gradient(
     inv_var = jnp.exp(-2 * log_widths)
     offset = x_rule[:, None] - centres
     log_mu = -0.5 * offset**2 * inv_var
-    wbar = normalized_firing(log_firing(log_mu))
+    wbar = normalized_grid_firing(log_mu)
     f = _combine(consequents, phi)
     y = jnp.sum(wbar * f)
     g = (-(target - y) * wbar * (f - y)).reshape((centres.shape[1],) * centres.shape[0])

@@ -4,7 +4,7 @@ compiled once (by any earlier run on this machine) is read from disk instead of 
 
 One setting, the environment variable ``JAXTRACK_COMPILE_CACHE``:
 
-* unset or empty: the cache lives in ``$XDG_CACHE_HOME/jaxtrack/xla`` (``~/.cache/jaxtrack/xla``
+* unset or empty: the cache lives in ``$XDG_CACHE_HOME/jaxtrack/xla`` (``$HOME/.cache/jaxtrack/xla``
   when ``XDG_CACHE_HOME`` is unset);
 * a path: the cache lives there;
 * ``off`` (or ``0``, ``false``, ``no``): no persistent cache.
@@ -36,7 +36,7 @@ def cache_directory(environ: Mapping[str, str] | None = None) -> Path | None:
         return None
     if value:
         return Path(value).expanduser()
-    base = environ.get("XDG_CACHE_HOME") or str(Path("~/.cache").expanduser())
+    base = environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "jaxtrack" / "xla"
 
 

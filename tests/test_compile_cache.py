@@ -23,10 +23,10 @@ from jaxtrack import export, tuning  # noqa: E402
 @pytest.mark.parametrize(
     ("environ", "expected"),
     [
-        ({"HOME": "/h"}, Path("~/.cache").expanduser() / "jaxtrack" / "xla"),
+        ({"HOME": "/h"}, Path.home() / ".cache" / "jaxtrack" / "xla"),
         ({"XDG_CACHE_HOME": "/x"}, Path("/x/jaxtrack/xla")),
         ({"XDG_CACHE_HOME": "/x", compile_cache.ENV: "/mine"}, Path("/mine")),
-        ({compile_cache.ENV: "  "}, Path("~/.cache").expanduser() / "jaxtrack" / "xla"),
+        ({compile_cache.ENV: "  "}, Path.home() / ".cache" / "jaxtrack" / "xla"),
         ({compile_cache.ENV: "off"}, None),
         ({compile_cache.ENV: "OFF"}, None),
         ({compile_cache.ENV: "0"}, None),

@@ -78,9 +78,11 @@ class Scenario:
     def __post_init__(self) -> None:
         """Impulses never overlap: each lasts at most the shortest gap between two starts
         (:func:`world_force` finds the one active impulse by index). Checked where the
-        duration is a number; a traced one (inside ``jit`` or ``vmap``) is not checked."""
+        duration is a number or a concrete array; a traced or abstract one (inside ``jit``,
+        ``vmap`` or ``eval_shape``) is not checked."""
         duration = self.force_duration
-        if isinstance(duration, jax.core.Tracer):
+        concrete = (int, float, np.ndarray, np.generic, jax.Array)
+        if isinstance(duration, jax.core.Tracer) or not isinstance(duration, concrete):
             return
         longest = float(np.max(np.asarray(duration)))
         if longest > float(self.force_interval[0]):

@@ -52,6 +52,7 @@ def numpy_anfis(centres, widths, consequents, x, inputs):
 
 
 @pytest.mark.parametrize(("rules", "n_mfs"), [("channel", 5), ("full", 5), ("channel", 3)])
+@pytest.mark.slow
 def test_forward_matches_numpy(rules, n_mfs):
     rng = np.random.default_rng(0)
     structure = anfis.rule_base(rules, n_mfs)
@@ -103,6 +104,7 @@ def _forward_default(premise, x):
 # ------------------------------------------------------------------------- gradients
 
 
+@pytest.mark.slow
 def test_gradients_match_central_differences():
     rng = np.random.default_rng(1)
     rules = anfis.rule_base()
@@ -140,6 +142,7 @@ def test_gradients_match_central_differences():
 # ------------------------------------------------------------------ offline learning
 
 
+@pytest.mark.slow
 def test_least_squares_recovers_known_consequents():
     rng = np.random.default_rng(2)
     rules = anfis.rule_base()
@@ -164,6 +167,7 @@ def _nonlinear_target(x):
     )
 
 
+@pytest.mark.slow
 def test_jang_hybrid_learning_lowers_error_every_epoch():
     rules = anfis.rule_base(n_mfs=3)
     with jax.enable_x64(True):
@@ -183,6 +187,7 @@ def test_jang_hybrid_learning_lowers_error_every_epoch():
     assert losses[-1] < 0.6 * losses[0]
 
 
+@pytest.mark.slow
 def test_pretrained_nnfz_fits_teacher():
     """nnfz()'s offline pre-training fits the SMC teacher far better than zero consequents."""
     controller = jt.controllers.smc()
@@ -251,6 +256,7 @@ def test_global_rls_with_forgetting_tracks_a_step():
     assert stuck > 0.5
 
 
+@pytest.mark.slow
 def test_local_rls_single_rule_equals_global_rls():
     """With one rule of weight 1 the fuzzily weighted local form is exact RLS."""
     rng = np.random.default_rng(6)
@@ -308,6 +314,7 @@ def test_local_rls_matches_matrix_algebra_with_the_trace_bound_active():
     assert np.sum(traces < 0.9 * 4 * p_max) >= 3, traces  # and is slack for several
 
 
+@pytest.mark.slow
 def test_learning_rate_schedule_eq24_and_premise_step():
     k = jnp.array([0, 1, 4, 100, 10_000])
     np.testing.assert_allclose(
@@ -411,6 +418,7 @@ def closed_loop():
 
 
 @pytest.mark.parametrize("name", ["circle", "figure_eight"])
+@pytest.mark.slow
 def test_online_adaptation_lowers_teacher_error(closed_loop, name):
     _, teacher = closed_loop[name, "adapt"]
     _, frozen = closed_loop[name, "frozen"]
@@ -457,6 +465,7 @@ def test_nnfz_converges_from_random_offsets(closed_loop, name):
     assert np.all(steady < 0.02)
 
 
+@pytest.mark.slow
 def test_each_robot_adapts_its_own_parameters():
     reference = jt.references.feasible_variant(jt.references.circle())
     final = jt.simulate(anfis.nnfz(), reference, duration=2.0, robots=3, record=False)
@@ -466,6 +475,7 @@ def test_each_robot_adapts_its_own_parameters():
     assert np.all(np.asarray(final.controller.k) == 200)
 
 
+@pytest.mark.slow
 def test_global_rls_form_runs_in_closed_loop():
     reference = jt.references.feasible_variant(jt.references.figure_eight())
     rollout = jt.simulate(
@@ -475,6 +485,7 @@ def test_global_rls_form_runs_in_closed_loop():
     assert np.all(np.isfinite(np.asarray(rollout.command)))
 
 
+@pytest.mark.slow
 def test_full_125_rule_grid_option_runs():
     controller = anfis.nnfz(rules="full", pretraining=anfis.PretrainOptions(epochs=2, samples=2000))
     assert controller.params.consequents.shape == (2, 4, 125)
@@ -547,6 +558,7 @@ def test_bad_premise_arrays():
 
 
 @pytest.mark.parametrize("rules", ["channel", "full"])
+@pytest.mark.slow
 def test_closed_form_premise_gradient_equals_autodiff(rules):
     rng = np.random.default_rng(7)
     rb = anfis.rule_base(rules)

@@ -80,6 +80,7 @@ def test_trajectory_figure_rejects_bad_input_in_one_sentence(rollout, robots, me
     assert message in str(info.value) and "\n" not in str(info.value)
 
 
+@pytest.mark.slow
 def test_importing_plotting_keeps_the_backend_and_use_file_backend_switches_it():
     """A notebook's inline backend survives ``import jaxtrack.plotting``; the CLIs'
     ``use_file_backend`` selects Agg. (A fresh process: the backend is global.)"""
@@ -257,6 +258,7 @@ def test_a_gain_above_its_documented_range_is_refused(build, message):
     assert message in one_sentence(info)
 
 
+@pytest.mark.slow
 def test_the_paper_and_tuned_gains_lie_inside_the_ranges():
     """The paper's SMC gains, every corner of the tuning grids and the widest gains the
     hybrid's actions can decode to are admissible (the ranges refuse none of them)."""
@@ -305,6 +307,7 @@ def tiny_trainer():
     return make_train(config, Pendulum(max_episode_steps=10))
 
 
+@pytest.mark.slow
 def test_trainer_takes_an_integer_seed_as_simulate_does(tiny_trainer):
     from_int = tiny_trainer.init(7)
     from_key = tiny_trainer.init(jax.random.key(7))

@@ -161,6 +161,7 @@ def test_existing_output_is_not_overwritten_without_the_flag(tmp_path, capsys):
     assert out.read_text() == "keep me"
 
 
+@pytest.mark.slow
 def test_tiny_sweep_of_every_registered_controller_writes_json_and_figures(tmp_path):
     """A real process: every name in the registry (README: any of them, pd included) runs;
     exit code 0, Markdown tables, the JSON schema, the figures."""
@@ -225,6 +226,7 @@ class Terminal(io.StringIO):
         return True
 
 
+@pytest.mark.slow
 def test_stress_cells_and_the_unseen_reference_are_accepted(capsys, monkeypatch):
     """docs/EVALUATION.md, "Stress cells": the stress scenarios and the rose reference run
     in the same Table 6 as the paper's scenarios. On a terminal, a bar counts the cells

@@ -18,6 +18,7 @@ ROBOTS, DURATION = 16, 40.0
 
 
 @pytest.mark.parametrize("name", ["circle", "figure_eight"])
+@pytest.mark.slow
 def test_kanayama_lyapunov_function_never_increases(feasible_references, name):
     """Noise-free kinematic rollouts with the limits lifted; eq. 6 errors of the true
     pose. Sampled-data control adds O(Ts^2) per step, hence the small tolerance."""
@@ -60,6 +61,7 @@ def smc_runs(feasible_references):
 
 
 @pytest.mark.parametrize("name", ["circle", "figure_eight"])
+@pytest.mark.slow
 def test_corrected_smc_converges_from_random_offsets(smc_runs, name):
     run = smc_runs[False, name]
     chex.assert_shape([run.pose, run.error], (ROBOTS, round(DURATION / run.ts), 3))
@@ -84,6 +86,7 @@ def test_paper_literal_smc_diverges_or_drives_backwards(smc_runs, name):
 
 
 @pytest.mark.parametrize("v_d, w_d", [(0.234, 0.117), (0.15, -0.6), (0.05, 0.0), (0.26, 1.5)])
+@pytest.mark.slow
 def test_lqr_gain_matches_scipy_riccati(v_d, w_d):
     q, r, ts = np.array([1.0, 4.0, 1.0]), np.array([1.0, 0.5]), 0.01
     a = np.array([[0, w_d, 0], [-w_d, 0, v_d], [0, 0, 0]])
@@ -114,6 +117,7 @@ def test_lqr_gain_matches_scipy_riccati(v_d, w_d):
         chex.assert_trees_all_close(got64, expected, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_lqr_gain_table_interpolation_is_close_to_the_exact_schedule():
     from jaxtrack.controllers.lqr import interpolate_gain
 
@@ -144,6 +148,7 @@ def test_lqr_gain_table_is_solved_once_per_weights_and_in_place_when_traced():
     chex.assert_trees_all_close(traced, first.params.table, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_lqr_tracks_both_feasible_references(feasible_references):
     for ref in feasible_references.values():
         run = jt.simulate(

@@ -44,6 +44,7 @@ def per_robot(path: Path) -> dict[str, np.ndarray]:
     return {k: np.array(v, dtype=float if k != "diverged" else bool) for k, v in values.items()}
 
 
+@pytest.mark.slow
 def test_two_processes_give_the_per_robot_metrics_of_one_process(tmp_path):
     """The same sweep (7 robots) as one process on one device and as two processes of one
     device each on localhost (robot axis padded to 8, sharded over both, gathered). Each
@@ -194,6 +195,7 @@ def test_an_option_wins_over_the_environment(monkeypatch):
     assert (config.processes, config.process_id, config.coordinator) == (1, 0, None)
 
 
+@pytest.mark.slow
 def test_a_coordinator_that_cannot_be_reached_ends_within_the_timeout(tmp_path):
     """Process 1 with nobody at the coordinator's port, and process 0 whose partner never
     comes, each with a 3 s timeout: one sentence, exit code 2, no C++ fatal error or
@@ -279,6 +281,7 @@ def test_launcher_sets_the_environment_and_stops_the_rest_when_one_fails(tmp_pat
     assert "[process 2] process 2 gives up" in proc.stderr.splitlines()
 
 
+@pytest.mark.slow
 def test_when_process_0_refuses_its_output_every_process_stops(tmp_path):
     """An existing --json without --overwrite: process 0 says so, process 1 stops with the
     same sentence (it does not run on alone into collectives), the file is kept, exit 2."""

@@ -82,6 +82,7 @@ def test_interval_reward_is_eq_15_to_17():
     )
 
 
+@pytest.mark.slow
 def test_step_reward_is_eq_15_to_17_on_its_transition(env):
     state = jax.jit(env.reset)(jax.random.key(3))
     action = jnp.linspace(-0.5, 0.5, env.action_size)
@@ -98,6 +99,7 @@ def test_step_reward_is_eq_15_to_17_on_its_transition(env):
     )
 
 
+@pytest.mark.slow
 def test_protocol_and_time_limit(env):
     check_environment(env)
     assert env.observation_size == 13 and env.action_size == 13
@@ -112,6 +114,7 @@ def test_protocol_and_time_limit(env):
     assert flags == [(0.0, 0.0)] * 9 + [(0.0, 1.0)]
 
 
+@pytest.mark.slow
 def test_divergence_terminates_with_the_penalty():
     config = dataclasses.replace(CONFIG, max_position_error=0.15, divergence_penalty=7.0)
     env = TrackingEnv(config, "td3")
@@ -158,6 +161,7 @@ def test_config_round_trips_through_json():
     )
 
 
+@pytest.mark.slow
 def test_episodes_draw_from_the_pool_or_afresh(env):
     """Each reset key picks a pool reference (different keys, different references);
     with ``reference_pool=0`` each reset draws ``training_reference`` itself."""
@@ -178,6 +182,7 @@ def test_unknown_structure():
         TrackingEnv(CONFIG, "pid")
 
 
+@pytest.mark.slow
 def test_env_and_policy_controller_give_the_same_trajectory(env):
     """The env's decisions (actor on env.obs every step) and the policy controller
     (actor inside the rollout every decision_interval samples) drive the same robot."""
@@ -211,6 +216,7 @@ def test_env_and_policy_controller_give_the_same_trajectory(env):
     np.testing.assert_allclose(np.asarray(rollout.pose[0, ::n]), np.stack(poses), atol=1e-5)
 
 
+@pytest.mark.slow
 def test_short_training_raises_the_return():
     """6400 transitions of TD3 on the ``td3`` structure (direct (v, w)) beat its initial
     random actor by over 10 % on the same evaluation episodes (fixed seeds)."""

@@ -58,6 +58,7 @@ def test_straight_run_arc_length_is_the_plants_displacement():
 
 
 @pytest.mark.parametrize("scenario", ["nominal", "heavy"])
+@pytest.mark.slow
 def test_lp_no_command_sequence_covers_more_than_the_budget(displacement_map, scenario):
     """The ramp maximises the cumulative displacement along a line at every time, also
     for the heavy stress cell's 1.3 x mass under the nominal loop."""
@@ -83,6 +84,7 @@ def test_lp_the_ramp_profile_is_not_a_per_sample_bound(displacement_map):
     assert -lp.fun > profile[k] * 1.01
 
 
+@pytest.mark.slow
 def test_lp_the_velocity_loop_never_reaches_the_torque_limit():
     """Linearity (and so the LP) needs unclipped torques for EVERY admissible command:
     the largest force and moment the loop asks for, each maximised by an LP."""
@@ -110,6 +112,7 @@ def test_lp_the_velocity_loop_never_reaches_the_torque_limit():
 
 
 @pytest.mark.parametrize("scenario", ["nominal", "params", "force", "latency-5", "lag", "heavy"])
+@pytest.mark.slow
 def test_random_admissible_commands_stay_within_the_budget(scenario):
     """Property: random raw commands (turning, reversing, saturating) through actuate and
     the dynamic plant never cover more distance than the budget by any sample; for the
@@ -143,6 +146,7 @@ def test_random_admissible_commands_stay_within_the_budget(scenario):
     assert np.all(covered <= budget[1:] * (1 + 1e-6) + 1e-7)
 
 
+@pytest.mark.slow
 def test_budget_orders_the_scenarios():
     steps = 800
     nominal = floor.distance_budget(ROBOT, steps)
@@ -204,6 +208,7 @@ def _scipy_relaxation(x0, ref, budget, v_scale):
     return res.fun
 
 
+@pytest.mark.slow
 def test_certificate_bounds_an_independent_scipy_optimum():
     """Starts behind, on, just ahead of (passed after 0.25 s) and ahead of a line
     reference: the certified lower bound is below
@@ -243,6 +248,7 @@ def test_cell(feasible_references):
 
 
 @pytest.mark.parametrize("scenario", ["nominal", "force", "latency-5", "lag", "heavy"])
+@pytest.mark.slow
 def test_floor_is_below_every_controller_on_every_robot(test_cell, scenario):
     reference, offsets, starts = test_cell
     result = floor.certified_floor(reference, starts, duration=15.0, scenario=scenario)
@@ -270,6 +276,7 @@ def test_floor_is_below_every_controller_on_every_robot(test_cell, scenario):
         assert np.all(result.rmse_floor <= rmse), name
 
 
+@pytest.mark.slow
 def test_off_axle_centre_of_mass_is_not_certified():
     robot = ROBOT.replace(com_offset=0.02)
     result = floor.certified_floor(jt.references.line(), np.zeros((1, 2)), robot, duration=0.5)

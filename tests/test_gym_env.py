@@ -36,11 +36,13 @@ def _actions(steps, size, seed=0):
     return np.random.default_rng(seed).uniform(-1, 1, (steps, size)).astype(np.float32)
 
 
+@pytest.mark.slow
 def test_gymnasium_env_checker_passes(env):
     check_env(env.unwrapped)
     assert env.observation_space.shape == (13,) and env.action_space.shape == (2,)
 
 
+@pytest.mark.slow
 def test_transitions_equal_the_jaxtrack_environment(env, reference_env):
     _, reset, step = reference_env
     obs, _ = env.reset(seed=3)
@@ -56,6 +58,7 @@ def test_transitions_equal_the_jaxtrack_environment(env, reference_env):
     assert truncated and not terminated  # the time limit, as a truncation
 
 
+@pytest.mark.slow
 def test_the_vector_env_steps_each_robot_and_autoresets_next_step(reference_env):
     _, reset, step = reference_env
     envs = gymnasium.make_vec(

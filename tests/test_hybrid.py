@@ -38,6 +38,7 @@ def _rollout(controller, reference):
 
 
 @pytest.mark.parametrize("which", ["td3", "nnfz", "smc"])
+@pytest.mark.slow
 def test_one_fusion_weight_reproduces_that_controller(circle, which):
     """Logits (60, 0, 0) etc.: softmax weight 1 to float32, the others ~1e-26."""
     logits = [0.0, 0.0, 0.0]
@@ -83,6 +84,7 @@ def test_zero_action_is_hybrid_fixed_exactly():
     )
 
 
+@pytest.mark.slow
 def test_gain_ranges_are_the_documented_ones():
     s = hybrid_structure()
     lo, hi = s.decode(-jnp.ones(13)), s.decode(jnp.ones(13))

@@ -43,6 +43,7 @@ def setup():
     return config, actor, params, policy, ref, scen, tr
 
 
+@pytest.mark.slow
 def test_trace_is_simulate_rollout(setup):
     _, _, _, policy, ref, scen, tr = setup
     run = simulate(policy, ref, DURATION, "dynamic", scen, None, ROBOTS, jax.random.key(0))
@@ -50,6 +51,7 @@ def test_trace_is_simulate_rollout(setup):
     chex.assert_trees_all_close(tr.rollout.command, run.command, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_gains_are_the_decoded_actions_of_the_recorded_states(setup):
     """At every decision sample the recorded gains equal decode(actor(eq. 13 obs)), the
     observation rebuilt from the recorded errors (the force scenario has no noise, so
@@ -129,6 +131,7 @@ def test_force_and_adaptation_are_recorded(setup):
     assert moved.reshape(ROBOTS, -1).max(axis=1).min() > 0
 
 
+@pytest.mark.slow
 def test_hybrid_fixed_holds_its_gains():
     ref = feasible_variant(figure_eight())
     fixed = hybrid_fixed()
@@ -169,6 +172,7 @@ def test_bad_input_is_one_sentence(tmp_path):
         notebook_run.run_to_inspect(tmp_path)
 
 
+@pytest.mark.slow
 def test_every_figure_is_labelled(setup):
     """Each figure draws something, and every axes with data has both axis labels."""
     from jaxtrack import inspection_plots as iplots

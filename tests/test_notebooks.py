@@ -40,6 +40,7 @@ def test_drawing_cells_are_detected():
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+@pytest.mark.slow
 def test_notebook_executes_and_shows_its_figures(path, monkeypatch):
     # The kernel inherits our environment; an MPLBACKEND set for headless runs (Agg)
     # would replace the inline backend that Jupyter gives a user.

@@ -107,6 +107,7 @@ def _numpy_closed_loop(controller, reference, scenario_name, keys):
 
 
 @pytest.mark.parametrize(("source", "scenario"), CELLS)
+@pytest.mark.slow
 def test_the_numpy_export_tracks_like_the_jax_controller(exported, source, scenario):
     reference = jt.references.feasible_variant(jt.references.figure_eight())
     keys = jax.random.split(jax.random.key(7), ROBOTS)

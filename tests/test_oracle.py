@@ -26,6 +26,7 @@ def plan_cell(feasible_references):
     return reference, offsets, plan
 
 
+@pytest.mark.slow
 def test_plan_respects_every_actuator_limit(plan_cell):
     _, _, plan = plan_cell
     u = np.asarray(plan.commands, np.float64)
@@ -37,6 +38,7 @@ def test_plan_respects_every_actuator_limit(plan_cell):
     assert np.all(np.abs(np.diff(rest[..., 1], axis=1)) <= ROBOT.alpha_max * ROBOT.ts + tol)
 
 
+@pytest.mark.slow
 def test_plan_lies_between_the_floor_and_the_best_baseline(plan_cell):
     reference, offsets, plan = plan_cell
     starts = np.asarray(jax.vmap(lambda o: initial_pose(reference, o)[:2])(offsets))
@@ -56,6 +58,7 @@ def test_measured_rmse_matches_the_optimised_loss(plan_cell):
     np.testing.assert_allclose(np.sqrt(np.asarray(loss)), plan.rmse, rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_parameterisation_round_trip():
     """Any parameters give admissible commands, and admissible commands invert exactly."""
     z = jax.random.normal(jax.random.key(1), (300, 2)) * 2.0

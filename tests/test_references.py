@@ -103,6 +103,7 @@ def test_feasibility_of_the_paper_references():
         ) == pytest.approx(0.9, abs=1e-3)
 
 
+@pytest.mark.slow
 def test_random_smooth_family_is_vmappable_and_never_stops():
     refs = jax.vmap(R.random_smooth)(jax.random.split(jax.random.key(3), 8))
     s = jax.jit(jax.vmap(jax.vmap(R.sample, in_axes=(None, 0)), in_axes=(0, None)))(
@@ -157,6 +158,7 @@ def _one(refs, i):
     return jax.tree_util.tree_map(lambda x: x[i], refs)
 
 
+@pytest.mark.slow
 def test_training_reference_is_jittable_vmappable_and_deterministic(training_draws):
     refs, _, _ = training_draws
     key = jax.random.split(jax.random.key(11), DRAWS)[5]
@@ -179,6 +181,7 @@ def test_training_family_proportions(training_draws):
     assert abs(mirrored - 0.5) < 4 * np.sqrt(0.25 / DRAWS)  # both directions of travel
 
 
+@pytest.mark.slow
 def test_every_training_draw_is_within_the_feasible_margin(training_draws):
     refs, peaks, _ = training_draws
     ratios = peaks[:, :4] / LIMITS
@@ -191,6 +194,7 @@ def test_every_training_draw_is_within_the_feasible_margin(training_draws):
         assert worst <= R.FEASIBLE_MARGIN + 1e-5, report.describe()
 
 
+@pytest.mark.slow
 def test_at_limit_draws_the_same_curves_at_their_largest_feasible_time_scale(training_draws):
     refs, peaks, _ = training_draws
     keys = jax.random.split(jax.random.key(11), DRAWS)[:64]
@@ -204,6 +208,7 @@ def test_at_limit_draws_the_same_curves_at_their_largest_feasible_time_scale(tra
     assert np.all(worst >= R.FEASIBLE_MARGIN * (1 - 2 * R.PEAK_SLACK))
 
 
+@pytest.mark.slow
 def test_rate_limits_bind_for_a_sluggish_robot():
     """With 40-50 x lower acceleration limits the rates, which scale with the time scale
     squared, bind for the curved families; every draw still stays within the margin."""
@@ -247,6 +252,7 @@ def test_training_never_draws_the_evaluation_curves(training_draws):
 
 
 @pytest.mark.parametrize("name", ["circle", "figure_eight", "lemniscate", "line"])
+@pytest.mark.slow
 def test_training_families_are_the_named_curves(training_draws, name):
     """A draw equals the named constructor with the drawn size and time scale, started
     at the drawn phase: same speed, and turn rate up to the mirror's sign."""
@@ -267,6 +273,7 @@ def test_training_families_are_the_named_curves(training_draws, name):
     np.testing.assert_allclose(drawn.w, p["mirror"] * expected.w, rtol=2e-4, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_a_batch_of_training_references_runs_in_simulate(training_draws):
     refs, _, _ = training_draws
     batch = jax.tree_util.tree_map(lambda x: x[:4], refs)

@@ -64,6 +64,7 @@ def toy(k: float = 1.0) -> jt.controllers.Controller:
     return jt.controllers.Controller(gain, stateless_init, apply, "toy")
 
 
+@pytest.mark.slow
 def test_a_new_controller_is_one_entry_and_evaluate_py_runs_it(monkeypatch, tmp_path, capsys):
     """One entry registers a fixed-gain controller: ``evaluate.py`` builds it by name, takes
     ``--gain toy.k=...`` for its builder, and reports the numbers the sweep gives for the

@@ -38,6 +38,7 @@ def test_the_paper_claims_are_its_abstract_numbers():
     assert got == [21.3, 21.1, 50.0, 19.2, 22.0]
 
 
+@pytest.mark.slow
 def test_the_floor_is_computed_for_the_sweeps_own_robots(tiny_sweep):
     (fc,) = report.floor_cells(tiny_sweep, robots=3)
     assert fc.rmse_floor.shape == (3,) and fc.certified
@@ -75,6 +76,7 @@ def test_claims_are_recomputed_from_the_sweep(tiny_sweep):
     assert f"in {won} of 1 feasible cells" in best
 
 
+@pytest.mark.slow
 def test_evaluate_writes_the_report_and_refuses_to_overwrite_it(tmp_path, capsys):
     target = tmp_path / "docs" / "RESULTS.md"
     args = ["--controllers", "smc", "kanayama", "--references", "circle", "--variants"]
@@ -97,6 +99,7 @@ def test_evaluate_writes_the_report_and_refuses_to_overwrite_it(tmp_path, capsys
     assert "--floor-robots must be 0 or more, got -1." in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_gain_figures_draw_one_rollout_per_paper_scenario(tmp_path):
     written = report.gain_figures(
         REGISTRY["hybrid-fixed"](), "circle", ["nominal", "lag"], 1.0, tmp_path

@@ -12,6 +12,7 @@ from jaxtrack import disturbances as dist
 DURATION, ROBOTS = 5.0, 4
 
 
+@pytest.mark.slow
 def test_vmapped_batch_equals_per_robot_runs(feasible_references):
     ref = feasible_references["figure_eight"]
     ctrl = jt.controllers.smc()
@@ -66,6 +67,7 @@ def test_same_seed_gives_bitwise_identical_results(feasible_references):
     assert not np.array_equal(a.pose, c.pose)
 
 
+@pytest.mark.slow
 def test_switched_off_component_equals_zero_magnitude_superset(feasible_references):
     """The sweep runs every scenario through the union's code; it must not change them."""
     ref, ctrl = feasible_references["circle"], jt.controllers.kanayama()
@@ -86,6 +88,7 @@ def test_switched_off_component_equals_zero_magnitude_superset(feasible_referenc
         np.testing.assert_allclose(plain.pose, superset.pose, rtol=1e-5, atol=2e-6)
 
 
+@pytest.mark.slow
 def test_disturbances_change_the_run_and_impulses_follow_the_schedule(feasible_references):
     ref, ctrl = feasible_references["circle"], jt.controllers.kanayama()
     base = jt.simulate(ctrl, ref, duration=DURATION, robots=ROBOTS, key=jax.random.key(2))

@@ -4,6 +4,7 @@ and an observe hook sees exactly what the record stores."""
 
 import jax
 import numpy as np
+import pytest
 
 import jaxtrack as jt
 from jaxtrack import batch, metrics
@@ -32,6 +33,7 @@ def _observe(controller, scenario, robot, obs):
     return {"command": obs.command, "error": obs.error, "pose": obs.before.plant.pose}
 
 
+@pytest.mark.slow
 def test_every_output_of_the_runner_is_a_view_of_the_same_scan():
     for controller in (jt.controllers.smc(), jt.controllers.nnfz()):
         spec = _spec(controller)

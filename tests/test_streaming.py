@@ -35,6 +35,7 @@ def assert_metrics_close(got, want):
 
 @pytest.mark.parametrize("plant, scenario", [("dynamic", "combined"), ("kinematic", "noise")])
 @pytest.mark.parametrize("name", list(CONTROLLERS))
+@pytest.mark.slow
 def test_streaming_metrics_equal_summarize_of_the_recorded_rollout(
     name, plant, scenario, feasible_references
 ):
@@ -55,6 +56,7 @@ def test_streaming_metrics_equal_summarize_of_the_recorded_rollout(
     assert np.ptp(np.asarray(recorded["rmse"])) > 1e-3
 
 
+@pytest.mark.slow
 def test_mean_curves_and_traces_from_the_scan_equal_those_of_stored_trajectories(
     feasible_references,
 ):
@@ -147,6 +149,7 @@ def _cells(result):
     }
 
 
+@pytest.mark.slow
 def test_sweep_does_not_depend_on_how_cells_are_batched_and_matches_per_cell_simulate():
     controllers = {"smc": jt.controllers.smc()}
     together = _cells(evaluation.sweep(controllers, **SWEEP))
@@ -220,6 +223,7 @@ np.savez(sys.argv[1], **out)
 """
 
 
+@pytest.mark.slow
 def test_rollout_and_sweep_results_do_not_depend_on_the_number_of_devices(tmp_path):
     """7 robots recorded and streamed, and a sweep of 3 cells x 3 robots (9 in one
     rollout), on 1, 2 and 4 forced CPU devices: neither 2 nor 4 divides 7 or 9, so the
@@ -299,6 +303,7 @@ def test_rollout_and_sweep_results_do_not_depend_on_the_number_of_devices(tmp_pa
         ),
     ],
 )
+@pytest.mark.slow
 def test_requests_over_the_memory_budget_and_unknown_metrics_fail_in_one_sentence(call, message):
     with pytest.raises(ValueError, match=message):
         call()

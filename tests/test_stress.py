@@ -58,6 +58,7 @@ def test_every_stress_name_is_a_scenario_with_its_plant_change():
     ("scenario", "robot"),
     [("latency-2", rb.RobotParams(latency_steps=2)), ("lag", rb.RobotParams(velocity_lag=0.1))],
 )
+@pytest.mark.slow
 def test_actuator_cell_equals_a_rollout_of_that_robot(
     stress_sweep, feasible_references, scenario, robot
 ):
@@ -67,6 +68,7 @@ def test_actuator_cell_equals_a_rollout_of_that_robot(
     assert np.all(np.abs(cell - nominal) > 1e-5 * nominal)  # the same robots, another plant
 
 
+@pytest.mark.slow
 def test_heavy_cell_is_the_registry_controller_on_a_heavier_true_plant(
     stress_sweep, feasible_references
 ):

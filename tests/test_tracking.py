@@ -137,6 +137,7 @@ def test_feed_forward_is_v_cos_e3_and_w():
 
 
 @pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.slow
 def test_commands_are_bitwise_the_formula_before_the_refactor(inputs, case):
     """Jitted and vmapped over 64 random (measurement, reference) pairs, and eagerly on
     one: the controller's command equals its former inlined formula bit for bit."""

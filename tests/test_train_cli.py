@@ -106,6 +106,7 @@ def rows_of(run: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_tiny_run_writes_the_run_directory(tiny_run):
     run, stdout = tiny_run
     config = learned.TrainConfig.from_dict(json.loads((run / "train_config.json").read_text()))
@@ -145,6 +146,7 @@ def test_tiny_run_writes_the_run_directory(tiny_run):
     assert f"run: {run}" in stdout and f"summary: {run / 'summary.json'}" in stdout
 
 
+@pytest.mark.slow
 def test_load_run_gives_the_final_actor_and_evaluate_py_runs_it(tiny_run, tmp_path, capsys):
     run, _ = tiny_run
     loaded = learned.load_run(run)
@@ -260,6 +262,7 @@ def without_wall_time(rows: list[dict[str, str]]) -> list[dict[str, str]]:
     return [{k: v for k, v in r.items() if k not in ("wall_s", "env_steps_per_s")} for r in rows]
 
 
+@pytest.mark.slow
 def test_seeds_trains_each_agent_as_its_own_run(tiny_run, seeds_run, tmp_path, capsys):
     group, stdout = seeds_run
     single = tiny_run[0]
@@ -300,6 +303,7 @@ def test_seeds_trains_each_agent_as_its_own_run(tiny_run, seeds_run, tmp_path, c
     assert plan.trainer.num_agents == 2 and plan.run_dir == copy  # every agent's checkpoint fits
 
 
+@pytest.mark.slow
 def test_seeds_that_the_devices_do_not_divide_are_refused(env_vars, tmp_path):
     env = {**env_vars, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     proc = run_train([*TINY, "--seeds", "3", "--out", str(tmp_path / "g")], env)
@@ -354,6 +358,7 @@ def test_resume_needs_a_run(tmp_path, capsys):
     fails(["--resume", "--out", str(tmp_path / "other")], "holds no training run", capsys)
 
 
+@pytest.mark.slow
 def test_an_occupied_out_is_never_overwritten_by_mistake(tiny_run, tmp_path, capsys):
     run = tmp_path / "run"
     shutil.copytree(tiny_run[0], run)
@@ -370,6 +375,7 @@ def test_an_occupied_out_is_never_overwritten_by_mistake(tiny_run, tmp_path, cap
     assert (mine / "thesis.tex").read_text() == "years of work"
 
 
+@pytest.mark.slow
 def test_missing_corrupt_or_foreign_checkpoints_are_refused(tiny_run, tmp_path, capsys):
     import evaluate
 
@@ -436,6 +442,7 @@ def test_checkpoints_keep_zero_size_leaves(tmp_path):
     chex.assert_trees_all_equal(jax.tree_util.tree_map(jnp.asarray, restored), state)
 
 
+@pytest.mark.slow
 def test_an_exported_model_loads_like_its_run_and_refuses_damage(tiny_run, tmp_path, capsys):
     from jaxtrack import export
 
@@ -464,6 +471,7 @@ def test_an_exported_model_loads_like_its_run_and_refuses_damage(tiny_run, tmp_p
         learned.load_run(foreign)
 
 
+@pytest.mark.slow
 def test_a_run_for_another_robot_is_refused_by_evaluate(tiny_run, tmp_path, capsys):
     import evaluate
 
@@ -547,6 +555,7 @@ def test_seeds_follow_evaluate_py_rule(argv, message, capsys, tmp_path, no_jax_w
     assert not (tmp_path / "new").exists()
 
 
+@pytest.mark.slow
 def test_json_files_have_the_mode_of_the_other_files(tiny_run, tmp_path):
     """summary.json and train_config.json are written through a temporary file (0600 by
     tempfile): they get 0o666 less the umask, as metrics.csv and learning_curve.png."""
@@ -572,6 +581,7 @@ def cut_metrics(run: Path, keep_rows: int) -> None:
     (run / "metrics.csv").write_text("".join(lines[: 1 + keep_rows]) + row[: len(row) // 3])
 
 
+@pytest.mark.slow
 def test_resume_with_a_cut_metrics_csv_is_refused_and_changes_nothing(
     tiny_run, tmp_path, capsys, no_jax_work
 ):
@@ -594,6 +604,7 @@ def test_resume_with_a_cut_metrics_csv_is_refused_and_changes_nothing(
     assert json.loads((run / "summary.json").read_text())["final"]["env_steps"] == CHUNKS * 40
 
 
+@pytest.mark.slow
 def test_a_row_cut_after_the_checkpoint_is_dropped_and_one_before_it_refused(tiny_run, tmp_path):
     """The engine's own guard (jaxtrack.rl.metrics): a kill while writing the row of a chunk
     after the resumed checkpoint is repaired (the row is written again), a cut row that the
@@ -623,6 +634,7 @@ def corrupt_every_checkpoint(run: Path) -> None:
                 f.write_bytes(bytes(data))
 
 
+@pytest.mark.slow
 def test_resume_with_every_checkpoint_damaged_is_refused_before_jax(
     tiny_run, tmp_path, capsys, no_jax_work
 ):
@@ -656,6 +668,7 @@ def test_resume_with_every_checkpoint_damaged_is_refused_before_jax(
     )
 
 
+@pytest.mark.slow
 def test_what_is_wrong_with_a_run_or_a_model_is_named_right(tiny_run, tmp_path, capsys):
     """evaluate.py and export name what is really wrong, and train.py when they suggest
     its flags."""
@@ -698,6 +711,7 @@ def test_what_is_wrong_with_a_run_or_a_model_is_named_right(tiny_run, tmp_path, 
     )
 
 
+@pytest.mark.slow
 def test_a_controller_listed_twice_is_evaluated_once_and_said(tiny_run, tmp_path, capfd):
     """A run directory by its resolved path (with or without a trailing slash), a registry
     controller by its name: one rule, one note each on stderr. Loading the run prints no

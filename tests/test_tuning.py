@@ -17,6 +17,7 @@ GOOD = {"kx": 2.0, "ky": 32.0, "ktheta": 8.0}
 WEAK = {"kx": 0.1, "ky": 0.5, "ktheta": 0.1}
 
 
+@pytest.mark.slow
 def test_score_equals_each_controller_simulated_alone():
     """Two gain points x three robots in chunks of four (the chunks cut across the
     points and the last is padded): each point's scores are those of a plain rollout
@@ -45,6 +46,7 @@ def test_score_equals_each_controller_simulated_alone():
     assert np.all(rmse[0, 1] > rmse[0, 0])  # the weak gains track worse on every draw
 
 
+@pytest.mark.slow
 def test_search_screens_then_scores_the_finalists_and_the_defaults(monkeypatch):
     grid = {k: ((GOOD[k], WEAK[k]),) for k in GOOD}
     monkeypatch.setitem(tuning.GRIDS, "kanayama", grid)
@@ -104,6 +106,7 @@ def test_grid_points_cover_the_product_and_edges_skip_physical_limits():
     ]
 
 
+@pytest.mark.slow
 def test_check_gives_the_evaluation_sweep_numbers():
     """Same cell keys and scenario handling as ``evaluation.sweep``: same numbers."""
     kwargs = dict(robots=ROBOTS, duration=DURATION, seed=3)

@@ -20,6 +20,7 @@ def _items(values: list[int]) -> dict:
     return {"x": v, "y": jnp.stack([v, -v], axis=1).astype(jnp.float32)}
 
 
+@pytest.mark.slow
 def test_wraps_around() -> None:
     state = buffer_init({"x": jnp.int32(0), "y": jnp.zeros(2)}, capacity=5)
     for batch in ([0, 1, 2], [3, 4, 5], [6, 7, 8]):

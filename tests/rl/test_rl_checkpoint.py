@@ -68,6 +68,7 @@ def _chunks_in_csv(run: Path) -> list[int]:
         return [int(r["chunk"]) for r in csv.DictReader(f)]
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_is_bitwise_equal_to_uninterrupted(tmp_path: Path) -> None:
     run = tmp_path / "run"
     script = tmp_path / "child.py"
@@ -187,6 +188,7 @@ def test_resume_after_damaged_latest_checkpoint_equals_uninterrupted(
     _assert_bitwise_equal(leaves, jax.device_get(straight))
 
 
+@pytest.mark.slow
 def test_missing_manifest_and_all_corrupt_through_train(tmp_path: Path) -> None:
     cfg = tiny_config(total_steps=400, checkpoint_every=2, keep_checkpoints=2)
     trainer = make_train(cfg, Pendulum())

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 EXACT_FLAGS = "--xla_cpu_max_isa=SSE4_2 --xla_disable_hlo_passes=algsimp"
@@ -126,6 +127,7 @@ def _report(label: str, one: dict[str, np.ndarray], two: dict[str, np.ndarray]) 
     )
 
 
+@pytest.mark.slow
 def test_one_and_two_devices_give_the_same_learning_curves_to_rounding(tmp_path: Path) -> None:
     """The same seed on 1 and 2 devices: metrics rows and final actor within ``RTOL``.
 
@@ -163,6 +165,7 @@ def test_one_and_two_devices_give_the_same_learning_curves_to_rounding(tmp_path:
         np.testing.assert_allclose(two[key], one[key], rtol=0, atol=RTOL * scale, err_msg=key)
 
 
+@pytest.mark.slow
 def test_with_exact_flags_two_devices_train_bitwise_as_one(tmp_path: Path) -> None:
     """Under ``EXACT_FLAGS`` (the SSE4.2 instruction set, so no FMA, and no algebraic
     simplifier) 1 and 2 devices compile to the same arithmetic: the final ``TrainState``

@@ -136,6 +136,7 @@ def _run_chunks(chunk, state, count: int):
     return state, rows
 
 
+@pytest.mark.slow
 def test_leaf_hyperparameters_give_the_bits_of_compile_time_constants(single) -> None:
     """The leaf path (settings carried in the state) equals the constant path (the same
     settings folded into the program) bitwise, both computed here, in one process.
@@ -174,6 +175,7 @@ def test_configs_differing_in_hyperparameters_compile_to_one_program() -> None:
     assert jax.jit(sized._run_chunk).lower(template).as_text() != texts[0]
 
 
+@pytest.mark.slow
 def test_each_vmapped_agent_equals_its_own_single_run(many, batch_result, single_runs) -> None:
     singles = single_runs
     for i, (state, _) in enumerate(singles):
@@ -195,6 +197,7 @@ def test_each_vmapped_agent_equals_its_own_single_run(many, batch_result, single
         assert _rel_err(_params(ai), _params(a0)) > 100 * RTOL
 
 
+@pytest.mark.slow
 def test_loop_batching_is_bitwise_each_single_run(single_runs) -> None:
     """batching='loop': the single chunk per agent inside one program, the same bits."""
     looped = make_train_many(CONFIG, Pendulum(), K, batching="loop")
@@ -207,6 +210,7 @@ def test_loop_batching_is_bitwise_each_single_run(single_runs) -> None:
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 def test_hyperparameters_and_env_params_change_the_run(single, single_runs) -> None:
     """Only the learning rate, or only the torque, differs from the reference: both matter."""
     base, _ = single_runs[0]
@@ -322,6 +326,7 @@ except ValueError as e:
 """
 
 
+@pytest.mark.slow
 def test_agent_count_must_divide_the_device_count() -> None:
     env = dict(
         os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
@@ -360,6 +365,7 @@ class _PlainPendulum:
         return self.inner.step(state, action)
 
 
+@pytest.mark.slow
 def test_plain_environment_and_evaluating_an_agents_env(many, batch_result) -> None:
     cfg = TD3Config(
         num_envs=2,

@@ -58,6 +58,7 @@ def _constant_critics(params: dict, c1: float, c2: float) -> dict:
 
 
 @pytest.mark.parametrize(("c1", "c2"), [(5.0, 3.0), (-2.0, 4.0)])
+@pytest.mark.slow
 def test_target_uses_min_of_target_critics_and_masks_termination(c1: float, c2: float) -> None:
     cfg = _cfg(gamma=0.5, target_noise=0.2)
     td3 = TD3(cfg, 3, 1)
@@ -139,6 +140,7 @@ def test_actor_and_targets_update_only_every_policy_delay() -> None:
     assert int(state.critic_updates) == 6 and int(state.actor_updates) == 2
 
 
+@pytest.mark.slow
 def test_critic_update_reduces_loss_on_a_fixed_batch() -> None:
     td3 = TD3(_cfg(critic_lr=1e-2), 3, 1)
     state = td3.init(jax.random.key(0))
@@ -166,6 +168,7 @@ def test_exploration_noise_annealing() -> None:
     assert float(exploration_std(0, instant)) == pytest.approx(0.07)
 
 
+@pytest.mark.slow
 def test_xavier_initialisation_and_twin_critics_differ() -> None:
     td3 = TD3(TD3Config(), 3, 1)
     state = td3.init(jax.random.key(0))
@@ -199,6 +202,7 @@ def test_actor_output_scale_scales_only_the_output_layer() -> None:
     np.testing.assert_array_equal(out, np.zeros((5, 2)))
 
 
+@pytest.mark.slow
 def test_action_penalty_pulls_the_actor_to_the_zero_action() -> None:
     """With a flat critic (all weights zero) only the penalty has a gradient: the actor's
     actions shrink; without the penalty they do not move."""

@@ -16,6 +16,7 @@ from jaxtrack.rl.networks import Actor
 from jaxtrack.rl.pendulum import angle_normalize
 
 
+@pytest.mark.slow
 def test_warm_up_counters_and_stored_transitions() -> None:
     cfg = tiny_config(learning_starts=150, updates_per_step=3, policy_delay=2)
     env = Pendulum(max_episode_steps=20)
@@ -48,6 +49,7 @@ def test_warm_up_counters_and_stored_transitions() -> None:
     assert np.isfinite(float(m2.critic_loss)) and np.isfinite(float(m2.actor_loss))
 
 
+@pytest.mark.slow
 def test_same_seed_is_bitwise_identical_and_seeds_differ() -> None:
     cfg = tiny_config(total_steps=400)
     trainer = make_train(cfg, Pendulum())
@@ -130,6 +132,7 @@ def _numpy_return(
     return total, steps
 
 
+@pytest.mark.slow
 def test_a_subclass_env_is_never_run_with_its_parents_compiled_program(monkeypatch) -> None:
     """JAX's tree structures of ``Pendulum`` and a subclass with the same fields compare
     equal (their hashes differ), so a jit cache keyed on the structure alone returned the
@@ -199,6 +202,7 @@ def test_evaluate_rejects_bad_counts() -> None:
         mean_return(Pendulum(), params, jax.random.key(0), max_steps=-1)
 
 
+@pytest.mark.slow
 def test_pure_train_vmapped_over_two_keys_equals_the_two_single_runs() -> None:
     """``make_train(config, env)`` is PureJaxRL's pure ``train(key)``: with no run
     directory and no progress bar, ``jax.jit(jax.vmap(train))(keys)`` runs the whole

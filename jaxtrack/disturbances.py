@@ -78,11 +78,11 @@ class Scenario:
     def __post_init__(self) -> None:
         """Impulses never overlap: each lasts at most the shortest gap between two starts
         (:func:`world_force` finds the one active impulse by index). Checked where the
-        duration is a number or a concrete array; a traced or abstract one (inside ``jit``,
-        ``vmap`` or ``eval_shape``) is not checked."""
+        duration is given as a Python or NumPy number or array, as a user writes it; a JAX
+        value (traced, abstract, or sharded over other processes' devices, as a
+        ``tree_map`` rebuilds it) is not read back here."""
         duration = self.force_duration
-        concrete = (int, float, np.ndarray, np.generic, jax.Array)
-        if isinstance(duration, jax.core.Tracer) or not isinstance(duration, concrete):
+        if not isinstance(duration, (int, float, np.ndarray, np.generic)):
             return
         longest = float(np.max(np.asarray(duration)))
         if longest > float(self.force_interval[0]):

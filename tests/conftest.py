@@ -2,6 +2,7 @@
 tests; jaxtrack.compile_cache) and small, fixed shapes so compiled rollouts are reused
 across tests."""
 
+import gc
 import os
 from pathlib import Path
 
@@ -14,14 +15,20 @@ from jaxtrack import compile_cache
 # start as subprocesses inherit the variable, and write and read it as users' runs do.
 os.environ[compile_cache.ENV] = str(Path(__file__).resolve().parent.parent / ".jax_cache")
 compile_cache.enable()
-# This long-lived process only reads the cache. Late in a full run (after about 500 tests), XLA
-# crashed with SIGSEGV while serialising a newly compiled program for the cache (in JAX's
-# put_executable_and_time, the same program each time, in three of the four latest full runs);
-# the same program serialises fine in a fresh process. A threshold no compilation reaches
-# keeps JAX from serialising anything here.
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1e9)
 
 import jaxtrack as jt  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's in-memory compiled programs after each test module. Each XLA CPU
+    executable holds about 3 memory maps; a whole suite in one process compiles enough
+    programs to reach the kernel's limit (vm.max_map_count, 65530), and XLA then crashed
+    with SIGSEGV while compiling or serialising. The persistent cache above gives later
+    modules their programs back from disk."""
+    yield
+    jax.clear_caches()
+    gc.collect()
 
 
 @pytest.fixture(scope="session")

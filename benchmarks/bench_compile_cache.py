@@ -2,7 +2,9 @@
 (an empty cache directory, written during the run) and warm (a directory an earlier run of the
 same command filled), each in a fresh process, in interleaved rounds; ``--baseline DIR`` adds
 the same command run from another checkout (e.g. a ``git worktree`` of an older commit), with
-whatever cache setting that checkout has, as the first row of each round.
+whatever cache setting that checkout has, as the first row of each round; ``--modes`` picks
+which of off, cold and warm run. Every run's standard output (the tables) is compared with the
+first row's, line by line, leaving out the wall-time line.
 
     python benchmarks/bench_compile_cache.py --rounds 3 -- \
         --controllers smc lqr --variants feasible --robots 1024 --duration 60
@@ -28,45 +30,53 @@ ROOT = Path(__file__).resolve().parent.parent
 MODES = ("off", "cold", "warm")
 
 
-def run_once(args: list[str], cache: str, checkout: Path = ROOT) -> float:
-    """Seconds of one ``evaluate.py`` process of ``checkout`` with ``JAXTRACK_COMPILE_CACHE``."""
+def run_once(args: list[str], cache: str, checkout: Path = ROOT) -> tuple[float, list[str]]:
+    """Seconds of one ``evaluate.py`` process of ``checkout`` with ``JAXTRACK_COMPILE_CACHE``,
+    and the lines it printed, less the wall-time line."""
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     env["JAXTRACK_COMPILE_CACHE"] = cache
     env["PYTHONPATH"] = str(checkout)
     started = time.perf_counter()
-    subprocess.run(
+    out = subprocess.run(
         [sys.executable, str(checkout / "evaluate.py"), *args],
         cwd=checkout,
         env=env,
         check=True,
-        stdout=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
+        text=True,
     )
-    return time.perf_counter() - started
+    seconds = time.perf_counter() - started
+    return seconds, [line for line in out.stdout.splitlines() if "s wall" not in line]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--baseline", type=Path, help="another checkout, run first each round")
+    parser.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
     parser.add_argument("evaluate_args", nargs=argparse.REMAINDER)
     options = parser.parse_args()
     args = (
         options.evaluate_args[1:] if options.evaluate_args[:1] == ["--"] else options.evaluate_args
     )
-    rows = ([f"baseline {options.baseline}"] if options.baseline else []) + list(MODES)
+    rows = ([f"baseline {options.baseline}"] if options.baseline else []) + options.modes
     times: dict[str, list[float]] = {row: [] for row in rows}
+    printed: dict[str, list[str]] = {}
     with tempfile.TemporaryDirectory(prefix="jaxtrack-bench-cache-") as scratch:
         warm = str(Path(scratch) / "warm")
-        run_once(args, warm)  # fills the warm cache (not timed)
+        if "warm" in rows:
+            run_once(args, warm)  # fills the warm cache (not timed)
         for index in range(options.rounds):
             for row in rows:
                 if options.baseline and row == rows[0]:
-                    seconds = run_once(args, "off", options.baseline.resolve())
+                    seconds, lines = run_once(args, "off", options.baseline.resolve())
                 else:
                     cold = str(Path(scratch) / f"cold-{index}")
-                    seconds = run_once(args, {"off": "off", "cold": cold, "warm": warm}[row])
+                    cache = {"off": "off", "cold": cold, "warm": warm}[row]
+                    seconds, lines = run_once(args, cache)
                 times[row].append(seconds)
+                printed.setdefault(row, lines)
                 print(f"# round {index + 1} {row}: {seconds:.1f} s", file=sys.stderr, flush=True)
     print(
         f"# {platform.machine()}, {os.cpu_count()} cores; {options.rounds} interleaved rounds, "
@@ -82,6 +92,17 @@ def main() -> None:
             f"{max(times[row]):.1f} | {statistics.median(ratios):.2f} "
             f"({min(ratios):.2f}-{max(ratios):.2f}) |"
         )
+    print()
+    first = printed[rows[0]]
+    for row in rows[1:]:
+        moved = [i for i, (a, b) in enumerate(zip(first, printed[row], strict=False)) if a != b]
+        if len(first) != len(printed[row]):
+            moved.append(min(len(first), len(printed[row])))
+        verdict = "the same lines as" if not moved else f"{len(moved)} lines differ from"
+        print(f"{row}: {verdict} {rows[0]} (every printed line but the wall time)")
+        for i in moved[:10]:
+            print(f"    {rows[0]}: {first[i] if i < len(first) else ''}")
+            print(f"    {row}: {printed[row][i] if i < len(printed[row]) else ''}")
     print()
     print("Command: `python benchmarks/bench_compile_cache.py " + shlex.join(sys.argv[1:]) + "`")
 

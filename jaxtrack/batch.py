@@ -7,8 +7,10 @@ the runner").
   robot axis padded and sharded over the devices (``jaxtrack.sharding``).
 * :func:`run` (checked against the memory budget, padding sliced off) and
   :func:`run_batch` (jitted, padded) run it: a ``lax.scan`` over time of the ``vmap``-ed
-  per-robot :func:`jaxtrack.closed_loop.advance`. This is the package's one scan over
-  time of a batch (``jaxtrack.env`` scans its decision interval over ``control_step``).
+  per-robot :func:`jaxtrack.closed_loop.advance`; :func:`run_segments` runs several specs
+  as static segments of one such scan (the sweep's scenarios). This is the package's one
+  scan over time of a batch (``jaxtrack.env`` scans its decision interval over
+  ``control_step``).
 
 The output is one of :data:`FINAL` (the final states), :data:`RECORD` (also every step, a
 :class:`~jaxtrack.records.Step` as ``(robots, steps, ...)``), :class:`Streaming` (also a
@@ -344,14 +346,19 @@ def _robot_major(tree: Any) -> Any:
     return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), tree)
 
 
-@partial(jax.jit, static_argnames=("output",))
-def run_batch(spec: BatchSpec, output: Any) -> tuple[RobotState, Any]:
-    """Run ``spec`` with ``output`` (one of :data:`FINAL`, :data:`RECORD`,
-    :class:`Streaming`, :class:`Traces`): ``lax.scan`` over time of the ``vmap``-ed
-    per-robot step. Returns the final states and ``None``, a :class:`Step`, a
-    :class:`Stream` or ``(Step, observed)``. The per-robot outputs keep the padded robot
-    axis (``sharding.unpad_robots`` slices it off); the padding is left out of the mean
-    curves and traces."""
+@dataclass(frozen=True)
+class _Program:
+    """One segment of a scan: its initial carry, its body ``(carry, k) -> (carry, out)``
+    and ``finish(carry, outs)``, which turns the scan's result into the runner's output."""
+
+    init: Any
+    body: Callable
+    finish: Callable
+
+
+def _program(spec: BatchSpec, output: Any) -> _Program:
+    """The per-step work of ``spec`` with ``output``: the ``vmap``-ed per-robot step, the
+    sample of the reference, and what ``output`` keeps of each step."""
     controller, reference, scenario, robot = (
         spec.controller,
         spec.reference,
@@ -446,18 +453,56 @@ def run_batch(spec: BatchSpec, output: Any) -> tuple[RobotState, Any]:
         traced = jnp.stack([by_group(x)[:, :trace] for x in (pose[:, 0], pose[:, 1])], -1)
         return (new, acc), (curves, traced)
 
+    def finish(carry, out):
+        final, acc = carry
+        if streaming:
+            curves, traced = out
+            return final, Stream(
+                metrics=jax.vmap(metrics_lib.finalize, in_axes=(0, None))(acc, config),
+                mean_curves=jnp.swapaxes(curves, 0, 1),
+                traces=jnp.transpose(traced, (1, 2, 0, 3)),
+            )
+        return final, (None if out is None else _robot_major(out))
+
     acc0 = jax.vmap(lambda _: metrics_lib.init())(jnp.arange(n)) if streaming else None
-    (final, acc), out = jax.lax.scan(
-        body, (states, acc0), jnp.arange(spec.steps), unroll=output.unroll
+    return _Program((states, acc0), body, finish)
+
+
+@partial(jax.jit, static_argnames=("output",))
+def run_segments(specs: tuple[BatchSpec, ...], output: Any) -> tuple[tuple[RobotState, Any], ...]:
+    """Run several batches as static segments of ONE ``lax.scan`` over time (one compiled
+    program): each segment ``specs[i]`` keeps its own controller, reference groups, scenario
+    (its own static switches: a component it lacks costs nothing) and true plant (its own
+    latency, lag and mass factors), and its own padded robot axis. Returns
+    :func:`run_batch`'s output for every segment, in order. The segments share the time
+    axis only: every spec needs the same ``steps``."""
+    steps = {spec.steps for spec in specs}
+    if len(steps) != 1:
+        raise ValueError(f"segments of one scan need the same number of steps, got {steps}.")
+    programs = [_program(spec, output) for spec in specs]
+
+    def body(carry, k):
+        pairs = [p.body(c, k) for p, c in zip(programs, carry, strict=True)]
+        return tuple(c for c, _ in pairs), tuple(o for _, o in pairs)
+
+    carry, outs = jax.lax.scan(
+        body,
+        tuple(p.init for p in programs),
+        jnp.arange(steps.pop()),
+        unroll=output.unroll,
     )
-    if streaming:
-        curves, traced = out
-        return final, Stream(
-            metrics=jax.vmap(metrics_lib.finalize, in_axes=(0, None))(acc, config),
-            mean_curves=jnp.swapaxes(curves, 0, 1),
-            traces=jnp.transpose(traced, (1, 2, 0, 3)),
-        )
-    return final, (None if out is None else _robot_major(out))
+    return tuple(p.finish(c, o) for p, c, o in zip(programs, carry, outs, strict=True))
+
+
+@partial(jax.jit, static_argnames=("output",))
+def run_batch(spec: BatchSpec, output: Any) -> tuple[RobotState, Any]:
+    """Run ``spec`` with ``output`` (one of :data:`FINAL`, :data:`RECORD`,
+    :class:`Streaming`, :class:`Traces`): ``lax.scan`` over time of the ``vmap``-ed
+    per-robot step (:func:`run_segments` with one segment). Returns the final states and
+    ``None``, a :class:`Step`, a :class:`Stream` or ``(Step, observed)``. The per-robot
+    outputs keep the padded robot axis (``sharding.unpad_robots`` slices it off); the
+    padding is left out of the mean curves and traces."""
+    return run_segments((spec,), output)[0]
 
 
 def run(spec: BatchSpec, output: Any, max_memory_gb: float | None = None) -> tuple:

@@ -1,15 +1,15 @@
 """Evaluation sweeps: controllers x references (paper / feasible) x scenarios x robots.
 
-docs/EVALUATION.md. Each (controller, reference) pair is one compiled streaming rollout
-whose robot axis holds every (variant, scenario) cell as a block: the five scenarios run
-through the union of their components with the absent ones at zero magnitude (the same as
-switching them off, to float32 rounding), and the two variants differ only in the time
-scale (a pytree leaf). The metrics accumulate inside the scan (``jaxtrack.metrics``);
-only per-cell mean curves and a few traces come back. Every cell uses the same initial
-offsets and disturbance draws for every controller (a paired comparison): the cell key
-depends on (reference, variant, scenario) and the seed only. Stress scenarios whose true
-plant differs statically (latency, actuator lag, mass factors) run in one compiled rollout
-per distinct change.
+docs/EVALUATION.md. Per controller, every cell runs through one compiled streaming rollout
+(:func:`jaxtrack.batch.run_segments`): each scenario is a static segment of the scan with
+only its own disturbance components switched on and its own true plant (the stress cells'
+latency, lag and mass factors included), and within a segment the (reference, variant)
+cells are consecutive blocks of the robot axis (the references through one
+:class:`SwitchedCurve`, the variants through the time scale, a pytree leaf). The metrics
+accumulate inside the scan (``jaxtrack.metrics``); only per-cell mean curves and a few
+traces come back. Every cell uses the same initial offsets and disturbance draws for every
+controller (a paired comparison): the cell key depends on (reference, variant, scenario)
+and the seed only.
 """
 
 from __future__ import annotations
@@ -148,10 +148,12 @@ def plan_batches(
     cell_state_bytes: int = 0,
     devices: int = 1,
 ) -> list[int]:
-    """Cells per compiled batch, all batches the same size (one compile): the largest
-    divisor of ``cells`` whose batch fits the memory budget and keeps each device's part of
-    the robots' states within :data:`BATCH_STATE_BYTES` (a scan whose carry outgrows the CPU
-    caches runs slower per robot-step: measured for the adapting NNFZ, 2.9 KiB per robot).
+    """Units per compiled batch, all batches the same size (one compile): the largest
+    divisor of ``cells`` whose batch fits the memory budget (``cell_bytes`` per unit) and
+    keeps each device's part of the robots' states within :data:`BATCH_STATE_BYTES`
+    (``cell_state_bytes`` per unit; a loop whose state outgrows the CPU caches runs slower
+    per robot-step: measured for the adapting NNFZ, 2.9 KiB per robot). The sweep's units
+    are (reference, variant) pairs, each with one cell in every scenario's segment.
 
     With several ``devices``, a size that is a multiple of the device count is preferred
     whenever one fits: the cells are consecutive blocks of the sharded robot axis, so each
@@ -200,16 +202,76 @@ class SweepOptions:
 
 @dataclass(frozen=True)
 class _Plan:
-    """What every compiled rollout of one sweep shares."""
+    """What every compiled rollout of one sweep shares: the scenarios with their own
+    switches, and every (reference, variant) as a member of one :class:`SwitchedCurve`
+    over all the sweep's references (so batches of the same shape share one program)."""
 
     robots: int
     duration: float
     steps: int
     seed: int
     robot: RobotParams
-    supersets: dict
+    scenarios: dict
+    members: dict
     output: batch.Streaming
     time_axis: np.ndarray
+
+
+def make_plan(
+    references: Sequence[str],
+    variants: Sequence[str],
+    scenarios: Sequence[dist.Scenario],
+    robots: int,
+    duration: float,
+    seed: int,
+    robot: RobotParams,
+) -> _Plan:
+    """What every compiled rollout of a sweep of these cells shares (checked arguments)."""
+    steps = int(round(duration / robot.ts))
+    names = tuple(references)
+    curve = SwitchedCurve(tuple(REFERENCES[r]().curve for r in names))
+    members = {}
+    for r in references:
+        for v in variants:
+            exact = reference_variant(r, v, robot)
+            members[r, v] = (exact, as_member(exact, names.index(r), curve, names))
+    config = metrics.MetricConfig(float(robot.ts), steps)
+    return _Plan(
+        robots,
+        duration,
+        steps,
+        seed,
+        robot,
+        {s.name: resolve_scenario(s, "dynamic") for s in scenarios},
+        members,
+        batch.Streaming(config, min(TRACE_ROBOTS, robots)),
+        np.arange(steps, dtype=np.float32) * np.float32(robot.ts),
+    )
+
+
+def _batches(
+    pairs: list, scenarios: list, cell_bytes: int, budget: float | None
+) -> list[list[tuple]]:
+    """The sweep's compiled rollouts for one controller, each a list of ``(reference,
+    variant, scenario)`` cells: blocks of ``(reference, variant)`` pairs with every
+    scenario (:func:`plan_batches` over the pairs; the state limit is per segment, as each
+    scenario's segment is its own loop over its robots), or single cells where one pair
+    with every scenario exceeds the memory budget."""
+    fits = budget is None or len(scenarios) * cell_bytes <= budget * 2**30
+    if not fits:
+        return [[(r, v, s)] for r, v in pairs for s in scenarios]
+    sizes = plan_batches(
+        len(pairs),
+        len(scenarios) * cell_bytes,
+        budget,
+        cell_bytes // CARRY_COPIES,
+        jax.device_count(),
+    )
+    out, start = [], 0
+    for size in sizes:
+        out.append([(r, v, s) for s in scenarios for r, v in pairs[start : start + size]])
+        start += size
+    return out
 
 
 def sweep(
@@ -226,16 +288,16 @@ def sweep(
     ``options`` are the fields of :class:`SweepOptions` (``robot``, ``progress``,
     ``cells_done``, ``max_memory_gb``).
 
-    Per controller and reference, the cells of every variant and scenario run as ONE
-    compiled streaming rollout (docs/EVALUATION.md, "How the sweep runs"): the cells
-    are consecutive blocks of the robot axis (variants through the reference's time scale,
-    scenarios through their zero-magnitude superset), the metrics accumulate in the scan
-    carry, and only the per-cell mean curves and :data:`TRACE_ROBOTS` traces come back.
-    A batch whose estimated memory exceeds ``max_memory_gb`` GiB is split; a single cell
-    above it is refused with one sentence. The stress scenarios
-    (:data:`jaxtrack.disturbances.STRESS_SCENARIOS`) change the true plant statically:
-    each distinct change runs as its own compiled rollout, with the same controllers
-    (docs/EVALUATION.md, "Stress cells")."""
+    Per controller, the cells run as ONE compiled streaming rollout (docs/EVALUATION.md,
+    "How the sweep runs"): each scenario is a static segment of the scan (its own
+    switches and its own true plant, so the stress cells' latency, lag and mass changes
+    join the same program), and within a segment the (reference, variant) cells are
+    consecutive blocks of the robot axis (the references through one switched curve, the
+    variants through its time scale). The metrics accumulate in the scan carry, and only
+    the per-cell mean curves and :data:`TRACE_ROBOTS` traces come back. Where the memory
+    budget ``max_memory_gb`` GiB or the per-segment state limit (:func:`plan_batches`)
+    asks for it, the (reference, variant) pairs are split over several rollouts of one
+    shape (one compile); a single cell above the budget is refused with one sentence."""
     o = SweepOptions(**options)
     robot = RobotParams() if o.robot is None else o.robot
     if not isinstance(controllers, dict):
@@ -250,60 +312,50 @@ def sweep(
     if steps < 1:
         raise ValueError(f"duration {duration} s is shorter than one sample ({robot.ts} s).")
     chosen = [dist.scenario(s) for s in scenarios]
-    template = dist.union_flags(chosen)
-    supersets = {s.name: resolve_scenario(dist.as_superset(s, template), "dynamic") for s in chosen}
     feasibility = {
         r: {v: check_feasibility(reference_variant(r, v, robot), robot) for v in variants}
         for r in references
     }
-    time_axis = np.arange(steps, dtype=np.float32) * np.float32(robot.ts)
-    config = metrics.MetricConfig(float(robot.ts), steps)
-    output = batch.Streaming(config, min(TRACE_ROBOTS, robots))
-    plan = _Plan(robots, duration, steps, seed, robot, supersets, output, time_axis)
-    # Scenarios that change the true plant statically (the stress cells' latency, lag and
-    # mass factors) cannot share a compiled rollout: one grid, and one program, per change.
-    grids: dict[tuple, list] = {}
-    for r in references:
-        for v in variants:
-            for s in chosen:
-                grids.setdefault(s.plant_change, []).append((r, v, s))
+    plan = make_plan(references, variants, chosen, robots, duration, seed, robot)
+    pairs = [(r, v) for r in references for v in variants]
     plans = {}
     for cname, controller in controllers.items():
-        for change, grid in grids.items():
-            cell_bytes = max(
-                batch.estimate(
-                    controller,
-                    reference_variant(rname, variants[0], robot),
-                    supersets[grid[0][2].name],
-                    robot,
-                    robots,
-                    steps,
-                    output,
-                )
-                for rname in references
+        cell_bytes = max(
+            batch.estimate(
+                controller, plan.members[r, variants[0]][1], sc, robot, robots, steps, plan.output
             )
-            check_memory(
-                cell_bytes, o.max_memory_gb, f"one sweep cell of {robots} robots for {steps} steps"
-            )
-            state_bytes = cell_bytes // CARRY_COPIES
-            plans[cname, change] = plan_batches(
-                len(grid), cell_bytes, o.max_memory_gb, state_bytes, jax.device_count()
-            )
-    cells: list[Cell] = []
+            for r in references
+            for sc in plan.scenarios.values()
+        )
+        check_memory(
+            cell_bytes, o.max_memory_gb, f"one sweep cell of {robots} robots for {steps} steps"
+        )
+        plans[cname] = _batches(pairs, chosen, cell_bytes, o.max_memory_gb)
+    done: dict[tuple, Cell] = {}
     total = sum(len(p) for p in plans.values())
-    done = 0
+    everything = len(controllers) * len(pairs) * len(chosen)
+    index = 0
     for cname, controller in controllers.items():
-        for change, grid in grids.items():
-            start = 0
-            for size in plans[cname, change]:
-                cells_batch = grid[start : start + size]
-                start += size
-                done += 1
-                if o.progress:
-                    o.progress(progress_line(done, total, cname, cells_batch, robots, steps))
-                cells.extend(_run_cells(controller, cname, cells_batch, plan))
-                if o.cells_done:
-                    o.cells_done(len(cells), len(controllers) * sum(map(len, grids.values())))
+        for cells_batch in plans[cname]:
+            index += 1
+            if o.progress:
+                o.progress(progress_line(index, total, cname, cells_batch, robots, steps))
+            for cell in _run_cells(controller, cname, cells_batch, plan):
+                done[cname, cell.reference, cell.variant, cell.scenario] = cell
+            if o.cells_done:
+                o.cells_done(len(done), everything)
+    # The cells in the order of every sweep so far: per controller, the scenarios that share
+    # the nominal plant first, then each change of the true plant, each over (reference,
+    # variant, scenario).
+    changes = list(dict.fromkeys(s.plant_change for s in chosen))
+    cells = [
+        done[cname, r, v, s.name]
+        for cname in controllers
+        for change in changes
+        for r, v in pairs
+        for s in chosen
+        if s.plant_change == change
+    ]
     result_config = {
         "controllers": list(controllers),
         "references": list(references),
@@ -314,70 +366,84 @@ def sweep(
         "seed": seed,
         "plant": "dynamic",
     }
-    return SweepResult(cells, feasibility, time_axis, result_config)
+    return SweepResult(cells, feasibility, plan.time_axis, result_config)
+
+
+def segment_specs(
+    controller: Controller, cells: list, plan: _Plan
+) -> tuple[list[list[tuple]], tuple[batch.BatchSpec, ...]]:
+    """The ``cells`` (reference, variant, scenario) of one compiled rollout as segments,
+    one per scenario, and their :class:`~jaxtrack.batch.BatchSpec` s: a segment's cells
+    are consecutive blocks of its robot axis, with the cells' own draws
+    (:func:`cell_draws`)."""
+    robots, robot = plan.robots, plan.robot
+    by_scenario: dict[str, list] = {}
+    for cell in cells:
+        by_scenario.setdefault(cell[2].name, []).append(cell)
+    specs = []
+    for name, group in by_scenario.items():
+        draws = [cell_draws(plan.seed, r, v, s.name, robots) for r, v, s in group]
+        specs.append(
+            batch.build_spec(
+                controller,
+                _stack([plan.members[r, v][1] for r, v, _ in group]),
+                batch.Request(
+                    duration=plan.duration,
+                    scenario=plan.scenarios[name],
+                    initial_offset=jnp.concatenate([d[0] for d in draws]),
+                    robots=len(group) * robots,
+                    robot=robot,
+                    robot_keys=jnp.concatenate([d[1] for d in draws]),
+                    axes=batch.Axes(reference="groups"),
+                    groups=len(group),
+                ),
+            )
+        )
+    return list(by_scenario.values()), tuple(specs)
 
 
 def _run_cells(controller: Controller, cname: str, cells: list, plan: _Plan) -> list[Cell]:
     """One compiled streaming rollout for the ``cells`` (reference, variant, scenario) of
-    one controller, split back into :class:`Cell` s."""
-    robots, robot = plan.robots, plan.robot
-    groups = len(cells)
-    names = tuple(dict.fromkeys(r for r, _, _ in cells))
-    curve = SwitchedCurve(tuple(REFERENCES[r]().curve for r in names))
-    members = {}
-    for rname, variant, _ in cells:
-        if (rname, variant) not in members:
-            own = reference_variant(rname, variant, robot)
-            members[rname, variant] = (own, as_member(own, names.index(rname), curve, names))
-    reference = _stack([members[r, v][1] for r, v, _ in cells])
-    per_robot = lambda tree: jax.tree_util.tree_map(  # noqa: E731
-        lambda x: jnp.repeat(x, robots, axis=0), tree
-    )
-    scenario = per_robot(_stack([plan.supersets[s.name] for _, _, s in cells]))
-    draws = [cell_draws(plan.seed, r, v, s.name, robots) for r, v, s in cells]
-    n = groups * robots
-    spec = batch.build_spec(
-        controller,
-        reference,
-        batch.Request(
-            duration=plan.duration,
-            scenario=scenario,
-            initial_offset=jnp.concatenate([d[0] for d in draws]),
-            robots=n,
-            robot=robot,
-            robot_keys=jnp.concatenate([d[1] for d in draws]),
-            axes=batch.Axes(reference="groups", scenario=True),
-            groups=groups,
-        ),
-    )
-    # Padded to a multiple of the device count; the runner leaves the padding out of the
-    # curves and traces, and the metrics below keep the first n robots only.
-    final, stream = batch.run_batch(spec, plan.output)
+    one controller (:func:`jaxtrack.batch.run_segments`: a segment per scenario, the
+    cells of a scenario as blocks of its robot axis), split back into :class:`Cell` s."""
+    segments, specs = segment_specs(controller, cells, plan)
+    # Each segment is padded to a multiple of the device count; the runner leaves the
+    # padding out of the curves and traces, and the metrics below keep the real robots.
+    results = batch.run_segments(specs, plan.output)
     # On several processes each holds its devices' robots: gather them to every process.
-    per_robot_metrics, diverged, curves, traces = gather(
-        (stream.metrics, final.diverged, stream.mean_curves, stream.traces)
+    gathered = gather(
+        [
+            (stream.metrics, final.diverged, stream.mean_curves, stream.traces)
+            for final, stream in results
+        ]
     )
-    per_robot_metrics, diverged = unpad_robots((per_robot_metrics, diverged), n)
     out = []
     time_axis = jnp.asarray(plan.time_axis)
-    for g, (rname, variant, sc) in enumerate(cells):
-        block = slice(g * robots, (g + 1) * robots)
-        own = {**{k: v[block] for k, v in per_robot_metrics.items()}, "diverged": diverged[block]}
-        summary = metrics.aggregate(own)
-        path = np.asarray(_reference_path(members[rname, variant][0], time_axis))
-        out.append(
-            Cell(
-                cname,
-                rname,
-                variant,
-                sc.name,
-                summary,
-                curves[g, :, 0],
-                curves[g, :, 1],
-                curves[g, :, 2],
-                traces[g],
-                path,
-                own,
+    robots = plan.robots
+    for group, spec, (per_robot_metrics, diverged, curves, traces) in zip(
+        segments, specs, gathered, strict=True
+    ):
+        per_robot_metrics, diverged = unpad_robots((per_robot_metrics, diverged), spec.robots)
+        for g, (rname, variant, sc) in enumerate(group):
+            block = slice(g * robots, (g + 1) * robots)
+            own = {
+                **{k: v[block] for k, v in per_robot_metrics.items()},
+                "diverged": diverged[block],
+            }
+            path = np.asarray(_reference_path(plan.members[rname, variant][0], time_axis))
+            out.append(
+                Cell(
+                    cname,
+                    rname,
+                    variant,
+                    sc.name,
+                    metrics.aggregate(own),
+                    curves[g, :, 0],
+                    curves[g, :, 1],
+                    curves[g, :, 2],
+                    traces[g],
+                    path,
+                    own,
+                )
             )
-        )
     return out

@@ -196,6 +196,57 @@ def test_sweep_does_not_depend_on_how_cells_are_batched_and_matches_per_cell_sim
         np.testing.assert_allclose(new[name]["mean"], old[name]["mean"], rtol=2e-6)
 
 
+def test_segmented_sweep_equals_per_cell_evaluate_metrics_in_every_scenario():
+    """Each scenario is a static segment of one scan with only its own components; the
+    stress cells' changed plants join the same program. Every cell equals the cell run
+    on its own by ``evaluate_metrics`` with the cell's key (same draws)."""
+    robots, duration = 3, 1.0
+    result = evaluation.sweep(
+        ["smc"],
+        references=["circle", "figure_eight"],
+        variants=["feasible"],
+        scenarios=list(jt.disturbances.ALL_SCENARIOS),
+        robots=robots,
+        duration=duration,
+    )
+    assert [(c.reference, c.scenario) for c in result.cells[:6]] == [
+        ("circle", "nominal"),
+        ("circle", "force"),
+        ("circle", "params"),
+        ("circle", "noise"),
+        ("circle", "combined"),
+        ("figure_eight", "nominal"),
+    ]
+    assert len(result.cells) == 2 * len(jt.disturbances.ALL_SCENARIOS)
+    for cell in result.cells:
+        alone = jt.evaluate_metrics(
+            jt.controllers.smc(),
+            evaluation.reference_variant(cell.reference, cell.variant, jt.RobotParams()),
+            duration=duration,
+            scenario=cell.scenario,
+            robots=robots,
+            key=evaluation.cell_key(0, cell.reference, cell.variant, cell.scenario),
+        )
+        assert_metrics_close(cell.per_robot, alone)
+    # the stress cells are not the nominal ones: the segments kept their own plants
+    by = {(c.reference, c.scenario): c.per_robot["rmse"] for c in result.cells}
+    for stress in jt.disturbances.STRESS_SCENARIOS:
+        assert not np.allclose(by["circle", stress], by["circle", "nominal"], rtol=1e-4)
+
+
+def test_segments_of_one_scan_need_the_same_number_of_steps():
+    specs = tuple(
+        batch.build_spec(
+            jt.controllers.smc(),
+            jt.references.circle(),
+            batch.Request(duration=duration, robots=2),
+        )
+        for duration in (0.1, 0.2)
+    )
+    with pytest.raises(ValueError, match="segments of one scan need the same number of steps"):
+        batch.run_segments(specs, batch.FINAL)
+
+
 DEVICE_SCRIPT = """
 import sys, numpy as np, jax, jaxtrack as jt
 from jaxtrack import evaluation
@@ -225,23 +276,25 @@ np.savez(sys.argv[1], **out)
 
 @pytest.mark.slow
 def test_rollout_and_sweep_results_do_not_depend_on_the_number_of_devices(tmp_path):
-    """7 robots recorded and streamed, and a sweep of 3 cells x 3 robots (9 in one
-    rollout), on 1, 2 and 4 forced CPU devices: neither 2 nor 4 divides 7 or 9, so the
-    robot axis is padded to 8 / 12 (docs/DESIGN.md, "Scale"). Every per-robot output
-    keeps exactly its robots, and no metric, mean, CI, curve or trace sees a padded one.
+    """7 robots recorded and streamed, and a sweep of 3 cells x 3 robots (each cell its
+    scenario's segment of one rollout), on 1, 2 and 4 forced CPU devices: neither 2 nor 4
+    divides 7 or 3, so the robot axes are padded to 8 and 4 (docs/DESIGN.md, "Scale").
+    Every per-robot output keeps exactly its robots, and no metric, mean, CI, curve or
+    trace sees a padded one.
 
-    2 and 4 devices agree bitwise. 1 and 2+ devices agree to float32 rounding only:
-    XLA's CPU compiler optimises a module partitioned over several devices differently
-    (algebraic simplification and where multiply-adds are contracted to FMA), so the plant
-    integration rounds differently by an ulp now and then (measured here: 4.7e-10 m in
-    the poses, 1.9e-7 relative in one per-robot metric, 2.3e-7 in the mean curves; with
-    ``--xla_cpu_max_isa=SSE4_2 --xla_disable_hlo_passes=algsimp`` 1 and 2 devices agree
-    bitwise). It is not the per-device batch shape (one device with a batch of 1, 2, 4 or
-    7 of the robots gives the same bits as with all 8) and not communication (the robots
-    need none, and with those flags even the mean curves, summed across devices, agree
-    bitwise). Tolerance: 1e-6 relative (poses also 1e-7 m absolute, for coordinates near
-    zero); the time metrics, multiples of Ts, could move by a sample if a threshold
-    crossing fell within that rounding, and do not for these draws."""
+    The device counts agree to float32 rounding only: XLA's CPU compiler optimises a
+    module partitioned over several devices differently (algebraic simplification and
+    where multiply-adds are contracted to FMA), so the plant integration rounds
+    differently by an ulp now and then (measured here: 7e-8 relative in the poses, up to
+    1.9e-7 in a per-robot metric; with ``--xla_cpu_max_isa=SSE4_2
+    --xla_disable_hlo_passes=algsimp`` 1 and 2 devices agreed bitwise on the rollouts).
+    The per-device part of a segment differs too (2 and 1 of its 4 robots on 2 and 4
+    devices), and the mean curves of a cell spread over several devices are sums of
+    per-device partial sums, added in another order (2.5e-7 relative). Tolerance: 1e-6
+    relative (poses and traces also 1e-7 m absolute, for coordinates near zero; a CI
+    half-width, a standard deviation of 3 nearly equal numbers, also 1e-6 of its mean);
+    the time metrics, multiples of Ts, could move by a sample if a threshold crossing
+    fell within that rounding, and do not for these draws."""
     cache = str(Path(__file__).resolve().parent.parent / ".jax_cache")
     results = {}
     for devices in (1, 2, 4):
@@ -258,17 +311,20 @@ def test_rollout_and_sweep_results_do_not_depend_on_the_number_of_devices(tmp_pa
     assert one["pose"].shape == (7, 100, 3) and one["evaluate/rmse"].shape == (7,)
     assert one["noise/rmse"].shape == (3,) and one["noise/curves"].shape == (3, 100)
     assert np.ptp(one["evaluate/rmse"]) > 1e-3  # the robots differ: not a vacuous check
-    for key in results[2]:
-        np.testing.assert_array_equal(results[2][key], results[4][key], err_msg=key)
-    assert results[2].keys() == one.keys()
-    for key, want in one.items():
-        got = results[2][key]
-        assert got.shape == want.shape, key
-        if want.dtype == bool:
-            np.testing.assert_array_equal(got, want, err_msg=key)
-        else:
+    for devices in (2, 4):
+        assert results[devices].keys() == one.keys()
+        for key, want in one.items():
+            got = results[devices][key]
+            assert got.shape == want.shape, key
+            if want.dtype == bool:
+                np.testing.assert_array_equal(got, want, err_msg=key)
+                continue
             atol = 1e-7 if key == "pose" or key.endswith("/traces") else 0
-            np.testing.assert_allclose(got, want, rtol=1e-6, atol=atol, err_msg=key)
+            if "/ci95/" in key:
+                atol = 1e-6 * abs(float(one[key.replace("/ci95/", "/mean/")]))
+            np.testing.assert_allclose(
+                got, want, rtol=1e-6, atol=atol, err_msg=f"{devices} devices: {key}"
+            )
 
 
 @pytest.mark.parametrize(

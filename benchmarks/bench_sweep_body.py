@@ -16,6 +16,11 @@ interleaved rounds:
 
     python benchmarks/bench_sweep_body.py                    # docs/PERFORMANCE.md's table
     python benchmarks/bench_sweep_body.py --devices 2 --rounds 3
+    python benchmarks/bench_sweep_body.py --per-scenario     # where the body's time goes
+
+``--per-scenario`` times, instead, each scenario's segment alone (its 2 cells), once with the
+sweep's streaming output and once with the final states only, against the bare rollout on as
+many robots: what each disturbance component and the streaming metrics cost.
 
 Each ``--devices`` count runs in its own process (the device count is fixed before JAX
 loads). The table gives the median and range over rounds of each program's cost per
@@ -43,6 +48,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--controllers", nargs="+", default=["smc", "lqr"])
+    parser.add_argument("--per-scenario", action="store_true")
     parser.add_argument("--worker", type=int, default=0, help=argparse.SUPPRESS)
     return parser.parse_args()
 
@@ -102,6 +108,23 @@ def worker(args: argparse.Namespace) -> None:
             "segmented": lambda specs=specs: batch.run_segments(specs, plan.output),
             "superset": lambda spec=superset: batch.run_batch(spec, plan.output),
         }
+        if args.per_scenario:
+            one = [(r, v, s) for s in chosen[:1] for r, v in pairs]
+            bare = batch.build_spec(
+                controller,
+                jt.references.feasible_variant(jt.references.circle(), robot),
+                batch.Request(duration=duration, robots=len(one) * args.robots, robot=robot),
+            )
+            programs = {"bare": lambda bare=bare: batch.run_batch(bare, batch.FINAL)}
+            for sc in chosen:
+                _, alone = evaluation.segment_specs(
+                    controller, [(r, v, sc) for r, v in pairs], plan
+                )
+                for out_name, out in (("streaming", plan.output), ("final", batch.FINAL)):
+                    programs[f"{sc.name} {out_name}"] = lambda alone=alone, out=out: (
+                        batch.run_segments(alone, out)
+                    )
+            n = len(one) * args.robots
         for run in programs.values():
             jax.block_until_ready(run())  # compile
         seconds: dict[str, list[float]] = {k: [] for k in programs}
@@ -114,36 +137,47 @@ def worker(args: argparse.Namespace) -> None:
     print(json.dumps(results))
 
 
+def ratio(times: list[float], bare: list[float]) -> str:
+    """Median [min, max] over rounds of ``times / bare``, round by round."""
+    ratios = [a / b for a, b in zip(times, bare, strict=True)]
+    return f"{statistics.median(ratios):.2f}x [{min(ratios):.2f}, {max(ratios):.2f}]"
+
+
 def main() -> None:
     args = parse_args()
     if args.worker:
         worker(args)
         return
+    cells = 2 if args.per_scenario else 10
     print(
-        f"10 cells x {args.robots} robots x {args.steps} steps, {args.rounds} interleaved "
+        f"{cells} cells x {args.robots} robots x {args.steps} steps, {args.rounds} interleaved "
         "rounds; cost per robot-step over the bare rollout's in the same round: median "
         "[min, max]\n"
     )
-    print("| controller | devices | bare (ns/robot-step) | segmented | superset |")
-    print("|---|---:|---:|---:|---:|")
+    if args.per_scenario:
+        print("| controller | devices | bare (ns/robot-step) | scenario | streaming | final |")
+        print("|---|---:|---:|---|---:|---:|")
+    else:
+        print("| controller | devices | bare (ns/robot-step) | segmented | superset |")
+        print("|---|---:|---:|---:|---:|")
     for devices in args.devices:
         command = [sys.executable, __file__, "--worker", str(devices)]
         command += ["--robots", str(args.robots), "--steps", str(args.steps)]
         command += ["--rounds", str(args.rounds), "--controllers", *args.controllers]
+        command += ["--per-scenario"] if args.per_scenario else []
         out = subprocess.run(command, capture_output=True, text=True)
         if out.returncode:
             sys.exit(f"error: the worker on {devices} devices failed:\n{out.stderr[-2000:]}")
         results = json.loads(out.stdout.strip().splitlines()[-1])
         for name, per in results.items():
-            bare = per["bare"]
-            cols = []
-            for key in ("segmented", "superset"):
-                ratios = [a / b for a, b in zip(per[key], bare, strict=True)]
-                cols.append(
-                    f"{statistics.median(ratios):.2f}x [{min(ratios):.2f}, {max(ratios):.2f}]"
-                )
-            ns = statistics.median(bare) * 1e9
-            print(f"| {name} | {devices} | {ns:.1f} | {cols[0]} | {cols[1]} |")
+            ns = statistics.median(per["bare"]) * 1e9
+            if args.per_scenario:
+                for sc in ("nominal", "force", "params", "noise", "combined"):
+                    cols = [ratio(per[f"{sc} {o}"], per["bare"]) for o in ("streaming", "final")]
+                    print(f"| {name} | {devices} | {ns:.1f} | {sc} | {cols[0]} | {cols[1]} |")
+            else:
+                cols = [ratio(per[key], per["bare"]) for key in ("segmented", "superset")]
+                print(f"| {name} | {devices} | {ns:.1f} | {cols[0]} | {cols[1]} |")
 
 
 if __name__ == "__main__":

@@ -348,10 +348,12 @@ def _robot_major(tree: Any) -> Any:
 
 @dataclass(frozen=True)
 class _Program:
-    """One segment of a scan: its initial carry, its body ``(carry, k) -> (carry, out)``
-    and ``finish(carry, outs)``, which turns the scan's result into the runner's output."""
+    """One segment of a scan: its initial carry, ``sample_at(k)`` (its robots' reference
+    samples at time ``t``), its body ``(carry, k, ref) -> (carry, out)`` and
+    ``finish(carry, outs)``, which turns the scan's result into the runner's output."""
 
     init: Any
+    sample_at: Callable
     body: Callable
     finish: Callable
 
@@ -386,7 +388,8 @@ def _program(spec: BatchSpec, output: Any) -> _Program:
     )
     ref_ax = 0 if axes.reference else None
 
-    def sample_at(t):
+    def sample_at(k):
+        t = k.astype(jnp.float32) * robot.ts
         if grouped:
             ref = jax.vmap(sample, in_axes=(0, None))(reference, t)
             return jax.tree_util.tree_map(per_robot, ref)
@@ -423,9 +426,8 @@ def _program(spec: BatchSpec, output: Any) -> _Program:
         obs_axes = Observation(0, 0, ref_ax, 0, 0, 0)
         observe_all = jax.vmap(output.observe, in_axes=(c_ax, s_ax, None, obs_axes))
 
-    def body(carry, k):
+    def body(carry, k, ref):
         states, acc = carry
-        ref = sample_at(k.astype(jnp.float32) * robot.ts)
         new, u, error, measured = step_all(controller, scenario, robot, states, ref)
         if isinstance(output, FinalState):
             return (new, acc), None
@@ -465,24 +467,46 @@ def _program(spec: BatchSpec, output: Any) -> _Program:
         return final, (None if out is None else _robot_major(out))
 
     acc0 = jax.vmap(lambda _: metrics_lib.init())(jnp.arange(n)) if streaming else None
-    return _Program((states, acc0), body, finish)
+    return _Program((states, acc0), sample_at, body, finish)
 
 
-@partial(jax.jit, static_argnames=("output",))
-def run_segments(specs: tuple[BatchSpec, ...], output: Any) -> tuple[tuple[RobotState, Any], ...]:
+@partial(jax.jit, static_argnames=("output", "same_reference"))
+def run_segments(
+    specs: tuple[BatchSpec, ...], output: Any, same_reference: bool = False
+) -> tuple[tuple[RobotState, Any], ...]:
     """Run several batches as static segments of ONE ``lax.scan`` over time (one compiled
     program): each segment ``specs[i]`` keeps its own controller, reference groups, scenario
     (its own static switches: a component it lacks costs nothing) and true plant (its own
     latency, lag and mass factors), and its own padded robot axis. Returns
     :func:`run_batch`'s output for every segment, in order. The segments share the time
-    axis only: every spec needs the same ``steps``."""
+    axis only: every spec needs the same ``steps``.
+
+    ``same_reference=True`` promises that every segment has the same reference (the same
+    groups and values, and so the same robots per segment): it is sampled once per step,
+    from the first segment, for all of them (the sweep's scenarios; the reference's
+    derivatives by forward-mode autodiff are most of what there is to trace)."""
     steps = {spec.steps for spec in specs}
     if len(steps) != 1:
         raise ValueError(f"segments of one scan need the same number of steps, got {steps}.")
+    if same_reference:
+        first = specs[0]
+        layout = lambda spec: (  # noqa: E731
+            spec.offsets.shape,
+            spec.groups,
+            spec.robots,
+            spec.axes.reference,
+            jax.tree_util.tree_structure(spec.reference),
+        )
+        if any(layout(spec) != layout(first) for spec in specs):
+            raise ValueError("segments that share a reference need the same robots and groups.")
     programs = [_program(spec, output) for spec in specs]
 
     def body(carry, k):
-        pairs = [p.body(c, k) for p, c in zip(programs, carry, strict=True)]
+        shared = programs[0].sample_at(k) if same_reference else None
+        pairs = [
+            p.body(c, k, p.sample_at(k) if shared is None else shared)
+            for p, c in zip(programs, carry, strict=True)
+        ]
         return tuple(c for c, _ in pairs), tuple(o for _, o in pairs)
 
     carry, outs = jax.lax.scan(

@@ -30,7 +30,7 @@ from flax import struct
 
 from jaxtrack import disturbances as dist
 from jaxtrack.controllers.base import Controller
-from jaxtrack.references import Reference, ReferenceSample, sample
+from jaxtrack.references import Reference, ReferenceSample, pose_at
 from jaxtrack.robot import (
     ActuatorState,
     PlantState,
@@ -70,8 +70,7 @@ class RobotState:
 def initial_pose(reference: Reference, offset: Array) -> Array:
     """The robot's start pose: the reference's start pose plus ``offset``
     ``(dx, dy, dtheta)`` in the world frame."""
-    start = sample(reference, jnp.float32(0.0)).pose
-    pose = start + offset
+    pose = pose_at(reference, jnp.float32(0.0)) + offset
     return pose.at[2].set(wrap_angle(pose[2]))
 
 

@@ -409,7 +409,7 @@ def _run_cells(controller: Controller, cname: str, cells: list, plan: _Plan) -> 
     segments, specs = segment_specs(controller, cells, plan)
     # Each segment is padded to a multiple of the device count; the runner leaves the
     # padding out of the curves and traces, and the metrics below keep the real robots.
-    results = batch.run_segments(specs, plan.output)
+    results = batch.run_segments(specs, plan.output, same_reference=True)
     # On several processes each holds its devices' robots: gather them to every process.
     gathered = gather(
         [

@@ -71,6 +71,19 @@ def test_figure_eight_derivatives_match_closed_form(k):
     _compare(R.figure_eight(time_scale=k), expected)
 
 
+def test_pose_at_is_the_pose_of_sample_bitwise():
+    """The start pose every rollout begins from (``closed_loop.initial_pose``) needs only
+    the position and heading: ``pose_at`` computes them as ``sample`` does."""
+    times = jnp.linspace(0.0, 40.0, 17)
+    for reference in (R.circle(), R.figure_eight(), R.rose(), R.feasible_variant(R.circle())):
+        pose = jax.jit(jax.vmap(R.pose_at, in_axes=(None, 0)))(reference, times)
+        full = jax.jit(jax.vmap(lambda r, t: R.sample(r, t).pose, in_axes=(None, 0)))(
+            reference, times
+        )
+        np.testing.assert_array_equal(pose, full, err_msg=reference.name)
+        assert np.ptp(np.asarray(pose[:, 2])) > 0.1  # the heading moves: not a vacuous check
+
+
 def test_custom_reference_equals_the_builtin_it_reimplements():
     mine = R.custom(lambda t: (2 * jnp.sin(0.2 * t), jnp.sin(0.4 * t)), time_scale=0.5)
     builtin = R.figure_eight(time_scale=0.5)

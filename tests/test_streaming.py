@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import chex
 import jax
 import numpy as np
 import pytest
@@ -232,6 +233,38 @@ def test_segmented_sweep_equals_per_cell_evaluate_metrics_in_every_scenario():
     by = {(c.reference, c.scenario): c.per_robot["rmse"] for c in result.cells}
     for stress in jt.disturbances.STRESS_SCENARIOS:
         assert not np.allclose(by["circle", stress], by["circle", "nominal"], rtol=1e-4)
+
+
+def test_segments_that_share_a_reference_equal_segments_that_sample_their_own():
+    """``same_reference=True`` samples the first segment's reference for all: the same
+    numbers as each segment sampling its own, bitwise; segments of another layout are
+    refused."""
+    reference = evaluation._stack(
+        [jt.references.circle(), jt.references.circle().with_time_scale(0.5)]
+    )
+
+    def spec(scenario, robots=4):
+        return batch.build_spec(
+            jt.controllers.lqr(),
+            reference,
+            batch.Request(
+                duration=0.5,
+                scenario=scenario,
+                robots=robots,
+                key=7,
+                axes=batch.Axes(reference="groups"),
+                groups=2,
+            ),
+        )
+
+    specs = (spec("nominal"), spec("noise"), spec("lag"))
+    output = batch.Streaming(metrics.MetricConfig(0.01, 50), trace=2)
+    shared = batch.run_segments(specs, output, same_reference=True)
+    own = batch.run_segments(specs, output)
+    chex.assert_trees_all_equal(shared, own)
+    assert not np.allclose(shared[0][1].metrics["rmse"], shared[1][1].metrics["rmse"])
+    with pytest.raises(ValueError, match="share a reference need the same robots and groups"):
+        batch.run_segments((spec("nominal"), spec("noise", robots=6)), output, same_reference=True)
 
 
 def test_segments_of_one_scan_need_the_same_number_of_steps():

@@ -8,7 +8,8 @@ rates, the time scale ``k``) are arrays, so a batch of references of one family 
 One module per job; every public name is re-exported here, so
 ``from jaxtrack.references import X`` works for all of them:
 
-* :mod:`.sampling`: :class:`Reference`, :class:`ReferenceSample` and :func:`sample`;
+* :mod:`.sampling`: :class:`Reference`, :class:`ReferenceSample`, :func:`sample`,
+  :func:`pose_at`;
 * :mod:`.curves`: :func:`circle` (eq. 41), :func:`figure_eight` (eq. 42), :func:`line`,
   :func:`lemniscate`, :func:`random_smooth`, :func:`rose` (never used in training or
   tuning), :func:`custom` for any jittable ``t -> (x, y)``, and :data:`REFERENCES`, the one
@@ -57,7 +58,7 @@ from jaxtrack.references.feasibility import (
     check_feasibility,
     feasible_variant,
 )
-from jaxtrack.references.sampling import Array, Curve, Reference, ReferenceSample, sample
+from jaxtrack.references.sampling import Array, Curve, Reference, ReferenceSample, pose_at, sample
 
 __all__ = [
     "REFERENCES",
@@ -94,6 +95,7 @@ __all__ = [
     "max_time_scale",
     "random_smooth",
     "rose",
+    "pose_at",
     "sample",
     "training_reference",
 ]

@@ -76,6 +76,15 @@ def _derivative(f: Callable[[Array], Array]) -> Callable[[Array], Array]:
     return lambda t: jax.jvp(f, (t,), (jnp.ones_like(t),))[1]
 
 
+def pose_at(reference: Reference, t: Array) -> Array:
+    """``(x_d, y_d, theta_d)`` at time ``t``, as :func:`sample` computes them, without the
+    speeds and rates (a fraction of what :func:`sample` has to trace)."""
+    t = jnp.asarray(t, jnp.float32)
+    xy = reference.position(t)
+    velocity = _derivative(reference.position)(t)
+    return jnp.stack([xy[0], xy[1], jnp.arctan2(velocity[1], velocity[0])])
+
+
 def sample(reference: Reference, t: Array) -> ReferenceSample:
     """Evaluate the reference and its derivatives at time ``t`` (a scalar)."""
     t = jnp.asarray(t, jnp.float32)

@@ -4,7 +4,7 @@ same command filled), each in a fresh process, in interleaved rounds; ``--baseli
 the same command run from another checkout (e.g. a ``git worktree`` of an older commit), with
 whatever cache setting that checkout has, as the first row of each round; ``--modes`` picks
 which of off, cold and warm run. Every run's standard output (the tables) is compared with the
-first row's, line by line, leaving out the wall-time line.
+first row's (a line diff, leaving out the wall-time line).
 
     python benchmarks/bench_compile_cache.py --rounds 3 -- \
         --controllers smc lqr --variants feasible --robots 1024 --duration 60
@@ -16,6 +16,7 @@ over the rounds, and each row's ratio to the first row of the same round) and th
 from __future__ import annotations
 
 import argparse
+import difflib
 import os
 import platform
 import shlex
@@ -95,14 +96,15 @@ def main() -> None:
     print()
     first = printed[rows[0]]
     for row in rows[1:]:
-        moved = [i for i, (a, b) in enumerate(zip(first, printed[row], strict=False)) if a != b]
-        if len(first) != len(printed[row]):
-            moved.append(min(len(first), len(printed[row])))
-        verdict = "the same lines as" if not moved else f"{len(moved)} lines differ from"
+        diff = [
+            line
+            for line in difflib.unified_diff(first, printed[row], rows[0], row, n=0, lineterm="")
+            if line[:1] in "+-" and line[:3] not in ("+++", "---")
+        ]
+        verdict = "the same lines as" if not diff else f"{len(diff)} lines added or removed against"
         print(f"{row}: {verdict} {rows[0]} (every printed line but the wall time)")
-        for i in moved[:10]:
-            print(f"    {rows[0]}: {first[i] if i < len(first) else ''}")
-            print(f"    {row}: {printed[row][i] if i < len(printed[row]) else ''}")
+        for line in diff[:20]:
+            print(f"    {line}")
     print()
     print("Command: `python benchmarks/bench_compile_cache.py " + shlex.join(sys.argv[1:]) + "`")
 

@@ -8,8 +8,8 @@ interleaved rounds:
 * ``bare``: the rollout of ``benchmarks/bench_rollout.py`` (one reference, nominal
   scenario, final states only) on the same number of robots;
 * ``segmented``: the sweep as it runs (``evaluation.segment_specs`` and
-  ``batch.run_segments``: one segment per scenario with its own switches, streaming
-  metrics, mean curves and traces);
+  ``batch.run_segments(..., same_reference=True)``: one segment per scenario with its own
+  switches, the reference sampled once for all, streaming metrics, mean curves and traces);
 * ``superset``: the sweep as it ran before the segments: the same cells as one segment
   whose scenario switches on every component, those a cell lacks at zero magnitude
   (``disturbances.as_superset``).
@@ -103,9 +103,12 @@ def worker(args: argparse.Namespace) -> None:
             jt.references.feasible_variant(jt.references.circle(), robot),
             batch.Request(duration=duration, robots=n, robot=robot),
         )
+        timed = n
         programs = {
             "bare": lambda bare=bare: batch.run_batch(bare, batch.FINAL),
-            "segmented": lambda specs=specs: batch.run_segments(specs, plan.output),
+            "segmented": lambda specs=specs: batch.run_segments(
+                specs, plan.output, same_reference=True
+            ),
             "superset": lambda spec=superset: batch.run_batch(spec, plan.output),
         }
         if args.per_scenario:
@@ -122,9 +125,9 @@ def worker(args: argparse.Namespace) -> None:
                 )
                 for out_name, out in (("streaming", plan.output), ("final", batch.FINAL)):
                     programs[f"{sc.name} {out_name}"] = lambda alone=alone, out=out: (
-                        batch.run_segments(alone, out)
+                        batch.run_segments(alone, out, same_reference=True)
                     )
-            n = len(one) * args.robots
+            timed = len(one) * args.robots
         for run in programs.values():
             jax.block_until_ready(run())  # compile
         seconds: dict[str, list[float]] = {k: [] for k in programs}
@@ -133,7 +136,7 @@ def worker(args: argparse.Namespace) -> None:
                 start = time.perf_counter()
                 jax.block_until_ready(run())
                 seconds[key].append(time.perf_counter() - start)
-        results[name] = {k: [s / (n * args.steps) for s in v] for k, v in seconds.items()}
+        results[name] = {k: [s / (timed * args.steps) for s in v] for k, v in seconds.items()}
     print(json.dumps(results))
 
 

@@ -16,7 +16,8 @@ The output is one of :data:`FINAL` (the final states), :data:`RECORD` (also ever
 :class:`~jaxtrack.records.Step` as ``(robots, steps, ...)``), :class:`Streaming` (also a
 :class:`~jaxtrack.records.Stream`: metrics accumulated in the scan carry, per-group mean
 curves, traced robots) or :class:`Traces` (the record plus what an observe hook takes from
-each sample, for ``jaxtrack.inspection``).
+each sample, for ``jaxtrack.inspection``), defined in ``jaxtrack.batch_outputs`` and
+importable from here.
 """
 
 from __future__ import annotations
@@ -32,6 +33,16 @@ from flax import struct
 
 from jaxtrack import disturbances as dist
 from jaxtrack import metrics as metrics_lib
+from jaxtrack.batch_outputs import (  # noqa: F401  (the outputs, importable from here)
+    FINAL,
+    RECORD,
+    SCAN_UNROLL,
+    FinalState,
+    Observation,
+    Record,
+    Streaming,
+    Traces,
+)
 from jaxtrack.checks import positive_int, positive_seconds
 from jaxtrack.closed_loop import RobotState, advance, init_robot, random_offsets, resolve_scenario
 from jaxtrack.controllers.base import Controller
@@ -40,7 +51,6 @@ from jaxtrack.references import Reference, ReferenceSample, sample
 from jaxtrack.robot import RobotParams, validate_robot
 from jaxtrack.seeds import is_int_seed, seed_key
 from jaxtrack.sharding import (
-    RECORD_BYTES_PER_ROBOT_STEP,
     check_memory,
     memory_estimate,
     shard_robots,
@@ -49,9 +59,6 @@ from jaxtrack.sharding import (
 )
 
 Array = jax.Array
-
-#: Time steps per iteration of the scan's loop (``lax.scan(unroll=...)``).
-SCAN_UNROLL = 2
 
 
 @dataclass(frozen=True)
@@ -100,80 +107,6 @@ class BatchSpec:
     axes: Axes = struct.field(pytree_node=False)
     groups: int = struct.field(pytree_node=False)
     robots: int = struct.field(pytree_node=False)
-
-
-@struct.dataclass
-class Observation:
-    """One robot at one sample, for a :class:`Traces` hook: the state before and after
-    the step, the reference sample, the applied command, the true error before the step
-    and the measured pose the controller saw."""
-
-    before: RobotState
-    after: RobotState
-    reference: ReferenceSample
-    command: Array
-    error: Array
-    measured: Array
-
-
-@dataclass(frozen=True)
-class FinalState:
-    """Output: the final per-robot states only."""
-
-    verb = "simulating"
-    unroll = SCAN_UNROLL
-
-    def step_bytes(self, robots: int, groups: int) -> int:
-        del robots, groups
-        return 0
-
-
-@dataclass(frozen=True)
-class Record:
-    """Output: the final states and every step, a :class:`Step` ``(robots, steps, ...)``."""
-
-    verb = "recording"
-    unroll = SCAN_UNROLL
-
-    def step_bytes(self, robots: int, groups: int) -> int:
-        del groups
-        return RECORD_BYTES_PER_ROBOT_STEP * robots
-
-
-@dataclass(frozen=True)
-class Streaming:
-    """Output: the final states and a :class:`Stream`: the metrics of ``config``
-    accumulated in the scan carry, the mean curves per group and ``trace`` traced robots
-    per group."""
-
-    config: metrics_lib.MetricConfig
-    trace: int = 0
-    verb = "evaluating"
-    unroll = SCAN_UNROLL
-
-    def step_bytes(self, robots: int, groups: int) -> int:
-        del robots
-        return 4 * (3 + 2 * self.trace) * groups * 2
-
-
-@dataclass(frozen=True)
-class Traces:
-    """Output: the final states, the record and, per robot and sample, what
-    ``observe(controller, scenario, robot, observation)`` returns (one robot's
-    :class:`Observation`; a pytree of arrays), both ``(robots, steps, ...)``. The scan is
-    not unrolled (as ``inspection.trace`` always ran)."""
-
-    observe: Callable
-    verb = "tracing"
-    unroll = 1
-
-    def step_bytes(self, robots: int, groups: int) -> int:
-        del groups
-        return RECORD_BYTES_PER_ROBOT_STEP * robots
-
-
-FINAL = FinalState()
-RECORD = Record()
 
 
 def as_key(key: Any) -> Array:

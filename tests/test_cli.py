@@ -229,9 +229,9 @@ class Terminal(io.StringIO):
 @pytest.mark.slow
 def test_stress_cells_and_the_unseen_reference_are_accepted(capsys, monkeypatch):
     """docs/EVALUATION.md, "Stress cells": the stress scenarios and the rose reference run
-    in the same Table 6 as the paper's scenarios. On a terminal, a bar counts the cells
-    (three compiled rollouts here: the stress cells change the plant) under the lines that
-    name each rollout."""
+    in the same Table 6 as the paper's scenarios, as segments of the controller's one
+    compiled rollout (each with its own true plant). On a terminal, a bar counts the cells
+    under the line that names the rollout."""
     terminal = Terminal()
     monkeypatch.setattr(sys, "stderr", terminal)
     argv = ["--controllers", "kanayama", "--references", "rose", "--variants", "feasible"]
@@ -242,7 +242,7 @@ def test_stress_cells_and_the_unseen_reference_are_accepted(capsys, monkeypatch)
     for scenario in ("nominal", "latency-5", "heavy"):
         assert f"| {scenario} |" in table
     shown = terminal.getvalue()
-    assert "[1/3] kanayama: rose feasible: nominal (1 cells" in shown
+    assert "[1/1] kanayama: rose feasible: nominal, latency-5, heavy (3 cells" in shown
     assert " 0/3 " in shown and " 3/3 " in shown and "cell" in shown
 
 

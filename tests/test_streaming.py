@@ -197,6 +197,7 @@ def test_sweep_does_not_depend_on_how_cells_are_batched_and_matches_per_cell_sim
         np.testing.assert_allclose(new[name]["mean"], old[name]["mean"], rtol=2e-6)
 
 
+@pytest.mark.slow
 def test_segmented_sweep_equals_per_cell_evaluate_metrics_in_every_scenario():
     """Each scenario is a static segment of one scan with only its own components; the
     stress cells' changed plants join the same program. Every cell equals the cell run
@@ -235,6 +236,7 @@ def test_segmented_sweep_equals_per_cell_evaluate_metrics_in_every_scenario():
         assert not np.allclose(by["circle", stress], by["circle", "nominal"], rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_segments_that_share_a_reference_equal_segments_that_sample_their_own():
     """``same_reference=True`` samples the first segment's reference for all: the same
     numbers as each segment sampling its own, bitwise; segments of another layout are

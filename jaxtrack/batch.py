@@ -282,7 +282,7 @@ def _robot_major(tree: Any) -> Any:
 @dataclass(frozen=True)
 class _Program:
     """One segment of a scan: its initial carry, ``sample_at(k)`` (its robots' reference
-    samples at time ``t``), its body ``(carry, k, ref) -> (carry, out)`` and
+    samples at step ``k``), its body ``(carry, k, ref) -> (carry, out)`` and
     ``finish(carry, outs)``, which turns the scan's result into the runner's output."""
 
     init: Any

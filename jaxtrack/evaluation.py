@@ -203,8 +203,9 @@ class SweepOptions:
 @dataclass(frozen=True)
 class _Plan:
     """What every compiled rollout of one sweep shares: the scenarios with their own
-    switches, and every (reference, variant) as a member of one :class:`SwitchedCurve`
-    over all the sweep's references (so batches of the same shape share one program)."""
+    switches, every (reference, variant) as itself and as a member of one
+    :class:`SwitchedCurve` over all the sweep's references (so batches of the same shape
+    share one program), and its path ``(steps, 2)`` for the cells' figures."""
 
     robots: int
     duration: float
@@ -215,6 +216,7 @@ class _Plan:
     members: dict
     output: batch.Streaming
     time_axis: np.ndarray
+    paths: dict
 
 
 def make_plan(
@@ -236,6 +238,7 @@ def make_plan(
             exact = reference_variant(r, v, robot)
             members[r, v] = (exact, as_member(exact, names.index(r), curve, names))
     config = metrics.MetricConfig(float(robot.ts), steps)
+    time_axis = np.arange(steps, dtype=np.float32) * np.float32(robot.ts)
     return _Plan(
         robots,
         duration,
@@ -245,7 +248,11 @@ def make_plan(
         {s.name: resolve_scenario(s, "dynamic") for s in scenarios},
         members,
         batch.Streaming(config, min(TRACE_ROBOTS, robots)),
-        np.arange(steps, dtype=np.float32) * np.float32(robot.ts),
+        time_axis,
+        {
+            pair: np.asarray(_reference_path(exact, jnp.asarray(time_axis)))
+            for pair, (exact, _) in members.items()
+        },
     )
 
 
@@ -312,11 +319,11 @@ def sweep(
     if steps < 1:
         raise ValueError(f"duration {duration} s is shorter than one sample ({robot.ts} s).")
     chosen = [dist.scenario(s) for s in scenarios]
+    plan = make_plan(references, variants, chosen, robots, duration, seed, robot)
     feasibility = {
-        r: {v: check_feasibility(reference_variant(r, v, robot), robot) for v in variants}
+        r: {v: check_feasibility(plan.members[r, v][0], robot) for v in variants}
         for r in references
     }
-    plan = make_plan(references, variants, chosen, robots, duration, seed, robot)
     pairs = [(r, v) for r in references for v in variants]
     plans = {}
     for cname, controller in controllers.items():
@@ -418,7 +425,6 @@ def _run_cells(controller: Controller, cname: str, cells: list, plan: _Plan) -> 
         ]
     )
     out = []
-    time_axis = jnp.asarray(plan.time_axis)
     robots = plan.robots
     for group, spec, (per_robot_metrics, diverged, curves, traces) in zip(
         segments, specs, gathered, strict=True
@@ -430,7 +436,6 @@ def _run_cells(controller: Controller, cname: str, cells: list, plan: _Plan) -> 
                 **{k: v[block] for k, v in per_robot_metrics.items()},
                 "diverged": diverged[block],
             }
-            path = np.asarray(_reference_path(plan.members[rname, variant][0], time_axis))
             out.append(
                 Cell(
                     cname,
@@ -442,7 +447,7 @@ def _run_cells(controller: Controller, cname: str, cells: list, plan: _Plan) -> 
                     curves[g, :, 1],
                     curves[g, :, 2],
                     traces[g],
-                    path,
+                    plan.paths[rname, variant],
                     own,
                 )
             )

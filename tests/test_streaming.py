@@ -172,13 +172,23 @@ def test_sweep_does_not_depend_on_how_cells_are_batched_and_matches_per_cell_sim
     assert evaluation.plan_batches(20, 1, None, 2 * evaluation.BATCH_STATE_BYTES // 5, 2) == [4] * 5
     assert evaluation.plan_batches(15, 1, None, state, devices=2) == [5] * 3  # no even divisor
     assert evaluation.plan_batches(20, 1, None, evaluation.BATCH_STATE_BYTES, 2) == [2] * 10
+    # 2.5 cells: one pair with its 3 scenarios does not fit, so single cells; 3.5 cells:
+    # one (reference, variant) pair with every scenario per call, 4 calls of one shape.
+    lines = []
     apart = _cells(evaluation.sweep(controllers, max_memory_gb=2.5 * per_cell / 2**30, **SWEEP))
-    assert together.keys() == apart.keys() and len(together) == 12
-    for key, (summary, curve) in together.items():
-        np.testing.assert_allclose(curve, apart[key][1], rtol=2e-6, atol=1e-8)
-        for name in metrics.METRICS:
-            a, b = summary[name]["mean"], apart[key][0][name]["mean"]
-            np.testing.assert_allclose(a, b, rtol=2e-6, err_msg=f"{key} {name}")
+    by_pair = _cells(
+        evaluation.sweep(
+            controllers, max_memory_gb=3.5 * per_cell / 2**30, progress=lines.append, **SWEEP
+        )
+    )
+    assert len(lines) == 4 and all("(3 cells x" in line for line in lines)
+    for split in (apart, by_pair):
+        assert together.keys() == split.keys() and len(together) == 12
+        for key, (summary, curve) in together.items():
+            np.testing.assert_allclose(curve, split[key][1], rtol=2e-6, atol=1e-8)
+            for name in metrics.METRICS:
+                a, b = summary[name]["mean"], split[key][0][name]["mean"]
+                np.testing.assert_allclose(a, b, rtol=2e-6, err_msg=f"{key} {name}")
     # One cell the old way: simulate with the cell's key, record, summarize.
     template = jt.disturbances.union_flags(
         [jt.disturbances.scenario(s) for s in SWEEP["scenarios"]]

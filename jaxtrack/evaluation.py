@@ -14,6 +14,7 @@ and the seed only.
 
 from __future__ import annotations
 
+import functools
 import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -203,9 +204,11 @@ class SweepOptions:
 @dataclass(frozen=True)
 class _Plan:
     """What every compiled rollout of one sweep shares: the scenarios with their own
-    switches, every (reference, variant) as itself and as a member of one
+    switches, and every (reference, variant) as itself and as a member of one
     :class:`SwitchedCurve` over all the sweep's references (so batches of the same shape
-    share one program), and its path ``(steps, 2)`` for the cells' figures."""
+    share one program). The time axis and each pair's path ``(steps, 2)`` for the cells'
+    figures are computed on first use, so a request the memory check refuses allocates
+    neither."""
 
     robots: int
     duration: float
@@ -215,8 +218,20 @@ class _Plan:
     scenarios: dict
     members: dict
     output: batch.Streaming
-    time_axis: np.ndarray
-    paths: dict
+
+    @functools.cached_property
+    def time_axis(self) -> np.ndarray:
+        """The sample times ``(steps,)`` in seconds."""
+        return np.arange(self.steps, dtype=np.float32) * np.float32(self.robot.ts)
+
+    @functools.cached_property
+    def paths(self) -> dict:
+        """Each (reference, variant) pair's path ``(steps, 2)`` in metres."""
+        times = jnp.asarray(self.time_axis)
+        return {
+            pair: np.asarray(_reference_path(exact, times))
+            for pair, (exact, _) in self.members.items()
+        }
 
 
 def make_plan(
@@ -238,7 +253,6 @@ def make_plan(
             exact = reference_variant(r, v, robot)
             members[r, v] = (exact, as_member(exact, names.index(r), curve, names))
     config = metrics.MetricConfig(float(robot.ts), steps)
-    time_axis = np.arange(steps, dtype=np.float32) * np.float32(robot.ts)
     return _Plan(
         robots,
         duration,
@@ -248,11 +262,6 @@ def make_plan(
         {s.name: resolve_scenario(s, "dynamic") for s in scenarios},
         members,
         batch.Streaming(config, min(TRACE_ROBOTS, robots)),
-        time_axis,
-        {
-            pair: np.asarray(_reference_path(exact, jnp.asarray(time_axis)))
-            for pair, (exact, _) in members.items()
-        },
     )
 
 

@@ -91,7 +91,8 @@ class EvaluateConfig:
     (into <report>_figures/; docs/EVALUATION.md, "The results report")."""
     floor_robots: int = 16
     """With --report: robots per cell (the first ones) whose certified RMSE floor is
-    computed; 0 leaves the floor out (it costs about 3-5 s per robot of a 60 s cell)."""
+    computed; 0 leaves the floor out (it costs about 0.1 s per robot of a 60 s feasible cell,
+    0.5 s on the paper variants; docs/BOUNDS.md)."""
     overwrite: bool = False
     """Allow replacing existing output files."""
     distributed: Annotated[distributed.DistributedConfig, tyro.conf.OmitArgPrefixes] = (

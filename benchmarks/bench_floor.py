@@ -7,6 +7,13 @@ baseline's mean RMSE on the same robots, how many robots beat the floor (must be
 the wall times. docs/BOUNDS.md quotes its output:
 
     python benchmarks/bench_floor.py --robots 1024 --duration 60
+    python benchmarks/bench_floor.py --robots 0 --compare-robots 32 --rounds 3
+
+``--compare-robots N`` also times the solver as it runs by default (the barrier method on
+the first ``floor.FIRST_HORIZON_S`` seconds, all robots at once) against the same solver
+on the whole horizon, on the first N robots, interleaved over ``--rounds`` rounds (the
+first call of each compiles and is not counted): seconds per robot, median [range], the
+ratio per round, and how far apart the two floors are.
 """
 
 from __future__ import annotations
@@ -28,11 +35,13 @@ BASELINES = ("kanayama", "smc", "lqr")
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--robots", type=int, default=1024)
+    parser.add_argument("--robots", type=int, default=1024, help="0: only --compare-robots")
     parser.add_argument("--duration", type=float, default=60.0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--references", nargs="*", default=["circle", "figure_eight"])
     parser.add_argument("--oracle", action="store_true", help="also run the oracle plan")
+    parser.add_argument("--compare-robots", type=int, default=0)
+    parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args()
     robot = RobotParams()
     steps = int(round(args.duration / robot.ts))
@@ -56,8 +65,12 @@ def main() -> None:
         reference = reference_variant(name, "feasible", robot)
         key = cell_key(args.seed, name, "feasible", "nominal")
         k_offset, _ = jax.random.split(key)  # as simulate splits it
-        offsets = random_offsets(k_offset, args.robots)
+        offsets = random_offsets(k_offset, max(args.robots, args.compare_robots))
         starts = np.asarray(jax.vmap(lambda o, r=reference: initial_pose(r, o)[:2])(offsets))
+        if args.compare_robots:
+            compare(name, reference, starts[: args.compare_robots], robot, args)
+        if not args.robots:
+            continue
         start = time.perf_counter()
         result = floor.certified_floor(reference, starts, robot, args.duration, "nominal")
         floor_time = time.perf_counter() - start
@@ -92,6 +105,35 @@ def main() -> None:
                 f"the best baseline on {100 * at_or_below:.1f} %, "
                 f"{time.perf_counter() - start:.1f} s"
             )
+
+
+def compare(name: str, reference, starts: np.ndarray, robot: RobotParams, args) -> None:
+    """The default solver against the whole-horizon one, interleaved (see the docstring)."""
+    solvers = {"short first horizon": floor.FIRST_HORIZON_S, "whole horizon": args.duration}
+    times: dict[str, list[float]] = {label: [] for label in solvers}
+    results = {}
+    for round_ in range(args.rounds + 1):
+        for label, horizon in solvers.items():
+            start = time.perf_counter()
+            results[label] = floor.certified_floor(
+                reference, starts, robot, args.duration, "nominal", first_horizon=horizon
+            )
+            if round_:  # round 0 compiles
+                times[label].append((time.perf_counter() - start) / len(starts))
+    short, whole = (np.asarray(results[label].rmse_floor) for label in solvers)
+    ratio = np.asarray(times["short first horizon"]) / np.asarray(times["whole horizon"])
+    print(f"{name}, {len(starts)} robots x {args.duration:g} s, {args.rounds} rounds:")
+    for label, seconds in times.items():
+        print(
+            f"  {label}: {np.median(seconds):.3f} s per robot "
+            f"[{min(seconds):.3f}, {max(seconds):.3f}], gap max "
+            f"{100 * float(results[label].gap_rel.max()):.4f} %"
+        )
+    print(
+        f"  short / whole per round: {np.median(ratio):.3f} [{ratio.min():.3f}, "
+        f"{ratio.max():.3f}]; floors differ by at most "
+        f"{float(np.max(np.abs(short / whole - 1))):.1e} relative"
+    )
 
 
 if __name__ == "__main__":

@@ -15,18 +15,16 @@ by any time; turning only shortens the displacement, and reversing is checked by
 property test on random commands, not proved (docs/BOUNDS.md).
 
 The problem ``min f(d) = sum_k |p_k - r_k|^2`` subject to ``sum_{j<k} |d_j| <= C_k`` is
-convex; it is solved per robot by a log-barrier Newton method whose Newton systems are
-block-tridiagonal (variables: positions and cumulative distance per sample), and
-certified by the Frank-Wolfe duality gap ``g = <grad f, d> + sum_k dC_k max_{i>=k}
-|grad_i f|``, which bounds ``f(d) - f*`` from any ``d``. The floor
-``sqrt(max(f(d) - g, 0)/N)`` is therefore a lower bound whatever the solver's accuracy;
-``gap_rel = g/f(d)`` says how close it is to the relaxation's optimum.
+convex; :mod:`jaxtrack.floor_solver` solves it for all robots of a cell at once and
+certifies it by the Frank-Wolfe duality gap ``g``, which bounds ``f(d) - f*`` from any
+feasible ``d``. The floor ``sqrt(max(f(d) - g, 0)/N)`` is therefore a lower bound
+whatever the solver's accuracy; ``gap_rel = g/f(d)`` says how close it is to the
+relaxation's optimum.
 """
 
 from __future__ import annotations
 
 import math
-from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +32,7 @@ import numpy as np
 from flax import struct
 
 from jaxtrack import disturbances as dist
+from jaxtrack import floor_solver
 from jaxtrack.checks import positive_int, positive_seconds
 from jaxtrack.references import Reference
 from jaxtrack.robot import (
@@ -51,9 +50,14 @@ Array = jax.Array
 #: Mass scales on which the ``params`` budget is maximised (the whole U[0.8, 1.2] range
 #: in steps of 0.05; docs/BOUNDS.md, "Scenarios").
 MASS_GRID_POINTS = 9
-#: Newton iterations of the barrier method (enough for a gap below 1 % on the
-#: evaluation cells; docs/BOUNDS.md, "Numbers").
+#: Newton iterations of the barrier method per horizon (enough for a gap below 1 % on
+#: the evaluation cells; docs/BOUNDS.md, "Numbers").
 ITERATIONS = 120
+#: The barrier method first runs on this many seconds of the horizon, the rest followed
+#: by pursuit (:mod:`jaxtrack.floor_solver`); robots whose relative gap is above
+#: :data:`GAP_TOLERANCE` run again on the whole horizon.
+FIRST_HORIZON_S = 10.0
+GAP_TOLERANCE = 1e-3
 
 
 @struct.dataclass
@@ -204,183 +208,6 @@ def torque_demand(robot: RobotParams, steps: int, scenario: str | dist.Scenario)
     return peak
 
 
-# --------------------------------------------------------------------------------------
-# The convex problem and its certificate
-# --------------------------------------------------------------------------------------
-
-
-def positions(p0: Array, d: Array) -> Array:
-    """``p_k = p_0 + sum_{j<k} d_j`` for ``k = 0..N-1`` (``d`` has ``N-1`` rows)."""
-    return p0 + jnp.concatenate([jnp.zeros((1, 2), d.dtype), jnp.cumsum(d, 0)])
-
-
-def objective(p0: Array, d: Array, r: Array) -> Array:
-    """``f(d) = sum_k |p_k - r_k|^2``."""
-    return jnp.sum((positions(p0, d) - r) ** 2)
-
-
-def objective_grad(p0: Array, d: Array, r: Array) -> Array:
-    """``df/dd_j = 2 sum_{k>j} (p_k - r_k)``."""
-    e = positions(p0, d) - r
-    return 2 * jnp.cumsum(e[::-1], 0)[::-1][1:]
-
-
-def duality_gap(p0: Array, d: Array, r: Array, budget: Array) -> Array:
-    """Frank-Wolfe gap ``max_{s in K} <grad f(d), d - s> >= f(d) - f*`` over
-    ``K = {s : sum_{j<k} |s_j| <= C_k}``. The linear minimum over ``K`` spends each
-    budget increment ``C_{k+1} - C_k`` on the later sample with the largest gradient:
-    ``min_K <G, s> = -sum_k (C_{k+1} - C_k) max_{i>=k} |G_i|``."""
-    g = objective_grad(p0, d, r)
-    norm = jnp.linalg.norm(g, axis=-1)
-    suffix_max = jax.lax.cummax(norm[::-1])[::-1]
-    return jnp.sum(g * d) + jnp.sum(jnp.diff(budget) * suffix_max)
-
-
-def _pursuit(p0: Array, r: Array, limits: Array) -> Array:
-    """Increments of a point that steps towards the next reference sample, at most
-    ``limits`` per sample: a strictly feasible start."""
-
-    def body(p, x):
-        target, limit = x
-        step = target - p
-        norm = jnp.linalg.norm(step)
-        step = step * jnp.minimum(1.0, limit / jnp.maximum(norm, 1e-30))
-        return p + step, step
-
-    return jax.lax.scan(body, p0, (r[1:], limits))[1]
-
-
-_CONE = (-1.0, -1.0, 1.0)
-
-
-def _barrier(x: Array, x0: Array, r: Array, budget: Array, t: Array) -> Array:
-    """``t f + barrier``; nodes ``x_k = (p_k, S_k)`` for ``k = 1..N-1`` with ``S`` the
-    cumulative distance: ``-log(dS^2 - |dp|^2)`` per sample, ``-log(C_k - S_k)`` per node;
-    ``inf`` outside the domain."""
-    cone = jnp.asarray(_CONE, x.dtype)
-    u = jnp.diff(jnp.concatenate([x0[None], x]), axis=0)
-    q = jnp.sum(cone * u * u, -1)
-    slack = budget[1:] - x[:, 2]
-    inside = jnp.all(q > 0) & jnp.all(u[:, 2] > 0) & jnp.all(slack > 0)
-    value = (
-        t * jnp.sum((x[:, :2] - r[1:]) ** 2)
-        - jnp.sum(jnp.log(jnp.where(q > 0, q, 1.0)))
-        - jnp.sum(jnp.log(jnp.where(slack > 0, slack, 1.0)))
-    )
-    return jnp.where(inside, value, jnp.inf)
-
-
-def _inv3(m: Array) -> Array:
-    """Inverse of a 3 x 3 matrix by cofactors (cheaper than a batched LU in a scan)."""
-    c = jnp.stack([jnp.cross(m[1], m[2]), jnp.cross(m[2], m[0]), jnp.cross(m[0], m[1])], 1)
-    return c / jnp.sum(m[0] * c[:, 0])
-
-
-def _newton_direction(x: Array, x0: Array, r: Array, budget: Array, t: Array):
-    """Newton step of :func:`_barrier`: a block-tridiagonal (3 x 3 blocks) solve."""
-    cone = jnp.asarray(_CONE, x.dtype)
-    u = jnp.diff(jnp.concatenate([x0[None], x]), axis=0)
-    q = jnp.sum(cone * u * u, -1)
-    ju = cone * u
-    grad_edge = -2 * ju / q[:, None]
-    hess_edge = -2 * jnp.diag(cone)[None] / q[:, None, None] + 4 * (
-        ju[:, :, None] * ju[:, None, :]
-    ) / (q[:, None, None] ** 2)
-    slack = budget[1:] - x[:, 2]
-    zero3 = jnp.zeros((1, 3), x.dtype)
-    zero33 = jnp.zeros((1, 3, 3), x.dtype)
-    g = jnp.concatenate([2 * t * (x[:, :2] - r[1:]), 1.0 / slack[:, None]], 1)
-    g = g + grad_edge - jnp.concatenate([grad_edge[1:], zero3])
-    diag = hess_edge + jnp.concatenate([hess_edge[1:], zero33])
-    diag = diag.at[:, 0, 0].add(2 * t).at[:, 1, 1].add(2 * t).at[:, 2, 2].add(1.0 / slack**2)
-    coupling_prev = jnp.concatenate([zero33, -hess_edge[1:]])  # block (k-1, k)
-    coupling_next = jnp.concatenate([-hess_edge[1:], zero33])  # block (k, k+1)
-
-    def mat(a, b):  # 3 x 3 times 3 x 3 as fused multiply-adds, not a batched dot
-        return jnp.sum(a[:, :, None] * b[None], axis=1)
-
-    def vec(a, b):  # 3 x 3 times 3
-        return jnp.sum(a * b[None], axis=1)
-
-    def forward(carry, inputs):
-        w_prev, z_prev = carry
-        h, b_prev, b_next, gk = inputs
-        s_inv = _inv3(h - mat(b_prev, w_prev))
-        w, z = mat(s_inv, b_next), vec(s_inv, -gk - vec(b_prev, z_prev))
-        return (w, z), (w, z)
-
-    init = (jnp.zeros((3, 3), x.dtype), jnp.zeros(3, x.dtype))
-    _, (w, z) = jax.lax.scan(forward, init, (diag, coupling_prev, coupling_next, g))
-
-    def backward(dx_next, inputs):
-        wk, zk = inputs
-        dx = zk - vec(wk, dx_next)
-        return dx, dx
-
-    _, dx = jax.lax.scan(backward, jnp.zeros(3, x.dtype), (w, z), reverse=True)
-    return dx, g
-
-
-def _max_step(x: Array, dx: Array, x0: Array, budget: Array) -> Array:
-    """The largest step ``alpha <= 1`` along ``dx`` that stays strictly inside the
-    domain (99 % of the way to the nearest boundary)."""
-    cone = jnp.asarray(_CONE, x.dtype)
-    u = jnp.diff(jnp.concatenate([x0[None], x]), axis=0)
-    du = jnp.diff(jnp.concatenate([jnp.zeros_like(x0)[None], dx]), axis=0)
-    big = jnp.asarray(1e30, x.dtype)
-    slack, rise = budget[1:] - x[:, 2], dx[:, 2]
-    node = jnp.min(jnp.where(rise > 0, slack / jnp.where(rise > 0, rise, 1.0), big))
-    # q(alpha) = q0 + 2 b alpha + c alpha^2 must stay positive: its smallest positive root
-    q0 = jnp.sum(cone * u * u, -1)
-    b = jnp.sum(cone * u * du, -1)
-    c = jnp.sum(cone * du * du, -1)
-    disc = b * b - c * q0
-    root_disc = jnp.sqrt(jnp.maximum(disc, 0.0))
-    safe_c = jnp.where(c == 0, 1.0, c)
-    roots = jnp.stack([(-b - root_disc) / safe_c, (-b + root_disc) / safe_c])
-    roots = jnp.where((roots > 0) & (disc >= 0) & (c != 0), roots, big)
-    linear = jnp.where((c == 0) & (b < 0), -q0 / (2 * jnp.where(b < 0, b, -1.0)), big)
-    edge = jnp.minimum(jnp.min(roots), jnp.min(linear))
-    return jnp.minimum(1.0, 0.99 * jnp.minimum(node, edge))
-
-
-@partial(jax.jit, static_argnames=("iterations",))
-def _solve(p0: Array, r: Array, budget: Array, iterations: int) -> tuple[Array, Array]:
-    """Barrier-method minimiser of ``f`` over the budget set, for one robot; returns
-    ``(f(d), gap)``. Each Newton step starts at the largest step inside the domain and
-    backtracks (Armijo); ``t`` grows 6x whenever the Newton decrement falls below 1."""
-    limits = jnp.diff(budget)
-    d0 = _pursuit(p0, r, 0.98 * limits)
-    x = jnp.concatenate([positions(p0, d0)[1:], jnp.cumsum(0.99 * limits)[:, None]], 1)
-    x0 = jnp.concatenate([p0, jnp.zeros(1, p0.dtype)])
-
-    def newton(carry, _):
-        x, t = carry
-        dx, g = _newton_direction(x, x0, r, budget, t)
-        decrement = jnp.sum(g * dx)
-        current = _barrier(x, x0, r, budget, t)
-
-        def shorter(state):
-            alpha, _ = state
-            return alpha / 2, _barrier(x + alpha / 2 * dx, x0, r, budget, t)
-
-        def too_long(state):
-            alpha, value = state
-            return (value > current + 0.25 * alpha * decrement) & (alpha > 1e-12)
-
-        alpha = _max_step(x, dx, x0, budget)
-        alpha, value = jax.lax.while_loop(
-            too_long, shorter, (alpha, _barrier(x + alpha * dx, x0, r, budget, t))
-        )
-        alpha = jnp.where(value <= current, alpha, 0.0)
-        t = jnp.where(-decrement < 1.0, jnp.minimum(6.0 * t, 1e12), t)
-        return (x + alpha * dx, t), None
-
-    (x, _), _ = jax.lax.scan(newton, (x, jnp.asarray(1.0, p0.dtype)), None, length=iterations)
-    d = jnp.diff(jnp.concatenate([p0[None], x[:, :2]]), axis=0)
-    return objective(p0, d, r), duality_gap(p0, d, r, budget)
-
-
 def certified_floor(
     reference: Reference,
     start_positions: Array,
@@ -388,6 +215,8 @@ def certified_floor(
     duration: float = 60.0,
     scenario: str | dist.Scenario = "nominal",
     iterations: int = ITERATIONS,
+    tolerance: float = GAP_TOLERANCE,
+    first_horizon: float = FIRST_HORIZON_S,
 ) -> FloorResult:
     """The certified RMSE floor per robot for robots starting at rest at
     ``start_positions`` ``(robots, 2)`` (m) and tracking ``reference`` for ``duration``
@@ -395,11 +224,18 @@ def certified_floor(
 
     ``certified`` is False (with ``reason``) where the relaxation does not hold: a centre
     of mass off the axle couples speed and turning, and a torque demand at the limit
-    would break the linearity the budget relies on."""
+    would break the linearity the budget relies on.
+
+    The solver (:func:`jaxtrack.floor_solver.solve`) runs ``iterations`` barrier-Newton
+    steps on the first ``first_horizon`` seconds, and again on the whole horizon for the
+    robots whose relative gap is above ``tolerance``."""
     robot = RobotParams() if robot is None else robot
     validate_robot(robot)
     scenario = _scenario(scenario)
     duration = positive_seconds(duration, "duration")
+    first_horizon = positive_seconds(first_horizon, "first_horizon")
+    if not (isinstance(tolerance, int | float) and tolerance >= 0):
+        raise ValueError(f"tolerance must be a relative gap of 0 or more, got {tolerance!r}.")
     steps = int(round(duration / robot.ts))
     _check_steps(steps)
     iterations = positive_int(iterations, "iterations")
@@ -414,11 +250,9 @@ def certified_floor(
     budget = distance_budget(robot, steps, scenario)
     time = jnp.arange(steps, dtype=jnp.float32) * robot.ts
     ref = np.asarray(jax.vmap(reference.position)(time), np.float64)
-    with jax.enable_x64(True):
-        f, gap = jax.vmap(_solve, in_axes=(0, None, None, None))(
-            jnp.asarray(starts), jnp.asarray(ref), jnp.asarray(budget), iterations
-        )
-        f, gap = np.asarray(f), np.asarray(gap)
+    f, gap = floor_solver.solve(
+        starts, ref, budget, iterations, tolerance, int(round(first_horizon / robot.ts))
+    )
     return FloorResult(
         rmse_floor=np.sqrt(np.maximum(f - gap, 0.0) / steps),
         relaxed_rmse=np.sqrt(f / steps),

@@ -68,13 +68,14 @@ def floor_cells(
 
     The robots start where the sweep's robots start (:func:`jaxtrack.evaluation.cell_draws`
     with the sweep's robot count, sliced), so robot ``i``'s floor bounds robot ``i``'s RMSE
-    under every controller."""
+    under every controller. The cells of one reference path whose scenarios have the same
+    distance budget (nominal, noise, latency and lag) are solved in one call, the robots
+    they share (a stress cell has the nominal cell's) once."""
     robot = RobotParams() if robot is None else robot
     config = result.config
     count = min(int(robots), int(config["robots"]))
     steps = int(round(config["duration"] / robot.ts))
-    solved: dict[tuple, floor.FloorResult] = {}  # cells with the same robots and budget
-    out = []
+    cells = []  # (reference, variant, scenario, starts, budget)
     for reference in config["references"]:
         for variant in config["variants"]:
             path = evaluation.reference_variant(reference, variant, robot)
@@ -84,25 +85,41 @@ def floor_cells(
                 )
                 starts = jax.vmap(lambda o, p=path: initial_pose(p, o)[:2])(offsets[:count])
                 budget = np.asarray(floor.distance_budget(robot, steps, scenario))
-                same = (reference, variant, np.asarray(starts).tobytes(), budget.tobytes())
-                if same not in solved:
-                    solved[same] = floor.certified_floor(
-                        path, np.asarray(starts), robot, config["duration"], scenario, iterations
-                    )
-                reason = floor.uncertified_reason(robot, steps, scenario)  # per scenario
-                fr = solved[same].replace(certified=not reason, reason=reason)
-                out.append(
-                    FloorCell(
-                        reference,
-                        variant,
-                        scenario,
-                        np.asarray(starts),
-                        np.asarray(fr.rmse_floor, np.float64),
-                        np.asarray(fr.gap_rel, np.float64),
-                        fr.certified,
-                        fr.reason,
-                    )
-                )
+                cells.append((reference, variant, scenario, np.asarray(starts), budget))
+    groups: dict[tuple, dict[bytes, list[int]]] = {}  # one solve per path and budget
+    for i, (reference, variant, _, starts, budget) in enumerate(cells):
+        same_robots = groups.setdefault((reference, variant, budget.tobytes()), {})
+        same_robots.setdefault(starts.tobytes(), []).append(i)  # stress cells: nominal's
+    solved: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # cell: (floor, gap) per robot
+    for (reference, variant, _), same_robots in groups.items():
+        members = list(same_robots.values())
+        fr = floor.certified_floor(
+            evaluation.reference_variant(reference, variant, robot),
+            np.concatenate([cells[m[0]][3] for m in members]),
+            robot,
+            config["duration"],
+            cells[members[0][0]][2],
+            iterations,
+        )
+        for j, m in enumerate(members):
+            part = slice(j * count, (j + 1) * count)
+            for i in m:
+                solved[i] = (np.asarray(fr.rmse_floor[part]), np.asarray(fr.gap_rel[part]))
+    out = []
+    for i, (reference, variant, scenario, starts, _) in enumerate(cells):
+        reason = floor.uncertified_reason(robot, steps, scenario)  # per scenario
+        out.append(
+            FloorCell(
+                reference,
+                variant,
+                scenario,
+                starts,
+                np.asarray(solved[i][0], np.float64),
+                np.asarray(solved[i][1], np.float64),
+                not reason,
+                reason,
+            )
+        )
     return out
 
 

@@ -10,7 +10,7 @@ from scipy.optimize import linprog, minimize
 
 import jaxtrack as jt
 from jaxtrack import disturbances as dist
-from jaxtrack import floor
+from jaxtrack import floor, floor_solver
 from jaxtrack.evaluation import cell_key
 from jaxtrack.robot import RobotParams, actuate, actuator_init, dynamic_step, plant_init
 from jaxtrack.rollout import initial_pose, random_offsets
@@ -233,7 +233,7 @@ def test_certificate_bounds_an_independent_scipy_optimum():
             for d in (jnp.zeros((steps - 1, 2)), jnp.full((steps - 1, 2), 1e-3)):
                 d = jnp.asarray(d, jnp.float64)
                 r, c = jnp.asarray(ref), jnp.asarray(budget)
-                bound = floor.objective(p0, d, r) - floor.duality_gap(p0, d, r, c)
+                bound = floor_solver.objective(p0, d, r) - floor_solver.duality_gap(p0, d, r, c)
                 assert float(bound) <= optimum + 1e-12
 
 
@@ -277,6 +277,56 @@ def test_floor_is_below_every_controller_on_every_robot(test_cell, scenario):
 
 
 @pytest.mark.slow
+def test_a_short_first_horizon_for_all_robots_at_once_equals_the_per_robot_whole_horizon_solver(
+    test_cell,
+):
+    """The batched solver with the barrier method on the first 5 s only (the rest
+    pursued, then certified over the whole 15 s) against each robot alone on the whole
+    horizon: both are certified bounds on the same optimum, so each floor lies below the
+    other's relaxed value, and they agree to the gap tolerance. With ``tolerance=inf`` no
+    robot is solved again, so the short horizon's pursuit tail carries the certificate."""
+    reference, _, starts = test_cell
+    short = floor.certified_floor(
+        reference, starts, duration=15.0, first_horizon=5.0, tolerance=np.inf
+    )
+    adaptive = floor.certified_floor(reference, starts, duration=15.0, first_horizon=5.0)
+    for i in range(3):
+        whole = floor.certified_floor(
+            reference, starts[i : i + 1], duration=15.0, first_horizon=15.0
+        )
+        for batched in (short, adaptive):
+            assert batched.rmse_floor[i] <= whole.relaxed_rmse[0] * (1 + 1e-12)
+            assert whole.rmse_floor[0] <= batched.relaxed_rmse[i] * (1 + 1e-12)
+        assert adaptive.rmse_floor[i] == pytest.approx(whole.rmse_floor[0], rel=floor.GAP_TOLERANCE)
+    accepted = short.gap_rel <= floor.GAP_TOLERANCE  # not solved again
+    assert accepted.any()
+    np.testing.assert_array_equal(adaptive.rmse_floor[accepted], short.rmse_floor[accepted])
+
+
+@pytest.mark.slow
+def test_the_pursuit_after_the_short_horizon_stays_within_the_budget():
+    """The increments the certificate is evaluated on: the barrier method's on the first
+    samples, the pursuit's after them. Feasible means ``sum_{j<k} |d_j| <= C_k`` at every
+    sample, however far behind the pursuit starts."""
+    reference = jt.references.line(speed=0.2)
+    steps, horizon = 300, 50
+    budget = floor.distance_budget(ROBOT, steps)
+    ref = np.asarray(jax.vmap(reference.position)(jnp.arange(steps) * ROBOT.ts), np.float64)
+    with jax.enable_x64(True):
+        for start in ([-0.5, 0.3], [1.0, -0.2], [-0.05, 0.0]):
+            p0 = jnp.asarray([start], jnp.float64)
+            d = floor_solver.relaxed_increments(
+                p0, jnp.asarray(ref), jnp.asarray(budget), 40, horizon
+            )[0]
+            assert d.shape == (steps - 1, 2)
+            covered = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.asarray(d), axis=1))])
+            assert np.all(covered <= budget * (1 + 1e-12))
+        # a start 5 cm behind is caught up with: the tail ends on the reference
+        end = np.asarray(floor_solver.positions(p0[0], d))[-1]
+        np.testing.assert_allclose(end, ref[-1], atol=1e-9)
+
+
+@pytest.mark.slow
 def test_off_axle_centre_of_mass_is_not_certified():
     robot = ROBOT.replace(com_offset=0.02)
     result = floor.certified_floor(jt.references.line(), np.zeros((1, 2)), robot, duration=0.5)
@@ -292,6 +342,8 @@ def test_off_axle_centre_of_mass_is_not_certified():
         ({"duration": 0.005}, "at least 2 samples"),
         ({"scenario": "windy"}, "unknown scenario"),
         ({"iterations": 0}, "positive integer"),
+        ({"first_horizon": 0.0}, "positive number of seconds"),
+        ({"tolerance": -1.0}, "relative gap of 0 or more"),
     ],
 )
 def test_bad_input_one_sentence(kwargs, message):

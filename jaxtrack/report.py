@@ -76,9 +76,12 @@ def floor_cells(
     count = min(int(robots), int(config["robots"]))
     steps = int(round(config["duration"] / robot.ts))
     cells = []  # (reference, variant, scenario, starts, budget)
+    paths = {}
     for reference in config["references"]:
         for variant in config["variants"]:
-            path = evaluation.reference_variant(reference, variant, robot)
+            path = paths[reference, variant] = evaluation.reference_variant(
+                reference, variant, robot
+            )
             for scenario in config["scenarios"]:
                 offsets, _ = evaluation.cell_draws(
                     config["seed"], reference, variant, scenario, config["robots"]
@@ -94,7 +97,7 @@ def floor_cells(
     for (reference, variant, _), same_robots in groups.items():
         members = list(same_robots.values())
         fr = floor.certified_floor(
-            evaluation.reference_variant(reference, variant, robot),
+            paths[reference, variant],
             np.concatenate([cells[m[0]][3] for m in members]),
             robot,
             config["duration"],

@@ -4,12 +4,14 @@ robots, and ``evaluate.py --report`` end to end on a tiny sweep."""
 from __future__ import annotations
 
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from jaxtrack import comparison, evaluation, report
+import jaxtrack as jt
+from jaxtrack import comparison, evaluation, floor, report
 from jaxtrack.controllers import REGISTRY
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -51,6 +53,32 @@ def test_the_floor_is_computed_for_the_sweeps_own_robots(tiny_sweep):
         assert np.all(rmse[:3] >= fc.rmse_floor)  # no controller beats a certified floor
         assert row["below_floor"][name] == 0
         assert row["ratio"][name]["mean"] == pytest.approx(np.mean(rmse[:3] / fc.rmse_floor))
+
+
+@pytest.mark.slow
+def test_cells_solved_together_have_the_floor_of_each_cell_solved_alone():
+    """floor_cells solves the cells of one path and budget in one call (nominal, noise and
+    lag here; lag has the nominal cell's robots) and heavy on its own: each cell's floor
+    equals certified_floor on that cell's own starts and scenario, to the rounding of a
+    float64 solve in a batch of another size (measured 1.5e-9 relative)."""
+    config = {
+        "references": ["circle"],
+        "variants": ["feasible"],
+        "scenarios": ["nominal", "noise", "lag", "heavy"],
+        "robots": 3,
+        "duration": 2.0,
+        "seed": 0,
+    }
+    cells = report.floor_cells(types.SimpleNamespace(config=config), robots=3)
+    assert [c.scenario for c in cells] == config["scenarios"]
+    np.testing.assert_array_equal(cells[2].starts, cells[0].starts)
+    assert not np.array_equal(cells[1].starts, cells[0].starts)
+    path = evaluation.reference_variant("circle", "feasible", jt.RobotParams())
+    for c in cells:
+        alone = floor.certified_floor(path, c.starts, duration=2.0, scenario=c.scenario)
+        np.testing.assert_allclose(c.rmse_floor, alone.rmse_floor, rtol=1e-6)
+        np.testing.assert_allclose(c.gap_rel, alone.gap_rel, atol=1e-7)
+        assert c.certified == alone.certified
 
 
 def row_key(row: dict) -> tuple[str, str, str]:

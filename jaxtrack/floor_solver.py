@@ -284,7 +284,8 @@ def solve(
     with jax.enable_x64(True):
         r64, c64 = jnp.asarray(r, jnp.float64), jnp.asarray(budget, jnp.float64)
         while todo.size:
-            for part in np.array_split(todo, -(-todo.size // chunk)):
+            for first in range(0, todo.size, chunk):
+                part = todo[first : first + chunk]
                 size = 1 << int(np.ceil(np.log2(part.size)))
                 padded = np.concatenate([part, np.full(size - part.size, part[-1])])
                 starts = jnp.asarray(p0[padded], jnp.float64)

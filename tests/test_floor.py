@@ -327,6 +327,22 @@ def test_the_pursuit_after_the_short_horizon_stays_within_the_budget():
 
 
 @pytest.mark.slow
+def test_robots_split_into_padded_calls_get_the_floor_of_one_call():
+    """solve() in calls of at most ``chunk`` robots (5 robots: calls of 2, 2 and 1, the
+    last padded) gives each robot what one call of all 5 gives, to float64 rounding."""
+    reference = jt.references.line(speed=0.2)
+    steps = 40
+    budget = floor.distance_budget(ROBOT, steps)
+    ref = np.asarray(jax.vmap(reference.position)(jnp.arange(steps) * ROBOT.ts), np.float64)
+    starts = np.stack([np.linspace(-0.3, 0.2, 5), np.linspace(0.1, -0.1, 5)], -1)
+    one = floor_solver.solve(starts, ref, budget, 40, floor.GAP_TOLERANCE, steps)
+    split = floor_solver.solve(starts, ref, budget, 40, floor.GAP_TOLERANCE, steps, chunk=2)
+    for a, b in zip(one, split, strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-15)
+    assert np.all(one[0] > 0)
+
+
+@pytest.mark.slow
 def test_off_axle_centre_of_mass_is_not_certified():
     robot = ROBOT.replace(com_offset=0.02)
     result = floor.certified_floor(jt.references.line(), np.zeros((1, 2)), robot, duration=0.5)

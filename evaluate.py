@@ -14,6 +14,8 @@ docs/EVALUATION.md) and figures.
     python evaluate.py --controllers runs/hybrid-seed0 kanayama smc lqr nnfz hybrid-fixed \
         --variants feasible --baseline best
     python evaluate.py --controllers runs/hybrid-seed0 smc kanayama --report results/RESULTS.md
+    python evaluate.py --controllers kanayama smc --scenarios noise --pose-filter both \
+        --baseline best
     python -m jaxtrack.launch --processes 2 -- evaluate.py --robots 1024   # 2 processes
 
 Several processes (docs/EVALUATION.md, "Several processes"): the robots are sharded over
@@ -33,7 +35,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
@@ -77,6 +79,11 @@ class EvaluateConfig:
     (docs/EVALUATION.md, "Paired ratios")."""
     gain: tuple[str, ...] = ()
     """Gain overrides CONTROLLER.PARAM=VALUE[,VALUE...], e.g. smc.eta=0.05,0.5."""
+    pose_filter: Literal["off", "on", "both"] = "off"  # jaxtrack.pose_filter.PIPELINES
+    """Let the controllers see the pose filter's estimate (the measured pose fused with the
+    odometry; docs/DESIGN.md, "Pose filter") instead of the raw measurement: off, on (each
+    NAME is evaluated as NAME+filter) or both (each twice). With --baseline best, a
+    controller is compared with the best baseline that sees what it sees."""
     json: Path | None = None
     """Write the results as JSON here."""
     per_robot: bool = False
@@ -191,22 +198,36 @@ def is_run(name: str) -> bool:
     return name not in REGISTRY and Path(name).is_dir()
 
 
+def is_learned(name: str) -> bool:
+    """A trained run, raw or through the pose filter (``runs/x+filter``)."""
+    from jaxtrack.pose_filter import base_name
+
+    return is_run(base_name(name))
+
+
 def build_controllers(names: list[str], gains: dict[str, dict]):
+    """``{name: Controller}``: registry names with their ``gains``, run directories loaded,
+    ``NAME+filter`` as ``NAME`` through the pose filter (its tuned gains)."""
     from jaxtrack.controllers import REGISTRY
     from jaxtrack.learned import load_controller
+    from jaxtrack.pose_filter import base_name, with_pose_filter
     from jaxtrack.robot import RobotParams
 
     built = {}
     for name in names:
-        if is_run(name):
-            if name in gains:
-                raise ValueError(f"{name} is a trained run; its gains cannot be overridden.")
-            built[name] = load_controller(name, RobotParams())  # the robot the sweep simulates
-            continue
-        try:
-            built[name] = REGISTRY[name](**gains.get(name, {}))
-        except TypeError as error:
-            raise ValueError(f"controller {name!r} does not take those gains ({error}).") from None
+        base = base_name(name)
+        if is_run(base):
+            if base in gains:
+                raise ValueError(f"{base} is a trained run; its gains cannot be overridden.")
+            controller = load_controller(base, RobotParams())  # the robot the sweep simulates
+        else:
+            try:
+                controller = REGISTRY[base](**gains.get(base, {}))
+            except TypeError as error:
+                raise ValueError(
+                    f"controller {base!r} does not take those gains ({error})."
+                ) from None
+        built[name] = controller if base == name else with_pose_filter(controller)
     return built
 
 
@@ -214,12 +235,13 @@ def run(config: EvaluateConfig, argv: list[str] | None = None) -> int:
     from jaxtrack import comparison, evaluation, plotting
     from jaxtrack.controllers import REGISTRY
     from jaxtrack.disturbances import ALL_SCENARIOS
+    from jaxtrack.pose_filter import base_name, pipeline_names
     from jaxtrack.robot import RobotParams
 
     controllers = unique_controllers(split_names(config.controllers))
     references, variants = split_names(config.references), split_names(config.variants)
     scenarios = split_names(config.scenarios)
-    named = [c for c in controllers if not is_run(c)]  # the rest are run directories
+    named = [base_name(c) for c in controllers if not is_learned(c)]  # the rest are runs
     for name in named:
         if name not in REGISTRY and Path(name).exists():
             raise ValueError(f"{name} is a file, not a run directory.")
@@ -235,6 +257,9 @@ def run(config: EvaluateConfig, argv: list[str] | None = None) -> int:
             if is_run(c) and Path(c).resolve() == Path(config.baseline).resolve()
         ]
         config = dataclasses.replace(config, baseline=same[0] if same else config.baseline)
+    raw_names = [base_name(c) for c in controllers]
+    controllers = pipeline_names(controllers, config.pose_filter)
+    named = [c for c in controllers if not is_learned(c)]
     comparison.check_baseline(config.baseline, controllers)
     if config.robots < 1:
         raise ValueError(f"--robots must be a positive integer, got {config.robots}.")
@@ -260,7 +285,7 @@ def run(config: EvaluateConfig, argv: list[str] | None = None) -> int:
             check_output(report_figures(config.report), config.overwrite, directory=True)
 
     distributed.agree(check_outputs)  # process 0 checks; the others stop with it
-    built = build_controllers(controllers, parse_gains(list(config.gain), controllers))
+    built = build_controllers(controllers, parse_gains(list(config.gain), raw_names))
 
     started = time.perf_counter()
     for reference in references:
@@ -302,7 +327,7 @@ def run(config: EvaluateConfig, argv: list[str] | None = None) -> int:
         f"{len(result.cells)} cells x {config.robots} robots x {config.duration:g} s in "
         f"{wall:.1f} s wall (compilation included)."
     )
-    learned = [c for c in controllers if is_run(c)]
+    learned = [c for c in controllers if is_learned(c)]
     if learned and named:  # one sentence per trained controller, against the fixed gains
         print()
         for name in learned:

@@ -21,6 +21,7 @@ import numpy as np
 from jaxtrack.controllers import REGISTRY
 from jaxtrack.evaluation import sweep
 from jaxtrack.metrics import METRICS, mean_ci, student_t_quantile
+from jaxtrack.pose_filter import SUFFIX
 from jaxtrack.robot import RobotParams
 
 #: ``--baseline`` value that compares each controller with the best OTHER controller of
@@ -110,6 +111,14 @@ def verdict_of(entry: dict[str, float]) -> str:
     return VERDICTS[1]
 
 
+def same_pipeline(a: str, b: str) -> bool:
+    """Whether controllers ``a`` and ``b`` see the same measurements: both through the pose
+    filter (``NAME+filter``, :mod:`jaxtrack.pose_filter`) or both raw. The best baseline of
+    a controller is chosen among those of its own pipeline, so that a ratio says what the
+    controller adds, not what the filter does."""
+    return a.endswith(SUFFIX) == b.endswith(SUFFIX)
+
+
 def best_baseline(values: dict[str, np.ndarray], candidates: Sequence[str]) -> str | None:
     """The candidate with the lowest mean of its finite ``values`` (the statistic of
     :func:`ratio_of_means`), or None when none has a finite mean."""
@@ -154,7 +163,8 @@ def verdict(name: str, cells: Sequence[tuple[str, str, dict[str, float]]]) -> st
 
 def sweep_verdict(result: Any, name: str, pool: Sequence[str]) -> str:
     """:func:`verdict` of controller ``name`` of a sweep against the best of ``pool`` (the
-    registry controllers of the sweep, by lowest mean RMSE) in every cell."""
+    registry controllers of the sweep with ``name``'s measurement pipeline, by lowest mean
+    RMSE) in every cell."""
     cells = cells_by_key(result)
     out = []
     for reference in result.config["references"]:
@@ -162,7 +172,8 @@ def sweep_verdict(result: Any, name: str, pool: Sequence[str]) -> str:
             for scenario in result.config["scenarios"]:
                 key = (reference, variant, scenario)
                 values = {c: per_robot(cells[(c, *key)]) for c in [name, *pool]}
-                best = best_baseline(values, [c for c in pool if c != name])
+                candidates = [c for c in pool if c != name and same_pipeline(c, name)]
+                best = best_baseline(values, candidates)
                 if best is not None:
                     label = (
                         f"{reference}/{scenario}"
@@ -226,8 +237,9 @@ def ratio_rows(
 ) -> list[dict[str, Any]]:
     """Per (reference, variant, scenario): each controller's paired ``metric`` ratio
     (default the RMSE) against ``baseline`` (a controller of the sweep) or, with
-    :data:`BEST`, against the best other controller of ``pool`` (default: all of them) in
-    that cell by the mean of ``metric``, whose name is given per controller.
+    :data:`BEST`, against the best other controller of ``pool`` (default: all of them) with
+    the same measurement pipeline (:func:`same_pipeline`) in that cell by the mean of
+    ``metric``, whose name is given per controller.
     ``evaluate.py`` pools the registry controllers only, so that trained runs are compared
     with the fixed-gain baselines, not with each other. Each row has the per-controller
     summaries of ``metric`` (``"values"``), the ratios and the baseline of each ratio."""
@@ -250,7 +262,7 @@ def ratio_rows(
                         others = {
                             o: m
                             for o, m in means.items()
-                            if o != c and o in pool and math.isfinite(m)
+                            if o != c and o in pool and same_pipeline(o, c) and math.isfinite(m)
                         }
                         if not others:
                             continue

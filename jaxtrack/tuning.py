@@ -24,7 +24,7 @@ import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import partial
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -46,6 +46,7 @@ from jaxtrack.gain_check import (  # noqa: F401  (the check, importable from her
     run_check,
     split_names,
 )
+from jaxtrack.pose_filter import SUFFIX, pose_filter, with_pose_filter
 from jaxtrack.references import TRAINING_FAMILIES, Reference, sample, training_reference
 from jaxtrack.rollout import random_offsets, simulate
 
@@ -83,6 +84,23 @@ GRIDS: dict[str, dict[str, tuple[tuple[float, ...], ...]]] = {
 PHYSICAL_EDGES = {("smc", "eta", 0, "low"), ("lqr", "q", 2, "low")}
 #: Builders of the searched controllers, from the one registry of controller names.
 BUILDERS = {name: registry.ENTRIES[name].builder for name in GRIDS}
+#: The pose filter's gains (:mod:`jaxtrack.pose_filter`), searched as ``NAME+filter`` with
+#: the baseline's own tuned gains fixed (docs/TUNING.md, "The pose filter").
+FILTER_GRID = {
+    "position_gain": ((0.0005, 0.001, 0.002, 0.005, 0.01, 0.02),),
+    "heading_gain": ((0.0001, 0.0002, 0.0005, 0.001, 0.002, 0.005),),
+}
+FILTERED = ("kanayama", "smc", "lqr")
+
+
+def _filtered(name: str, **gains: Any) -> Controller:
+    """``name``'s tuned defaults looking through the pose filter with ``gains``."""
+    return with_pose_filter(BUILDERS[name](), pose_filter(**gains))
+
+
+for _name in FILTERED:
+    GRIDS[_name + SUFFIX] = FILTER_GRID
+    BUILDERS[_name + SUFFIX] = partial(_filtered, _name)
 #: Robots simulated per compiled call of the search (padded to this shape).
 CHUNK = 2048
 #: Relative score margin by which a grid point must beat the shipped defaults to replace
@@ -97,7 +115,9 @@ class SearchResult:
     other draws at their largest feasible time scale. ``scores``, ``steady`` and
     ``lost`` are final-stage values per ``finalists`` entry (``lost``: runs, robots x
     scenarios, with a steady-state RMSE above :data:`LOST_THRESHOLD`);
-    ``default_score``/``default_lost`` those of the shipped defaults on the same draws."""
+    ``default_score``/``default_lost`` those of the shipped defaults on the same draws. The
+    scores are the mean of ``metric`` (:data:`SCORE_METRICS`) over robots and scenarios;
+    ``rmse`` is the mean RMSE of each finalist whatever the metric."""
 
     name: str
     points: list[dict]
@@ -112,12 +132,15 @@ class SearchResult:
     best_score: float
     keep_default: bool
     seconds: float
+    metric: str = "rmse"
+    rmse: np.ndarray | None = None
 
     def chosen(self) -> dict:
         """The gains to ship: the shipped defaults if they stay, else the best point."""
         if not self.keep_default:
             return self.best
         default = BUILDERS[self.name]().params
+        default = getattr(default, "filter", default)  # a filtered name: the filter's gains
         return {k: _plain(getattr(default, k)) for k in self.best}
 
 
@@ -262,12 +285,19 @@ def keeps_default(
     return default_lost <= best_lost and default_score <= (1 + TIE) * best_score
 
 
+#: What a search may minimise: the RMSE over the whole episode (the gains: the transient
+#: from the initial offset dominates it), or the steady-state RMSE after the transient (the
+#: pose filter: what it changes is the error that measurement noise leaves).
+SCORE_METRICS = {"rmse": "RMSE", "steady_rmse": "steady RMSE"}
+
+
 @dataclass(frozen=True)
 class SearchOptions:
     """The keyword options of :func:`search`: ``chunk``, the robots simulated per compiled
-    call (padded to this shape)."""
+    call (padded to this shape); ``metric``, the score (:data:`SCORE_METRICS`)."""
 
     chunk: int = CHUNK
+    metric: str = "rmse"
 
 
 def search(
@@ -285,8 +315,10 @@ def search(
     the training mixture for ``duration`` s, the final stage on draws at their largest
     feasible time scale for ``final_duration`` s. The best point has the lowest mean RMSE
     among the finalists that lose no robot (the fewest lost if every one loses some).
-    ``options`` are the fields of :class:`SearchOptions` (``chunk``)."""
-    chunk = SearchOptions(**options).chunk
+    ``options`` are the fields of :class:`SearchOptions` (``chunk``, ``metric``)."""
+    chunk, metric = SearchOptions(**options).chunk, SearchOptions(**options).metric
+    if metric not in SCORE_METRICS:
+        raise ValueError(f"metric must be one of {', '.join(SCORE_METRICS)}, got {metric!r}.")
     _validate_search([name], robots_per_point, duration, scenarios)
     _validate_search([name], robots_per_point, final_duration, scenarios)
     positive_int(screen_robots, "screen robots")
@@ -295,14 +327,15 @@ def search(
     points = grid_points(name)
     controllers = [BUILDERS[name](**p) for p in points]
     key = jax.random.key(seed)
-    rmse, _ = score(controllers, screen_robots, duration, scenarios, _tag(key, "screen"), chunk)
-    screen_scores = rmse.mean(axis=(0, 2))
+    screen = score(controllers, screen_robots, duration, scenarios, _tag(key, "screen"), chunk)
+    screen_scores = screen[metric == "steady_rmse"].mean(axis=(0, 2))
     chosen = np.argsort(screen_scores, kind="stable")[:finalists]
     final = [controllers[i] for i in chosen] + [BUILDERS[name]()]
     rmse, steady = score(
         final, robots_per_point, final_duration, scenarios, _tag(key, "final"), chunk, True
     )
-    scores, lost = rmse.mean(axis=(0, 2)), (~(steady <= LOST_THRESHOLD)).sum(axis=(0, 2))
+    chosen_metric = steady if metric == "steady_rmse" else rmse
+    scores, lost = chosen_metric.mean(axis=(0, 2)), (~(steady <= LOST_THRESHOLD)).sum(axis=(0, 2))
     best = pick_best(scores[:-1], lost[:-1])
     keep = keeps_default(scores[best], lost[best], scores[-1], lost[-1])
     return SearchResult(
@@ -319,6 +352,8 @@ def search(
         best_score=float(scores[best]),
         keep_default=bool(keep),
         seconds=time.perf_counter() - start,
+        metric=metric,
+        rmse=rmse.mean(axis=(0, 2))[:-1],
     )
 
 
@@ -351,18 +386,21 @@ def describe_training(key: jax.Array, count: int, at_limit: bool = False) -> str
 
 
 def search_table(results: list[SearchResult]) -> str:
-    """The Markdown table of docs/TUNING.md (final-stage values)."""
+    """The Markdown table of docs/TUNING.md (final-stage values; the defaults' column gives
+    the score, the metric the search minimised)."""
+    label = SCORE_METRICS[results[0].metric] if results else "RMSE"
     lines = [
         "| controller | grid points | best final point | RMSE (m) | steady RMSE (m) | lost "
-        "| shipped defaults: RMSE, lost | chosen | chosen on a grid edge | time (s) |",
+        f"| shipped defaults: {label}, lost | chosen | chosen on a grid edge | time (s) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         b = pick_best(r.scores, r.lost)
         chosen = r.chosen()
         edges = ", ".join(grid_edges(r.name, chosen)) or "none"
+        rmse = r.best_score if r.rmse is None else r.rmse[b]
         lines.append(
-            f"| {r.name} | {len(r.points)} | {_fmt_point(r.best)} | {r.best_score:.4f} "
+            f"| {r.name} | {len(r.points)} | {_fmt_point(r.best)} | {rmse:.4f} "
             f"| {r.steady[b]:.4f} | {r.lost[b]} | {r.default_score:.4f}, {r.default_lost} "
             f"| {'shipped defaults' if r.keep_default else 'best point'}: "
             f"{_fmt_point(chosen)} | {edges} | {r.seconds:.0f} |"
@@ -372,8 +410,9 @@ def search_table(results: list[SearchResult]) -> str:
 
 def finalist_table(results: list[SearchResult]) -> str:
     """Every finalist: screening and final score (how flat the optimum is)."""
+    label = SCORE_METRICS[results[0].metric] if results else "RMSE"
     lines = [
-        "| controller | gains | screening RMSE (m) | final RMSE (m) | lost robots |",
+        f"| controller | gains | screening {label} (m) | final {label} (m) | lost robots |",
         "|---|---|---|---|---|",
     ]
     for r in results:
@@ -413,6 +452,9 @@ class SearchConfig:
     """Root seed of the references, offsets and disturbance draws."""
     scenarios: tuple[str, ...] = ("nominal", "noise")
     """Disturbance scenarios the score averages over."""
+    metric: Literal["rmse", "steady_rmse"] = "rmse"  # SCORE_METRICS
+    """The score: the RMSE over the episode, or the steady-state RMSE after the 10 s
+    transient (how the pose filter's gains, NAME+filter, are searched)."""
 
 
 def run_search(config: SearchConfig) -> str:
@@ -431,6 +473,7 @@ def run_search(config: SearchConfig) -> str:
             config.screen_robots,
             config.finalists,
             config.final_duration,
+            metric=config.metric,
         )
         for n in names
     ]

@@ -36,6 +36,7 @@ def error_line(capsys) -> str:
     "argv, message",
     [
         (["--controllers", "pid"], "unknown controller 'pid'; choose from"),
+        (["--controllers", "pid+filter"], "unknown controller 'pid'; choose from"),
         (["--controllers", ""], "no controllers selected; choose from"),
         (["--references", "spiral"], "unknown reference 'spiral'; choose from"),
         (["--variants", "exact"], "unknown variant 'exact'; choose from paper, feasible."),
@@ -217,6 +218,32 @@ def test_tiny_sweep_of_every_registered_controller_writes_json_and_figures(tmp_p
         f"circle_paper_nominal_{k}.png"
         for k in ("effort", "orientation_error", "position_error", "trajectories")
     ]
+
+
+@pytest.mark.slow
+def test_the_pose_filter_runs_each_controller_both_ways_and_compares_like_with_like(
+    tmp_path, capsys
+):
+    """``--pose-filter both``: each controller raw and as NAME+filter on the same robots;
+    with ``--baseline best`` a filtered controller's baseline is filtered, a raw one's raw
+    (docs/EVALUATION.md, "The pose filter")."""
+    out = tmp_path / "sweep.json"
+    argv = ["--controllers", "kanayama", "smc", "lqr", "--references", "circle", "--variants"]
+    argv += ["feasible", "--scenarios", "noise", "--robots", "3", "--duration", "2"]
+    argv += ["--pose-filter", "both", "--baseline", "best", "--json", str(out)]
+    assert evaluate.main(argv) == 0
+    assert "| kanayama+filter |" in capsys.readouterr().out
+    data = json.loads(out.read_text())
+    names = ["kanayama", "kanayama+filter", "smc", "smc+filter", "lqr", "lqr+filter"]
+    assert [c["controller"] for c in data["cells"]] == names
+    (row,) = data["ratios"]["rows"]
+    for name in names:
+        filtered = name.endswith("+filter")
+        same = [o for o in names if o != name and o.endswith("+filter") == filtered]
+        means = {o: row["values"][o]["mean"] for o in same}
+        assert row["baseline"][name] == min(means, key=means.get)
+    rmse = {c["controller"]: c["metrics"]["rmse"]["mean"] for c in data["cells"]}
+    assert all(rmse[n] != rmse[n + "+filter"] for n in ("kanayama", "smc", "lqr"))
 
 
 class Terminal(io.StringIO):

@@ -45,7 +45,11 @@ def test_derived_views_follow_the_entries(monkeypatch):
     assert set(registry.STRUCTURES) == {"td3", "lqr-rl", "hybrid"}
     assert registry.structure("td3").name == "td3"
     assert registry.paper_names()["extra"] == "Extra"
-    assert tuning.BUILDERS == {name: registry.builders()[name] for name in tuning.GRIDS}
+    raw = [name for name in tuning.GRIDS if not name.endswith(jt.pose_filter.SUFFIX)]
+    assert {n: tuning.BUILDERS[n] for n in raw} == {n: registry.builders()[n] for n in raw}
+    for name in set(tuning.GRIDS) - set(raw):  # NAME+filter: the registry's NAME, filtered
+        assert tuning.BUILDERS[name]().name == name
+        assert jt.pose_filter.base_name(name) in raw
 
 
 def test_unknown_controller_name_is_one_sentence():

@@ -132,6 +132,38 @@ def test_a_lost_robot_is_one_that_diverged_or_drifted_away():
     assert row.lost(0.05) == 3
 
 
+@pytest.mark.slow
+def test_the_pose_filter_gains_are_searched_on_the_steady_state_error(monkeypatch):
+    """``kanayama+filter``: the filter's gains with Kanayama's shipped gains, scored by the
+    steady-state RMSE under noise; the identity filter (gains of 1) scores worst, and the
+    best point filters the position (on 3 robots the heading gain is within the spread)."""
+    grid = {"position_gain": ((1.0, 0.05),), "heading_gain": ((1.0, 0.05),)}
+    monkeypatch.setitem(tuning.GRIDS, "kanayama+filter", grid)
+    result = tuning.search(
+        "kanayama+filter",
+        robots_per_point=ROBOTS,
+        duration=DURATION,
+        scenarios=("noise",),
+        screen_robots=ROBOTS,
+        finalists=4,
+        final_duration=DURATION,
+        chunk=CHUNK,
+        metric="steady_rmse",
+    )
+    assert result.best["position_gain"] == 0.05
+    identity = result.points.index({"position_gain": 1.0, "heading_gain": 1.0})
+    assert result.screen_scores[identity] == result.screen_scores.max()
+    np.testing.assert_allclose(result.scores, result.steady, rtol=1e-6)  # the score's metric
+    assert result.rmse is not None and np.all(result.rmse > result.steady)
+    table = tuning.search_table([result])
+    assert "shipped defaults: steady RMSE, lost" in table
+    defaults = jt.pose_filter.pose_filter()
+    shipped = {k: float(getattr(defaults, k)) for k in ("position_gain", "heading_gain")}
+    assert result.chosen() in (result.best, shipped)
+    with pytest.raises(ValueError, match="metric must be one of rmse, steady_rmse"):
+        tuning.search("kanayama+filter", metric="iae")
+
+
 def test_help_prints_and_starts_nothing(monkeypatch, capsys):
     def boom(*args, **kwargs):
         raise AssertionError("--help started a run")
@@ -155,6 +187,7 @@ def test_help_prints_and_starts_nothing(monkeypatch, capsys):
         (["search", "--duration", "5"], "duration must be a number of seconds above the 10 s"),
         (["search", "--scenarios", "storm"], "unknown scenario 'storm'; choose from"),
         (["search", "--finalists", "0"], "finalists must be a positive integer, got 0"),
+        (["search", "--controllers", "pd+filter"], "unknown controller 'pd+filter'; choose"),
         (["check", "--robots", "0"], "robots must be a positive integer, got 0"),
         (["check", "--threshold", "-1"], "threshold must be a positive number of metres"),
         (["check", "--controllers", "pid"], "unknown controller 'pid'; choose from"),

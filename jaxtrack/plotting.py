@@ -119,11 +119,14 @@ def plot_learning_curve(
     path: Path,
     title: str,
     zero_action: dict[str, float] | None = None,
+    selected_chunk: int | None = None,
 ) -> Path:
     """Mean episode return and validation RMSE against environment steps (PNG), with the
     validation RMSE of the zero action (``zero_action``, the structure's fixed-gain
-    controller) as a dashed line. Drawn on a bare :class:`matplotlib.figure.Figure`, so it
-    neither needs nor changes a backend (a notebook that trains keeps its inline figures)."""
+    controller) as a dashed line and the selected model (the validation of chunk
+    ``selected_chunk``, the best) as a star. Drawn on a bare
+    :class:`matplotlib.figure.Figure`, so it neither needs nor changes a backend (a notebook
+    that trains keeps its inline figures)."""
     steps = np.array([r["env_steps"] for r in rows])
     ret = np.array([r["mean_episode_return"] for r in rows])
     val = np.array([r.get("val_rmse", math.nan) for r in rows])
@@ -144,6 +147,16 @@ def plot_learning_curve(
         ax2.plot(steps[ok], 1000 * val[ok], "k.-", lw=1.5, label="mean")
     if zero_action is not None:
         ax2.axhline(1000 * zero_action["val_rmse"], color="0.3", ls="--", label="zero action, mean")
+    chosen = [
+        r
+        for r in rows
+        if r.get("chunk") == selected_chunk and math.isfinite(r.get("val_rmse", math.nan))
+    ]
+    if chosen:
+        ax2.plot(
+            chosen[0]["env_steps"], 1000 * chosen[0]["val_rmse"], "*", ms=14, color="tab:red",
+            label="selected model (best mean)",
+        )  # fmt: skip
     if ok.any() or zero_action is not None:
         ax2.legend(loc="best", ncols=2, fontsize=8, framealpha=0.9)
     ax2.set_ylabel("validation RMSE (mm)")

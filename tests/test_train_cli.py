@@ -125,6 +125,11 @@ def test_tiny_run_writes_the_run_directory(tiny_run):
     png = (run / "learning_curve.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     summary = json.loads((run / "summary.json").read_text())
+    # model selection: the validated chunk with the lowest validation RMSE
+    best = min((r for r in rows if r["val_rmse"]), key=lambda r: float(r["val_rmse"]))
+    assert summary["selected"]["chunk"] == int(best["chunk"])
+    assert summary["selected"]["val_rmse"] == pytest.approx(float(best["val_rmse"]), rel=1e-6)
+    assert (run / learned.BEST_FILE).is_file()
     assert summary["env_steps"] == CHUNKS * 10 * 4 == int(rows[-1]["env_steps"])
     assert summary["updates"] == int(rows[-1]["updates"]) > 0
     zero = summary["zero_action_validation"]  # the dashed line of the learning curve
@@ -147,10 +152,17 @@ def test_tiny_run_writes_the_run_directory(tiny_run):
 
 
 @pytest.mark.slow
-def test_load_run_gives_the_final_actor_and_evaluate_py_runs_it(tiny_run, tmp_path, capsys):
+def test_load_run_gives_the_selected_actor_and_evaluate_py_runs_it(tiny_run, tmp_path, capsys):
     run, _ = tiny_run
-    loaded = learned.load_run(run)
-    assert loaded.step == CHUNKS and loaded.config.controller == "td3"
+    loaded, last = learned.load_run(run), learned.load_run(run, checkpoint="last")
+    selected = json.loads((run / "summary.json").read_text())["selected"]
+    assert loaded.step == selected["chunk"] and last.step == CHUNKS
+    assert loaded.config.controller == "td3"
+    if selected["chunk"] != CHUNKS:  # an earlier chunk's actor, not the last one
+        with pytest.raises(AssertionError):
+            chex.assert_trees_all_equal(loaded.actor_params, last.actor_params)
+    with pytest.raises(ValueError, match="checkpoint must be one of best, last, got 'first'"):
+        learned.load_run(run, checkpoint="first")
     controller = learned.load_controller(run)
     assert controller.name.startswith("policy")
     import evaluate
@@ -186,6 +198,35 @@ def test_load_run_gives_the_final_actor_and_evaluate_py_runs_it(tiny_run, tmp_pa
 
 
 @pytest.mark.slow
+def test_the_selected_model_is_the_best_validation_not_the_last(tmp_path, monkeypatch):
+    """Model selection (docs/HYBRID.md, "Model selection"): a validator that scores chunk 6
+    better than chunk 12 makes chunk 6's actor the selected model: in summary.json, in
+    best_actor.msgpack, in what load_run returns and what the run returns."""
+    import tyro
+
+    argv = [*TINY, "--no-final-evaluation", "--out", str(tmp_path / "run")]
+    plan = driver.prepare(tyro.cli(learned.TrainConfig, args=argv))
+    seen: dict[int, object] = {}
+    scores = iter([0.30, 0.20, 0.50])  # the zero action, chunk 6, chunk 12
+
+    def validate(actor_params):
+        seen[len(seen)] = jax.tree_util.tree_map(np.asarray, actor_params)
+        rmse = next(scores)
+        return {"val_rmse": rmse, "val_rmse_nominal": rmse, "val_rmse_noise": rmse}
+
+    plan = dataclasses.replace(plan, validate=validate)
+    result = driver.run_plan(plan, log=lambda _: None)
+    assert result.summary["selected"] == {"chunk": 6, "val_rmse": 0.20}
+    chex.assert_trees_all_equal(result.actor_params, seen[1])
+    loaded = learned.load_run(result.run_dir)
+    assert loaded.step == 6
+    chex.assert_trees_all_equal(loaded.actor_params, seen[1])
+    last = learned.load_run(result.run_dir, checkpoint="last")
+    assert last.step == CHUNKS
+    chex.assert_trees_all_equal(last.actor_params, seen[2])
+
+
+@pytest.mark.slow
 def test_resume_after_kill_9_ends_with_the_uninterrupted_parameters(tiny_run, tmp_path, env_vars):
     reference, _ = tiny_run
     out = tmp_path / "killed"
@@ -217,8 +258,11 @@ def test_resume_after_kill_9_ends_with_the_uninterrupted_parameters(tiny_run, tm
     start = json.loads((out / "summary.json").read_text())["start_chunk"]
     assert 1 <= start <= done
     assert f"resumed {out} at chunk {start} of {CHUNKS} " in resumed.stderr
-    a, b = learned.load_run(reference), learned.load_run(out)
+    a, b = (learned.load_run(r, checkpoint="last") for r in (reference, out))
     assert a.step == b.step == CHUNKS
+    chex.assert_trees_all_equal(a.actor_params, b.actor_params)
+    a, b = learned.load_run(reference), learned.load_run(out)  # the same selected model
+    assert a.step == b.step
     chex.assert_trees_all_equal(a.actor_params, b.actor_params)
     keep = ("env_steps", "updates", "critic_loss", "actor_loss", "mean_q", "val_rmse")
     assert [{k: r[k] for k in keep} for r in rows_of(out)] == [
@@ -453,7 +497,8 @@ def test_an_exported_model_loads_like_its_run_and_refuses_damage(tiny_run, tmp_p
     loaded, original = learned.load_run(model), learned.load_run(run)
     chex.assert_trees_all_equal(loaded.actor_params, original.actor_params)
     assert loaded.config == dataclasses.replace(original.config, out=None)
-    assert loaded.step == original.step == CHUNKS
+    selected = json.loads((run / "summary.json").read_text())["selected"]["chunk"]
+    assert loaded.step == original.step == selected  # the selected model is exported
     assert export.main([str(run), str(model)]) == 2  # never over an existing model
     assert "is not empty" in capsys.readouterr().err
 
@@ -469,6 +514,11 @@ def test_an_exported_model_loads_like_its_run_and_refuses_damage(tiny_run, tmp_p
     (foreign / "train_config.json").write_text(json.dumps(stored))
     with pytest.raises(ValueError, match="does not fit a 'td3' run"):
         learned.load_run(foreign)
+    cut = tmp_path / "cut"  # a run whose selected model is damaged
+    shutil.copytree(run, cut)
+    (cut / learned.BEST_FILE).write_bytes((run / learned.BEST_FILE).read_bytes()[:50])
+    with pytest.raises(ValueError, match="is not a readable selected model of this run"):
+        learned.load_run(cut)
 
 
 @pytest.mark.slow

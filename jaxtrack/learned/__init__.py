@@ -20,6 +20,7 @@ from jaxtrack.learned.driver import Plan, RunResult, prepare, run_plan, train
 from jaxtrack.learned.policy import make_env, policy_builder, policy_from_params
 from jaxtrack.learned.store import (
     ACTOR_FILE,
+    BEST_FILE,
     CURVE_FILE,
     GROUP_FILE,
     RUN_FILE,
@@ -35,6 +36,7 @@ from jaxtrack.learned.validation import VALIDATION_FIELDS, VALIDATION_SCENARIOS,
 
 __all__ = [
     "ACTOR_FILE",
+    "BEST_FILE",
     "CURVE_FILE",
     "DEFAULT_TD3",
     "GROUP_FILE",

@@ -11,6 +11,7 @@ program (:func:`jaxtrack.rl.make_train_many`), each into its own run ``seed-<s>/
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import shutil
 import sys
@@ -37,8 +38,10 @@ from jaxtrack.learned.store import (
     check_run_dir,
     is_empty,
     no_checkpoint,
+    read_best,
     read_metrics,
     state_template,
+    write_best,
     write_json_atomic,
 )
 from jaxtrack.learned.validation import VALIDATION_FIELDS, make_validator
@@ -55,7 +58,8 @@ class RunResult:
     config: TrainConfig
     """The resolved configuration."""
     actor_params: Any
-    """Parameters of the trained actor."""
+    """Parameters of the selected actor: the best validation's (docs/HYBRID.md, "Model
+    selection"), or the last chunk's where no validation ran."""
     summary: dict
     """The content of summary.json."""
 
@@ -172,15 +176,25 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult | l
     )
 
     first_chunk: list[int] = []
+    # model selection: each agent's best validation RMSE so far (a resumed run's from its
+    # file), whose actor is the run's selected model (store.BEST_FILE)
+    best_rmse = {}
+    for agent in agents:
+        record = read_best(agent.run_dir) if config.resume else None
+        best_rmse[agent.run_dir] = math.inf if record is None else record["val_rmse"]
 
-    def extra(actor_params: Any, row: dict[str, float]) -> dict[str, float]:
+    def extra(agent_dir: Path, actor_params: Any, row: dict[str, float]) -> dict[str, float]:
         chunk = int(row["chunk"])
         if not first_chunk:
             first_chunk.append(chunk)
         if chunk % config.validate_every and chunk != last_chunk:
             return {}
         t0 = time.perf_counter()
-        out = plan.validate(jax.tree_util.tree_map(jnp.copy, actor_params))
+        actor = jax.tree_util.tree_map(jnp.copy, actor_params)
+        out = plan.validate(actor)
+        if out["val_rmse"] < best_rmse[agent_dir]:
+            best_rmse[agent_dir] = out["val_rmse"]
+            write_best(agent_dir, jax.device_get(actor), chunk, out["val_rmse"])
         timings["validation_s"] += time.perf_counter() - t0
         timings["validations"] += 1
         return out
@@ -193,7 +207,7 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult | l
             resume=config.resume,
             progress=config.progress,
             agent_dirs=[a.run_dir.name for a in agents],
-            extra_metrics=lambda i, agent, row: extra(agent.actor_params, row),
+            extra_metrics=lambda i, agent, row: extra(agents[i].run_dir, agent.actor_params, row),
             extra_fields=VALIDATION_FIELDS,
         )
         actors = [
@@ -206,11 +220,18 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult | l
             run_dir=run,
             resume=config.resume,
             progress=config.progress,
-            extra_metrics=lambda st, row: extra(st.actor_params, row),
+            extra_metrics=lambda st, row: extra(agents[0].run_dir, st.actor_params, row),
             extra_fields=VALIDATION_FIELDS,
         )
         actors = [jax.tree_util.tree_map(jnp.asarray, state.actor_params)]
     train_wall = time.perf_counter() - started
+    last_actors = actors
+    template = state_template(plan.single, 0).agent.actor_params
+    selected = [read_best(a.run_dir, template) for a in agents]  # None: never validated
+    actors = [
+        actor if record is None else jax.tree_util.tree_map(jnp.asarray, record["actor"])
+        for actor, record in zip(last_actors, selected, strict=True)
+    ]
 
     names = [f"{a.controller}-seed{a.seed}" if config.seeds > 1 else a.controller for a in agents]
     comparisons: dict[str, list[dict]] = {}
@@ -235,7 +256,7 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult | l
         final_s = time.perf_counter() - t0
         status(f"final comparison done in {final_s:.0f} s")
     results = []
-    for agent, name, actor_params in zip(agents, names, actors, strict=True):
+    for agent, name, actor_params, record in zip(agents, names, actors, selected, strict=True):
         agent_run = agent.run_dir
         rows = read_metrics(agent_run)
         plot_learning_curve(
@@ -243,6 +264,7 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult | l
             agent_run / CURVE_FILE,
             f"{agent.controller}, seed {agent.seed}, {agent.num_envs} envs",
             zero_action,
+            selected_chunk=None if record is None else record["chunk"],
         )
         summary: dict[str, Any] = {
             "schema": "jaxtrack.train/1",
@@ -257,6 +279,11 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult | l
             "final": rows[-1] if rows else {},
             # validation of the zero action: the curve's dashed line
             "zero_action_validation": zero_action,
+            # model selection: the validated actor that load_run, export and the final
+            # comparison use (None: no validation ran, the last chunk's actor is used)
+            "selected": None
+            if record is None
+            else {"chunk": record["chunk"], "val_rmse": record["val_rmse"]},
             # the whole group's times for --seeds (the agents share one program)
             "timings": {"train_call_s": train_wall, **timings, **chunk_timings(rows)},
         }

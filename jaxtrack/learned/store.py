@@ -7,6 +7,8 @@ A run directory holds::
     config.json         the engine's TD3Config
     metrics.csv         one row per chunk (the engine's columns) plus the validation RMSE
     checkpoints/        the engine's orbax checkpoints (exact resume)
+    best_actor.msgpack  the actor of the best validation so far, its chunk and RMSE
+                        (model selection: what load_run, the comparison and export use)
     learning_curve.png  return and validation RMSE against environment steps
     summary.json        final metrics, timings and the paired comparison with baselines
 
@@ -53,6 +55,12 @@ RUN_FILE = "train_config.json"
 GROUP_FILE = "train_group.json"
 #: The actor parameters of an exported model (:func:`export_model`), flax msgpack.
 ACTOR_FILE = "actor.msgpack"
+#: Model selection: the actor with the lowest validation RMSE so far, with its chunk and
+#: RMSE, in one flax msgpack (one atomic write, so the three always belong together).
+BEST_FILE = "best_actor.msgpack"
+#: Which actor of a run :func:`load_run` returns: the best validated one (when the run has
+#: :data:`BEST_FILE`) or the newest checkpoint's.
+CHECKPOINTS = ("best", "last")
 SUMMARY_FILE = "summary.json"
 CURVE_FILE = "learning_curve.png"
 
@@ -222,8 +230,41 @@ def check_checkpoint_shapes(run: Path, trainer: Trainer, seed: int, controller: 
     return steps[-1]
 
 
-def load_run(run_dir: str | os.PathLike, *, controller: str | None = None) -> LoadedRun:
-    """Config and actor parameters of a run, from its newest valid checkpoint.
+def write_best(run: Path, actor_params: Any, chunk: int, val_rmse: float) -> None:
+    """Record ``actor_params`` as the run's selected model (:data:`BEST_FILE`)."""
+    payload = {"actor": actor_params, "chunk": int(chunk), "val_rmse": float(val_rmse)}
+    write_atomic(run / BEST_FILE, serialization.to_bytes(payload))
+
+
+def read_best(run: Path, template: Any = None) -> dict[str, Any] | None:
+    """The selected model's record, ``{"actor", "chunk", "val_rmse"}`` (``actor`` restored
+    into ``template``'s structure when given), or ``None`` if the run has none; a damaged
+    file is refused in one sentence."""
+    path = run / BEST_FILE
+    if not path.is_file():
+        return None
+    try:
+        data = path.read_bytes()
+        if template is None:
+            record = serialization.msgpack_restore(data)
+        else:
+            target = {"actor": template, "chunk": 0, "val_rmse": 0.0}
+            record = serialization.from_bytes(target, data)
+        return {"actor": record["actor"], "chunk": int(record["chunk"]),
+                "val_rmse": float(record["val_rmse"])}  # fmt: skip
+    except Exception as e:  # msgpack or structure errors of a damaged or foreign file
+        raise ValueError(
+            f"{path} is not a readable selected model of this run ({e}); delete it to use "
+            "the newest checkpoint."
+        ) from None
+
+
+def load_run(
+    run_dir: str | os.PathLike, *, controller: str | None = None, checkpoint: str = "best"
+) -> LoadedRun:
+    """Config and actor parameters of a run: with ``checkpoint="best"`` the actor of its
+    best validation (:data:`BEST_FILE`, the selected model) if it has one, else (and with
+    ``"last"``) that of its newest valid checkpoint.
 
     ``controller``, if given, must be the run's structure. Raises ``ValueError`` (one
     sentence) if ``run_dir`` is not a run or its checkpoint is missing, corrupt or
@@ -231,6 +272,8 @@ def load_run(run_dir: str | os.PathLike, *, controller: str | None = None) -> Lo
     by the engine (with a warning) and the previous one used (docs/RL.md).
     """
     run = Path(run_dir)
+    if checkpoint not in CHECKPOINTS:
+        raise ValueError(f"checkpoint must be one of {', '.join(CHECKPOINTS)}, got {checkpoint!r}.")
     if run.exists() and not run.is_dir():
         raise ValueError(f"{run} is a file, not a run directory.")
     if not run.is_dir():
@@ -270,6 +313,11 @@ def load_run(run_dir: str | os.PathLike, *, controller: str | None = None) -> Lo
     if model:
         return _load_model(run, config, trainer, actor)
     check_checkpoint_shapes(run, trainer, config.seed, config.controller)
+    if checkpoint == "best":
+        best = read_best(run, state_template(trainer, config.seed).agent.actor_params)
+        if best is not None:
+            actor = jax.tree_util.tree_map(jnp.asarray, best["actor"])
+            return LoadedRun(run, config, actor, best["chunk"])
     ckpt = Checkpointer(run, trainer.config)
     try:
         restored = ckpt.restore_latest(state_template(trainer, config.seed))
@@ -312,7 +360,8 @@ def _load_model(run: Path, config: TrainConfig, trainer: Trainer, data: bytes) -
 
 def export_model(run_dir: str | os.PathLike, out: str | os.PathLike) -> Path:
     """Write the small, loadable form of a run into ``out``: its ``train_config.json``
-    (with the chunk it came from) and the actor parameters (:data:`ACTOR_FILE`), not the
+    (with the chunk it came from) and the actor parameters (:data:`ACTOR_FILE`: the selected
+    model, the best validation's, where the run has one), not the
     replay buffer, critics or optimiser states. :func:`load_run`, ``evaluate.py`` and the
     notebook take the result like the run itself. ``out`` must be new or empty."""
     target = Path(out)

@@ -46,20 +46,25 @@ def test_score_equals_each_controller_simulated_alone():
     assert np.all(rmse[0, 1] > rmse[0, 0])  # the weak gains track worse on every draw
 
 
-@pytest.mark.slow
-def test_search_screens_then_scores_the_finalists_and_the_defaults(monkeypatch):
-    grid = {k: ((GOOD[k], WEAK[k]),) for k in GOOD}
-    monkeypatch.setitem(tuning.GRIDS, "kanayama", grid)
-    result = tuning.search(
-        "kanayama",
+def tiny_search(name: str, **options) -> tuning.SearchResult:
+    """``tuning.search`` at the shared small shapes, on the noise scenario."""
+    return tuning.search(
+        name,
         robots_per_point=ROBOTS,
         duration=DURATION,
         scenarios=("noise",),
         screen_robots=ROBOTS,
-        finalists=2,
         final_duration=DURATION,
         chunk=CHUNK,
+        **options,
     )
+
+
+@pytest.mark.slow
+def test_search_screens_then_scores_the_finalists_and_the_defaults(monkeypatch):
+    grid = {k: ((GOOD[k], WEAK[k]),) for k in GOOD}
+    monkeypatch.setitem(tuning.GRIDS, "kanayama", grid)
+    result = tiny_search("kanayama", finalists=2)
     assert len(result.points) == 8 and len(result.finalists) == 2
     assert result.best == GOOD and result.best_score == pytest.approx(min(result.scores))
     assert result.chosen() == GOOD  # GOOD also are the shipped defaults, kept or not
@@ -139,17 +144,7 @@ def test_the_pose_filter_gains_are_searched_on_the_steady_state_error(monkeypatc
     best point filters the position (on 3 robots the heading gain is within the spread)."""
     grid = {"position_gain": ((1.0, 0.05),), "heading_gain": ((1.0, 0.05),)}
     monkeypatch.setitem(tuning.GRIDS, "kanayama+filter", grid)
-    result = tuning.search(
-        "kanayama+filter",
-        robots_per_point=ROBOTS,
-        duration=DURATION,
-        scenarios=("noise",),
-        screen_robots=ROBOTS,
-        finalists=4,
-        final_duration=DURATION,
-        chunk=CHUNK,
-        metric="steady_rmse",
-    )
+    result = tiny_search("kanayama+filter", finalists=4, metric="steady_rmse")
     assert result.best["position_gain"] == 0.05
     identity = result.points.index({"position_gain": 1.0, "heading_gain": 1.0})
     assert result.screen_scores[identity] == result.screen_scores.max()

@@ -131,11 +131,11 @@ def drive(engine: Engine, state: Any, configs: Sequence[TD3Config], spec: RunSpe
             for chunk in range(start_chunk, cfg.num_chunks):
                 t_chunk = time.perf_counter()
                 state, m = engine.run_chunk_donated(state)
+                m = jax.device_get(m)  # waits for the chunk: the dispatch returns at once
                 now = time.perf_counter()
                 wall, chunk_s = wall_offset + now - t0, now - t_chunk
                 rows = [
-                    metrics_row(cfg, chunk + 1, mi, wall, chunk_s)
-                    for mi in engine.agent_metrics(jax.device_get(m))
+                    metrics_row(cfg, chunk + 1, mi, wall, chunk_s) for mi in engine.agent_metrics(m)
                 ]
                 extras = [
                     {} if spec.extra_metrics is None else spec.extra_metrics(i, state, row)

@@ -429,6 +429,10 @@ def test_missing_corrupt_or_foreign_checkpoints_are_refused(tiny_run, tmp_path, 
     shutil.rmtree(missing / "checkpoints")
     fails([*TINY, "--out", str(missing), "--resume"], "holds no checkpoint", capsys)
     with pytest.raises(ValueError, match="holds no checkpoint"):
+        learned.load_run(missing, checkpoint="last")
+    assert learned.load_run(missing).step == learned.load_run(tiny).step  # the selected model
+    (missing / learned.BEST_FILE).unlink()
+    with pytest.raises(ValueError, match="holds no checkpoint"):
         learned.load_run(missing)
 
     foreign = tmp_path / "foreign"
@@ -453,7 +457,11 @@ def test_missing_corrupt_or_foreign_checkpoints_are_refused(tiny_run, tmp_path, 
                 f.write_bytes(bytes(data))
     with pytest.warns(RuntimeWarning, match="truncated or corrupt"):
         with pytest.raises(ValueError, match="no valid checkpoint is left"):
-            learned.load_run(corrupt)
+            learned.load_run(corrupt, checkpoint="last")
+    # the selected model is its own file: damaged checkpoints leave it loadable
+    chex.assert_trees_all_equal(
+        learned.load_run(corrupt).actor_params, learned.load_run(tiny).actor_params
+    )
 
 
 def test_help_lists_each_option_once():

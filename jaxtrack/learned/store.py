@@ -312,12 +312,14 @@ def load_run(
     trainer = make_train(config.td3, make_env(config))
     if model:
         return _load_model(run, config, trainer, actor)
-    check_checkpoint_shapes(run, trainer, config.seed, config.controller)
-    if checkpoint == "best":
+    if checkpoint == "best":  # the selected model is its own file, whatever the checkpoints
         best = read_best(run, state_template(trainer, config.seed).agent.actor_params)
         if best is not None:
+            template = state_template(trainer, config.seed).agent.actor_params
+            _check_fits(run / BEST_FILE, config, best["actor"], template)
             actor = jax.tree_util.tree_map(jnp.asarray, best["actor"])
             return LoadedRun(run, config, actor, best["chunk"])
+    check_checkpoint_shapes(run, trainer, config.seed, config.controller)
     ckpt = Checkpointer(run, trainer.config)
     try:
         restored = ckpt.restore_latest(state_template(trainer, config.seed))
@@ -339,6 +341,18 @@ def _check_msgpack(run: Path, data: bytes) -> None:
         raise ValueError(f"{run / ACTOR_FILE} is not a readable actor of this run ({e}).") from None
 
 
+def _check_fits(path: Path, config: TrainConfig, params: Any, template: Any) -> None:
+    """Refuse (one sentence) actor parameters read from ``path`` whose shapes are not those
+    of ``config``'s actor (``template``): another structure or network wrote them."""
+    shapes = jax.tree_util.tree_map(lambda x: (tuple(x.shape), str(x.dtype)), params)
+    wanted = jax.tree_util.tree_map(lambda x: (tuple(x.shape), str(x.dtype)), template)
+    if shapes != wanted:
+        raise ValueError(
+            f"{path} does not fit a {config.controller!r} run with this configuration "
+            "(another structure or network); export it again from its run."
+        )
+
+
 def _load_model(run: Path, config: TrainConfig, trainer: Trainer, data: bytes) -> LoadedRun:
     """An exported model: the actor parameters of :data:`ACTOR_FILE` (its bytes ``data``),
     checked against the shapes of the run's configuration."""
@@ -347,13 +361,7 @@ def _load_model(run: Path, config: TrainConfig, trainer: Trainer, data: bytes) -
         params = serialization.from_bytes(template, data)
     except Exception as e:  # msgpack or structure errors of a damaged or foreign file
         raise ValueError(f"{run / ACTOR_FILE} is not a readable actor of this run ({e}).") from None
-    shapes = jax.tree_util.tree_map(lambda x: (tuple(x.shape), str(x.dtype)), params)
-    wanted = jax.tree_util.tree_map(lambda x: (tuple(x.shape), str(x.dtype)), template)
-    if shapes != wanted:
-        raise ValueError(
-            f"{run / ACTOR_FILE} does not fit a {config.controller!r} run with this "
-            "configuration (another structure or network); export it again from its run."
-        )
+    _check_fits(run / ACTOR_FILE, config, params, template)
     step = json.loads((run / RUN_FILE).read_text()).get("exported_from_chunk", 0)
     return LoadedRun(run, config, jax.tree_util.tree_map(jnp.asarray, params), int(step))
 

@@ -745,8 +745,9 @@ def test_what_is_wrong_with_a_run_or_a_model_is_named_right(tiny_run, tmp_path, 
     assert capsys.readouterr().err.strip() == (
         f"error: {note} is a file; choose a new directory for the model."
     )
+    # a run stopped before its first checkpoint has no selected model either
     missing = tmp_path / "stopped"
-    shutil.copytree(run, missing, ignore=shutil.ignore_patterns("checkpoints"))
+    shutil.copytree(run, missing, ignore=shutil.ignore_patterns("checkpoints", learned.BEST_FILE))
     with pytest.raises(ValueError, match=r"before its first one\); start it again with train.py"):
         learned.load_run(missing)
 

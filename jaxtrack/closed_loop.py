@@ -12,7 +12,8 @@ One control sample at ``t_k = k Ts``:
 5. the plant advances one sample (kinematic, or dynamic under the scenario's load).
 
 Steps 4-5 run on ``disturbances.true_robot(scenario, robot)``: a stress scenario's latency
-or actuator lag changes the true actuators, never what a controller is given.
+or actuator lag changes the true actuators, never what a controller is given; so does a
+drawn plant's (``jaxtrack.plant_ranges``, per robot).
 
 A robot whose state becomes NaN or infinite is flagged in ``diverged``; the metrics and
 mean curves leave it out, so it cannot poison the averages (docs/DESIGN.md, "Bad input
@@ -131,22 +132,25 @@ def advance(
     """:func:`control_step`, also returning the measured pose the controller saw (3,)
     (for the observe hook of ``jaxtrack.batch.Traces``)."""
     robot = dist.true_robot(scenario, robot)
+    blend = dist.lag_blend(state.disturbance, robot.ts)
     t = state.step.astype(jnp.float32) * robot.ts
     error = tracking_error(state.plant.pose, ref)
     measured = dist.measure(scenario, state.disturbance, state.plant.pose, state.step)
     u_raw, ctrl_state = controller.apply(
         state.controller, Measurement(pose=measured, velocity=state.plant.velocity), ref
     )
-    u, actuator = actuate(robot, state.actuator, u_raw)
+    u, actuator = actuate(
+        robot, state.actuator, u_raw, dist.delay(scenario, state.disturbance, robot)
+    )
     if plant == "kinematic":
-        plant_state = kinematic_step(robot, state.plant, u)
+        plant_state = kinematic_step(robot, state.plant, u, blend=blend)
     else:
         load = (
             dist.body_load(scenario, state.disturbance, robot, t, state.plant.pose[2])
             if scenario.needs_dynamics
             else nominal_load(robot)
         )
-        plant_state = dynamic_step(robot, state.plant, u, load)
+        plant_state = dynamic_step(robot, state.plant, u, load, blend)
     # One sum is non-finite exactly when any term is (inf - inf is NaN): one check, no stack.
     p = plant_state
     finite = jnp.isfinite(p.x + p.y + p.theta + p.v + p.w + u[0] + u[1])

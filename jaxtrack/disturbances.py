@@ -31,6 +31,11 @@ for, and nothing is re-tuned:
 These changes are static (:attr:`Scenario.plant_change`; :func:`true_robot` gives the robot
 the plant runs as), so each distinct one compiles its own rollout.
 
+Plant randomisation (training; docs/HYBRID.md, "Plant randomisation"): a scenario with
+``plant_ranges`` (:class:`jaxtrack.plant_ranges.PlantRanges`, static) draws each robot's
+lag, extra latency, mass, inertia, friction and noise factors per episode
+(:attr:`DisturbanceDraw.plant`), on top of its own components.
+
 The ``force`` and ``params`` components act on the dynamic plant only.
 """
 
@@ -43,6 +48,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jaxtrack.plant_ranges import PlantDraw, PlantRanges, draw_plant
+from jaxtrack.plant_ranges import lag_blend as plant_lag_blend
 from jaxtrack.robot import BodyLoad, RobotParams, wrap_angle
 
 Array = jax.Array
@@ -74,6 +81,7 @@ class Scenario:
     latency_steps: int = struct.field(pytree_node=False, default=0)
     actuator_lag: float = struct.field(pytree_node=False, default=0.0)
     name: str = struct.field(pytree_node=False, default="custom")
+    plant_ranges: PlantRanges | None = struct.field(pytree_node=False, default=None)
 
     def __post_init__(self) -> None:
         """Impulses never overlap: each lasts at most the shortest gap between two starts
@@ -93,8 +101,13 @@ class Scenario:
 
     @property
     def needs_dynamics(self) -> bool:
-        """Forces and mass or inertia changes only exist on the dynamic plant."""
-        return self.force or self.params or self.plant_change[2:] != (1.0, 1.0)
+        """Forces, mass, inertia and friction changes only exist on the dynamic plant."""
+        return (
+            self.force
+            or self.params
+            or self.plant_change[2:] != (1.0, 1.0)
+            or self.plant_ranges is not None
+        )
 
     @property
     def plant_change(self) -> tuple[int, float, float, float]:
@@ -146,14 +159,31 @@ def scenario(name: str) -> Scenario:
 def true_robot(scenario_: Scenario, robot: RobotParams) -> RobotParams:
     """The robot the true plant runs as under ``scenario_``: its ``latency_steps`` added
     to the robot's, its ``actuator_lag`` (when positive) as the robot's ``velocity_lag``.
-    The controllers never see it: they get no robot at all (``rollout.control_step``)."""
+    The controllers never see it: they get no robot at all (``rollout.control_step``).
+    Under ``plant_ranges`` the delay line is longer by the largest drawn latency
+    (:func:`delay`)."""
     latency, lag = scenario_.plant_change[:2]
+    if scenario_.plant_ranges is not None:
+        latency += scenario_.plant_ranges.max_latency
     if latency == 0 and lag == 0:
         return robot
     return robot.replace(
         latency_steps=robot.latency_steps + latency,
         velocity_lag=lag if lag > 0 else robot.velocity_lag,
     )
+
+
+def delay(scenario_: Scenario, d: DisturbanceDraw, true: RobotParams) -> Array | None:
+    """A drawn plant's total command delay (samples) on the :func:`true_robot` ``true``
+    (``None``: the robot's own, ``true.latency_steps``)."""
+    if d.plant is None:
+        return None
+    return true.latency_steps - scenario_.plant_ranges.max_latency + d.plant.latency
+
+
+def lag_blend(d: DisturbanceDraw, ts: float) -> Array | None:
+    """A drawn plant's actuator-lag blend (``None``: the robot's own lag)."""
+    return None if d.plant is None else plant_lag_blend(d.plant.actuator_lag, ts)
 
 
 def as_superset(scenario_: Scenario, template: Scenario) -> Scenario:
@@ -190,7 +220,8 @@ def union_flags(scenarios: list[Scenario]) -> Scenario:
 
 @struct.dataclass
 class DisturbanceDraw:
-    """One robot's realisation of a scenario."""
+    """One robot's realisation of a scenario (``plant``: its drawn plant under
+    ``plant_ranges``, else ``None``)."""
 
     mass_scale: Array
     inertia_scale: Array
@@ -198,6 +229,7 @@ class DisturbanceDraw:
     impulse_direction: Array
     impulse_offset: Array
     noise_key: Array
+    plant: PlantDraw | None = None
 
 
 def impulse_count(scenario_: Scenario, duration: float) -> int:
@@ -225,13 +257,22 @@ def draw(scenario_: Scenario, key: Array, duration: float) -> DisturbanceDraw:
     lo, hi = scenario_.force_interval
     gaps = jax.random.uniform(k_gap, (n,), minval=lo, maxval=hi)
     offset = jnp.asarray(scenario_.force_offset, jnp.float32)
+    mass_scale = _scale(scenario_, scenario_.mass_factor, spread, k_mass)
+    inertia_scale = _scale(scenario_, scenario_.inertia_factor, spread, k_inertia)
+    plant = None
+    if scenario_.plant_ranges is not None:
+        # a key of its own, so that the other draws are those without ranges
+        plant = draw_plant(scenario_.plant_ranges, jax.random.fold_in(key, 7))
+        mass_scale = mass_scale * plant.mass_factor
+        inertia_scale = inertia_scale * plant.inertia_factor
     return DisturbanceDraw(
-        mass_scale=_scale(scenario_, scenario_.mass_factor, spread, k_mass),
-        inertia_scale=_scale(scenario_, scenario_.inertia_factor, spread, k_inertia),
+        mass_scale=mass_scale,
+        inertia_scale=inertia_scale,
         impulse_start=jnp.cumsum(gaps),
         impulse_direction=jax.random.uniform(k_dir, (n,), minval=-jnp.pi, maxval=jnp.pi),
         impulse_offset=offset * jax.random.uniform(k_off, (n,), minval=-1.0, maxval=1.0),
         noise_key=k_noise,
+        plant=plant,
     )
 
 
@@ -264,6 +305,7 @@ def body_load(
         inertia=robot.inertia * d.inertia_scale,
         force=longitudinal,
         moment=-offset * longitudinal,
+        friction=None if d.plant is None else d.plant.friction_factor,
     )
 
 
@@ -274,5 +316,7 @@ def measure(scenario_: Scenario, d: DisturbanceDraw, pose: Array, step: Array) -
     sigma = jnp.stack(
         [jnp.asarray(scenario_.noise_position)] * 2 + [jnp.asarray(scenario_.noise_heading)]
     )
+    if d.plant is not None:
+        sigma = sigma * d.plant.noise_factor
     noisy = pose + sigma * jax.random.normal(jax.random.fold_in(d.noise_key, step), (3,))
     return noisy.at[2].set(wrap_angle(noisy[2]))

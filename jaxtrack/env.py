@@ -16,7 +16,8 @@ latency, the dynamic plant and the disturbance scenarios are the rollout's own.
   terminates with reward ``-divergence_penalty``.
 * Domain randomisation per episode from the reset key (docs/HYBRID.md,
   "The environment"): a random training reference, a random initial offset and one of
-  the five scenarios (as one superset scenario with per-robot magnitudes).
+  the five scenarios (as one superset scenario with per-robot magnitudes), and, under
+  ``EnvConfig.plant``, the robot's true plant (``jaxtrack.plant_ranges``).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from jaxtrack.controllers.policy import decision_observation, held_controller
 from jaxtrack.controllers.registry import structure as make_structure
 from jaxtrack.controllers.structures import Structure
 from jaxtrack.env_config import EnvConfig
+from jaxtrack.plant_ranges import PlantRanges
 from jaxtrack.references import Reference, sample, training_reference
 from jaxtrack.reward import TERMS, IntervalRecord, interval_reward
 from jaxtrack.rollout import RobotState, control_step, init_robot, random_offsets
@@ -68,10 +70,12 @@ class EnvState:
     decision: Array
 
 
-def scenario_table() -> dist.Scenario:
+def scenario_table(plant: PlantRanges | None = None) -> dist.Scenario:
     """The five scenarios as one superset scenario (all components on) whose leaves
-    carry a leading axis of 5 (``disturbances.as_superset``)."""
-    named = [dist.scenario(n) for n in dist.SCENARIOS]
+    carry a leading axis of 5 (``disturbances.as_superset``), each drawing its true plant
+    from ``plant`` (``None`` or the identity ranges: the nominal plant)."""
+    ranges = None if plant is None or plant.is_identity else plant
+    named = [dist.scenario(n).replace(plant_ranges=ranges) for n in dist.SCENARIOS]
     template = dist.union_flags(named)
     supersets = [dist.as_superset(s, template) for s in named]
     return jax.tree_util.tree_map(lambda *xs: jnp.asarray(xs, jnp.float32), *supersets)
@@ -95,7 +99,7 @@ class TrackingEnv:
             raise ValueError(f"structure must be a Structure or a name, got {structure!r}.")
         self.action_size = int(self.structure.action_size)
         self.controller = held_controller(self.structure, self.robot, self.config.scales())
-        self.scenarios = scenario_table()
+        self.scenarios = scenario_table(self.config.plant)
         weights = np.asarray(self.config.scenario_weights, np.float64)
         self.scenario_probabilities = jnp.asarray(weights / weights.sum(), jnp.float32)
         self.episode_decisions = self.config.episode_decisions

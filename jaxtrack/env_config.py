@@ -13,6 +13,7 @@ import numpy as np
 
 from jaxtrack import disturbances as dist
 from jaxtrack.checks import is_int, number_in_range, positive_int
+from jaxtrack.plant_ranges import PlantRanges
 from jaxtrack.robot import RobotParams, validate_robot
 from jaxtrack.tracking import ObservationScales
 
@@ -85,10 +86,16 @@ class EnvConfig:
     """The simulated robot (Table 1's TurtleBot3 Waffle Pi by default; e.g.
     --env.robot.mass 2.4 trains for another configuration, which evaluate.py then refuses,
     as its baselines and cells are the default robot's)."""
+    plant: PlantRanges = PlantRanges()
+    """Plant randomisation: the ranges of each episode's true actuator lag, latency, mass,
+    inertia, friction and noise (docs/HYBRID.md, "Plant randomisation"); the identity
+    ranges train on the nominal plant."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.robot, RobotParams):
             raise ValueError(f"robot must be a RobotParams, got {type(self.robot).__name__}.")
+        if not isinstance(self.plant, PlantRanges):
+            raise ValueError(f"plant must be a PlantRanges, got {type(self.plant).__name__}.")
         validate_robot(self.robot)
         object.__setattr__(
             self, "decision_interval", positive_int(self.decision_interval, "decision_interval")
@@ -171,13 +178,15 @@ class EnvConfig:
         """JSON-serialisable settings."""
         d = {k: list(v) if isinstance(v, tuple) else v for k, v in vars(self).items()}
         d["robot"] = dataclasses.asdict(self.robot)
+        d["plant"] = self.plant.to_dict()
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> EnvConfig:
-        """Inverse of :meth:`to_dict` (a run written before ``robot`` existed has the
-        default robot)."""
+        """Inverse of :meth:`to_dict` (a run written before ``robot`` or ``plant`` existed
+        has the default robot and the nominal plant, which is what it trained on)."""
         d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
         if "robot" in d:
             d["robot"] = RobotParams(**d["robot"])
+        d["plant"] = PlantRanges.from_dict(d["plant"]) if "plant" in d else PlantRanges()
         return cls(**d)

@@ -11,12 +11,10 @@ Design decisions (docs/DESIGN.md, "Robot"):
   wheel separation, ``d`` the centre-of-mass offset ahead of the axle, 0 by default, which
   gives the equations of docs/DESIGN.md, "Robot"). A computed-torque PI velocity loop
   designed with the NOMINAL mass and inertia turns the command into wheel torques, clipped
-  at ``torque_max``; the true plant may carry perturbed mass and inertia (the ``params``
-  scenario). With ``velocity_lag > 0`` the command first passes a first-order actuator lag
-  before it enters the loop (:func:`lagged_command`).
+  at ``torque_max``; the true plant may carry perturbed mass, inertia and friction
+  (:class:`BodyLoad`). An actuator lag (:func:`lagged_command`) precedes the loop.
 
-Everything here is per robot (scalars); batching is by ``jax.vmap`` outside.
-"""
+Everything here is per robot (scalars); batching is by ``jax.vmap`` outside."""
 
 from __future__ import annotations
 
@@ -197,19 +195,24 @@ def actuator_init(robot: RobotParams, u0: Array | None = None) -> ActuatorState:
     return ActuatorState.create(u0, jnp.tile(u0, (robot.latency_steps, 1)))
 
 
-def actuate(robot: RobotParams, state: ActuatorState, u_raw: Array) -> tuple[Array, ActuatorState]:
+def actuate(
+    robot: RobotParams, state: ActuatorState, u_raw: Array, delay: Array | None = None
+) -> tuple[Array, ActuatorState]:
     """Command pipeline shared by every controller: saturation, rate limit, latency.
 
     Returns the command that reaches the robot this sample and the new actuator state.
     ``u_prev`` is the limited command before the delay line, so the rate limit holds
-    on what the robot receives whatever the latency.
+    on what the robot receives whatever the latency. The delay is
+    ``robot.latency_steps`` samples, or ``delay`` (a per-robot integer array, at most
+    ``robot.latency_steps``, the line's length: a drawn plant, ``jaxtrack.plant_ranges``).
     """
     v, w = rate_limit(robot, *saturate(robot, u_raw[0], u_raw[1]), state.v_prev, state.w_prev)
     u_limited = jnp.stack([v, w])
     if robot.latency_steps == 0:
         return u_limited, ActuatorState.create(u_limited, state.delay_line)
     line = jnp.concatenate([state.delay_line, u_limited[None]], axis=0)
-    return line[0], ActuatorState.create(u_limited, line[1:])
+    out = line[0] if delay is None else line[robot.latency_steps - delay]
+    return out, ActuatorState.create(u_limited, line[1:])
 
 
 # --------------------------------------------------------------------------------------
@@ -321,18 +324,20 @@ def plant_init(pose: Array, velocity: Array | None = None) -> PlantState:
 
 
 def kinematic_step(
-    robot: RobotParams, state: PlantState, u: Array, integrator: str = "exact"
+    robot: RobotParams,
+    state: PlantState,
+    u: Array,
+    integrator: str = "exact",
+    blend: Array | None = None,
 ) -> PlantState:
     """Advance the kinematic plant one sample with the applied command ``u = (v, w)``.
 
-    With ``robot.velocity_lag > 0`` the body velocity follows ``u`` through a first-order
-    lag (discretised exactly); otherwise it equals ``u``.
+    The body velocity follows ``u`` through a first-order lag (discretised exactly) of
+    ``robot.velocity_lag > 0``, or of a drawn plant's ``blend`` when given; else it is ``u``.
     """
-    if robot.velocity_lag > 0:
+    if blend is None and robot.velocity_lag > 0:
         blend = 1.0 - math.exp(-robot.ts / robot.velocity_lag)
-        velocity = state.velocity + blend * (u - state.velocity)
-    else:
-        velocity = u
+    velocity = u if blend is None else state.velocity + blend * (u - state.velocity)
     v, w = velocity[0], velocity[1]
     if integrator == "exact":
         pose = integrate_pose_exact(state.pose, v, w, robot.ts)
@@ -359,6 +364,8 @@ class BodyLoad:
     inertia: Array
     force: Array
     moment: Array
+    friction: Array | None = None
+    """True viscous friction over nominal (``b_v``, ``b_w``); ``None``: nominal."""
 
 
 def nominal_load(robot: RobotParams) -> BodyLoad:
@@ -390,8 +397,11 @@ def body_accelerations(
     backend the ``(robots, 2)`` intermediates of a stacked form cost layout copies that
     slowed the rollout (docs/PERFORMANCE.md)."""
     r, half, d = robot.wheel_radius, robot.half_track, robot.com_offset
-    force = (tau[0] + tau[1]) / r - robot.b_v * v + load.force
-    moment = half / r * (tau[0] - tau[1]) - robot.b_w * w + load.moment
+    b_v, b_w = robot.b_v, robot.b_w
+    if load.friction is not None:
+        b_v, b_w = b_v * load.friction, b_w * load.friction
+    force = (tau[0] + tau[1]) / r - b_v * v + load.force
+    moment = half / r * (tau[0] - tau[1]) - b_w * w + load.moment
     dv = force / load.mass + d * w**2
     dw = (moment - load.mass * d * v * w) / (load.inertia + load.mass * d**2)
     return dv, dw
@@ -458,7 +468,9 @@ def velocity_loop(
     return wheel_torques(robot, *effort), jnp.stack(integral)
 
 
-def lagged_command(robot: RobotParams, state: PlantState, u: Array) -> Array:
+def lagged_command(
+    robot: RobotParams, state: PlantState, u: Array, blend: Array | None = None
+) -> Array:
     """The setpoint of the velocity loop under a first-order actuator lag.
 
     ``tau_a du_f/dt = u - u_f`` (``tau_a = robot.velocity_lag``) with the applied command
@@ -468,17 +480,21 @@ def lagged_command(robot: RobotParams, state: PlantState, u: Array) -> Array:
     gives ``u_f[k] = 1 - exp(-(k+1) Ts/tau_a)``. ``u_f`` is a convex combination of
     admissible commands and its increments are a first-order filter of ``u``'s, so it
     respects eq. 11-12 whenever ``u`` does (docs/BOUNDS.md, "Stress cells"). Without a lag
-    (``velocity_lag = 0``) the setpoint is ``u`` itself.
+    (``velocity_lag = 0``) the setpoint is ``u`` itself. A drawn plant's ``blend``
+    (``jaxtrack.plant_ranges.lag_blend``, per robot) replaces the robot's lag when given.
     """
-    if robot.velocity_lag <= 0:
-        return u
-    blend = 1.0 - math.exp(-robot.ts / robot.velocity_lag)
+    if blend is None:
+        if robot.velocity_lag <= 0:
+            return u
+        blend = 1.0 - math.exp(-robot.ts / robot.velocity_lag)
     return state.last_command + blend * (u - state.last_command)
 
 
-def dynamic_step(robot: RobotParams, state: PlantState, u: Array, load: BodyLoad) -> PlantState:
-    """One sample of the dynamic plant: actuator lag (if any), velocity loop, torque
-    limit, RK4 of eq. 4."""
-    u = lagged_command(robot, state, u)
+def dynamic_step(
+    robot: RobotParams, state: PlantState, u: Array, load: BodyLoad, blend: Array | None = None
+) -> PlantState:
+    """One sample of the dynamic plant: actuator lag (the robot's, or a drawn plant's
+    ``blend``), velocity loop, torque limit, RK4 of eq. 4."""
+    u = lagged_command(robot, state, u, blend)
     tau, integral = velocity_loop(robot, state, u)
     return plant_step_torque(robot, state, tau, load).update(loop_integral=integral, last_command=u)

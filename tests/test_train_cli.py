@@ -383,6 +383,11 @@ def test_bad_options_are_one_sentence(argv, message, capsys, tmp_path):
         (["--num-envs", "0"], "num_envs must be a positive integer, got 0."),
         (["--total-steps", "-5"], "total_steps must be a positive integer, got -5."),
         (["--td3.batch-size", "0"], "batch_size must be a positive integer, got 0."),
+        (
+            ["--env.plant.actuator-lag", "0.2", "0.1"],
+            "plant range actuator_lag has low 0.2 > high 0.1.",
+        ),
+        (["--env.plant.actuator-lag", "-1", "0.1"], "plant range actuator_lag must be >= 0"),
     ],
 )
 def test_bad_engine_options_are_one_sentence_in_tyros_box(argv, message, capsys, tmp_path):

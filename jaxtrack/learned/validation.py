@@ -2,7 +2,10 @@
 
 The references are draws of :func:`jaxtrack.references.training_reference` from a fixed
 key (never the evaluation circle or figure-eight), the same for every seed, so runs of
-different seeds are validated on the same references, offsets and noise.
+different seeds are validated on the same references, offsets and noise. A run trained
+on randomised plants (``EnvConfig.plant``) is validated on plants drawn from the same
+ranges (its training distribution; the stress cells' exact values are not in the ranges
+a run should use, docs/HYBRID.md, "Plant randomisation").
 """
 
 from __future__ import annotations
@@ -43,7 +46,8 @@ def make_validator(config: TrainConfig) -> Callable[[Any], dict[str, float]]:
     fixed validation references, on the dynamic plant."""
     build = policy_builder(config)
     refs, offsets, keys = validation_set(config.validation_references, config.env.robot_params())
-    chosen = [dist.scenario(s) for s in VALIDATION_SCENARIOS]
+    ranges = None if config.env.plant.is_identity else config.env.plant
+    chosen = [dist.scenario(s).replace(plant_ranges=ranges) for s in VALIDATION_SCENARIOS]
     template = dist.union_flags(chosen)
     n = config.validation_references
 

@@ -9,7 +9,8 @@ latency, the dynamic plant and the disturbance scenarios are the rollout's own.
 
 * Observation: eq. 13 (13 values) through :func:`jaxtrack.tracking.observation`, from the
   MEASURED pose (noisy under noise), with the clipped error integral carried in the
-  controller state (:func:`jaxtrack.controllers.policy.decision_observation`).
+  controller state (:func:`jaxtrack.controllers.policy.decision_observation`), then, with
+  ``EnvConfig.history``, the last decisions' actions, commands and measured velocities.
 * Reward: eq. 15-17 over the interval on the TRUE errors (:func:`interval_reward`).
 * Episodes end by time limit (``truncated``: the critic keeps bootstrapping); a robot
   whose state turns non-finite or whose position error exceeds ``max_position_error``
@@ -30,7 +31,13 @@ import numpy as np
 from flax import struct
 
 from jaxtrack import disturbances as dist
-from jaxtrack.controllers.policy import decision_observation, held_controller
+from jaxtrack.controllers.policy import (
+    decision_observation,
+    held_controller,
+    observation_size,
+    push_history,
+    take_decision,
+)
 from jaxtrack.controllers.registry import structure as make_structure
 from jaxtrack.controllers.structures import Structure
 from jaxtrack.env_config import EnvConfig
@@ -85,8 +92,6 @@ class TrackingEnv:
     """The tracking environment for one robot (module docstring); ``structure`` is a
     :class:`jaxtrack.controllers.structures.Structure` or its name."""
 
-    observation_size: int = 13
-
     def __init__(self, config: EnvConfig | None = None, structure: Structure | str = "hybrid"):
         self.config = EnvConfig() if config is None else config
         if not isinstance(self.config, EnvConfig):
@@ -98,7 +103,9 @@ class TrackingEnv:
         if not isinstance(self.structure, Structure):
             raise ValueError(f"structure must be a Structure or a name, got {structure!r}.")
         self.action_size = int(self.structure.action_size)
-        self.controller = held_controller(self.structure, self.robot, self.config.scales())
+        history = self.config.history or 0
+        self.observation_size = observation_size(self.action_size, history)
+        self.controller = held_controller(self.structure, self.robot, self.config.scales(), history)
         self.scenarios = scenario_table(self.config.plant)
         weights = np.asarray(self.config.scenario_weights, np.float64)
         self.scenario_probabilities = jnp.asarray(weights / weights.sum(), jnp.float32)
@@ -120,7 +127,7 @@ class TrackingEnv:
         measured = dist.measure(scenario, rs.disturbance, rs.plant.pose, rs.step)
         measurement = Measurement(pose=measured, velocity=rs.plant.velocity)
         return decision_observation(
-            rs.controller.integral, measurement, ref, self.robot, self.config.scales()
+            rs.controller, measurement, ref, self.robot, self.config.scales()
         )
 
     def _info(self, terms: dict[str, Array], position_error: Array) -> dict[str, Array]:
@@ -174,8 +181,8 @@ class TrackingEnv:
     def run_interval(self, state: EnvState, action: Array) -> tuple[RobotState, IntervalRecord]:
         """Hold ``action`` (decoded once) for one decision interval; the robot state after
         it and the :class:`IntervalRecord` of its samples."""
-        decoded = self.structure.decode(action)
-        rs = state.robot.replace(controller=state.robot.controller.replace(decoded=decoded))
+        held = take_decision(self.controller.params, state.robot.controller, action)
+        rs = state.robot.replace(controller=held)
 
         def body(rs: RobotState, _: Any) -> tuple[RobotState, IntervalRecord]:
             ref = self._reference_at(state.reference, rs)
@@ -191,6 +198,8 @@ class TrackingEnv:
     def step(self, state: EnvState, action: Array) -> EnvState:
         """One decision interval with ``action`` in [-1, 1]^action_size."""
         rs, record = self.run_interval(state, action)
+        held = push_history(self.controller.params, rs.controller, rs.plant.velocity)
+        rs = rs.replace(controller=held)
         reward, terms = interval_reward(self.config, record, state.command, self.robot.ts)
         ref = self._reference_at(state.reference, rs)
         position_error = jnp.hypot(ref.x - rs.plant.pose[0], ref.y - rs.plant.pose[1])

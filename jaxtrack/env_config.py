@@ -86,6 +86,10 @@ class EnvConfig:
     """The simulated robot (Table 1's TurtleBot3 Waffle Pi by default; e.g.
     --env.robot.mass 2.4 trains for another configuration, which evaluate.py then refuses,
     as its baselines and cells are the default robot's)."""
+    history: int | None = None
+    """Decisions of history in the observation (their actions, last commands and measured
+    velocities; docs/HYBRID.md, "Observation history"), 1 to ``episode_decisions``;
+    ``None``: eq. 13 alone."""
     plant: PlantRanges = PlantRanges()
     """Plant randomisation: the ranges of each episode's true actuator lag, latency, mass,
     inertia, friction and noise (docs/HYBRID.md, "Plant randomisation"); the identity
@@ -144,6 +148,13 @@ class EnvConfig:
                 f"episode_seconds ({self.episode_seconds}) is shorter than one decision "
                 f"interval ({self.decision_seconds} s)."
             )
+        if self.history is not None:
+            if not (is_int(self.history) and 1 <= self.history <= self.episode_decisions):
+                raise ValueError(
+                    f"history must be None (eq. 13 alone) or a number of decisions from 1 to "
+                    f"the episode's {self.episode_decisions}, got {self.history!r}."
+                )
+            object.__setattr__(self, "history", int(self.history))
 
     @property
     def penalty(self) -> float:

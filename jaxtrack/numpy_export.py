@@ -84,6 +84,7 @@ def _policy_arrays(params: Any) -> dict[str, np.ndarray]:
     scales, robot = params.held.scales, params.robot
     out.update(
         decision_interval=np.asarray(int(params.decision_interval)),
+        history=np.asarray(int(params.held.history)),
         ts=_f32(params.held.ts),
         obs_error_scale=_f32(scales.error),
         obs_rate_scale=_f32(scales.rate),

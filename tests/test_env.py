@@ -11,6 +11,7 @@ import pytest
 import jaxtrack as jt
 from jaxtrack.controllers.policy import policy_controller
 from jaxtrack.env import EnvConfig, IntervalRecord, TrackingEnv, interval_reward
+from jaxtrack.plant_ranges import PlantRanges
 from jaxtrack.rl import check_environment
 from jaxtrack.rl.networks import Actor
 
@@ -182,12 +183,31 @@ def test_unknown_structure():
         TrackingEnv(CONFIG, "pid")
 
 
+#: A history in the observation and randomised plants (lag, latency, mass, friction, noise).
+HISTORY_CONFIG = dataclasses.replace(
+    CONFIG,
+    history=3,
+    plant=PlantRanges(
+        actuator_lag=(0.05, 0.15),
+        latency_steps=(1, 3),
+        mass_factor=(0.8, 1.5),
+        friction_factor=(0.5, 2.0),
+        noise_factor=(0.5, 1.5),
+    ),
+)
+
+
 @pytest.mark.slow
-def test_env_and_policy_controller_give_the_same_trajectory(env):
+@pytest.mark.parametrize("history", [False, True], ids=["eq13", "history-and-plants"])
+def test_env_and_policy_controller_give_the_same_trajectory(env, history):
     """The env's decisions (actor on env.obs every step) and the policy controller
-    (actor inside the rollout every decision_interval samples) drive the same robot."""
+    (actor inside the rollout every decision_interval samples) drive the same robot; with a
+    history in the observation (kept by the environment's step and by the controller's
+    decisions, two code paths) and on a drawn plant too."""
+    config = HISTORY_CONFIG if history else CONFIG
+    env = TrackingEnv(config, "hybrid") if history else env
     actor = Actor(hidden_sizes=(16, 16), action_size=env.action_size)
-    params = actor.init(jax.random.key(5), jnp.zeros((13,)))
+    params = actor.init(jax.random.key(5), jnp.zeros((env.observation_size,)))
     # Scale the last layer up so that the actions are far from zero and vary.
     params = jax.tree_util.tree_map(lambda x: 3.0 * x, params)
     key = jax.random.key(11)
@@ -202,7 +222,7 @@ def test_env_and_policy_controller_give_the_same_trajectory(env):
         state = step(state, action)
     assert np.ptp(np.stack(actions)) > 0.5
     reference, offset, scenario, robot_key = env.episode_draws(key)
-    controller = policy_controller(env.structure, actor.apply, params, CONFIG)
+    controller = policy_controller(env.structure, actor.apply, params, config)
     rollout = jt.rollout.simulate(
         controller,
         reference,
@@ -212,8 +232,12 @@ def test_env_and_policy_controller_give_the_same_trajectory(env):
         robots=1,
         robot_keys=robot_key[None],
     )
-    n = CONFIG.decision_interval
+    n = config.decision_interval
     np.testing.assert_allclose(np.asarray(rollout.pose[0, ::n]), np.stack(poses), atol=1e-5)
+    if history:
+        assert env.observation_size == 13 + 3 * (env.action_size + 4)
+        rows = np.asarray(state.obs[13:]).reshape(3, -1)
+        np.testing.assert_allclose(rows[:, : env.action_size], np.stack(actions)[::-1][:3])
 
 
 @pytest.mark.slow

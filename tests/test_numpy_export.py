@@ -63,13 +63,13 @@ def _load_copied(directory):
     return module
 
 
-def _numpy_closed_loop(controller, reference, scenario_name, keys):
+def _numpy_closed_loop(controller, reference, scenario_name, keys, duration=DURATION):
     """The JAX plant (``rollout.control_step``, disturbances included) driven by the NumPy
     controller's commands, one jitted plant step per sample; the true poses ``(robots,
     steps, 3)`` before each step, as ``simulate`` records them."""
     robot = jt.RobotParams()
     scenario = resolve_scenario(scenario_name, "dynamic")
-    steps = int(round(DURATION / robot.ts))
+    steps = int(round(duration / robot.ts))
     replay = Controller(jnp.zeros((ROBOTS, 2)), stateless_init, lambda u, s, m, r: (u, s), "u")
     states = jax.vmap(init_robot, in_axes=(None, None, None, None, 0, 0, None))(
         replay, reference, scenario, robot, jnp.asarray(OFFSETS), keys, steps * robot.ts
@@ -186,3 +186,45 @@ def test_bad_input_is_refused_with_one_sentence(exported, tmp_path, capsys):
         nc.load(tmp_path / "missing.npz")
     with pytest.raises(ValueError, match="does not exist"):
         nc.load(tmp_path / "nowhere")
+
+
+@pytest.mark.slow
+def test_a_policy_with_a_history_exports_and_tracks_like_the_jax_one():
+    """A hybrid policy with three decisions of history in its observation (random actor
+    weights), exported and run in NumPy under noise: the same closed loop as in JAX, 5 s
+    (50 decisions, so the history fills and rolls over). (With the weights scaled up 3x, the
+    fed-back commands make a high-gain loop in which the rounding differences of NumPy and
+    XLA grow to 4e-5 m within 2 s, so the check uses the weights as initialised.)"""
+    from jaxtrack.controllers.policy import observation_size, policy_controller
+    from jaxtrack.controllers.registry import structure as make_structure
+    from jaxtrack.env_config import EnvConfig
+    from jaxtrack.numpy_export import controller_arrays
+    from jaxtrack.rl.networks import Actor
+
+    config = EnvConfig(history=3)
+    structure = make_structure("hybrid", config.robot_params())
+    actor = Actor(hidden_sizes=(16, 16), action_size=structure.action_size)
+    obs = jnp.zeros((observation_size(structure.action_size, 3),))
+    params = actor.init(jax.random.key(2), obs)
+    policy = policy_controller(structure, actor.apply, params, config)
+    exported = nc.NumpyController(controller_arrays(policy))
+    reference = jt.references.feasible_variant(jt.references.figure_eight())
+    keys = jax.random.split(jax.random.key(7), ROBOTS)
+    duration = 5.0
+    jax_rollout = jt.simulate(
+        policy,
+        reference,
+        duration=duration,
+        scenario="noise",
+        initial_offset=OFFSETS,
+        robots=ROBOTS,
+        robot_keys=keys,
+    )
+    poses = _numpy_closed_loop(exported, reference, "noise", keys, duration)
+    jax_poses = np.asarray(jax_rollout.pose)
+    gap = np.max(np.linalg.norm(poses[..., :2] - jax_poses[..., :2], axis=-1))
+    assert gap < 1e-5, f"{gap:.3g} m apart"
+    # without the history the same weights drive another trajectory: the rows matter
+    blind = nc.NumpyController({**controller_arrays(policy), "history": np.asarray(0)})
+    with pytest.raises(ValueError, match="matmul|shapes|dimension"):
+        _numpy_closed_loop(blind, reference, "noise", keys, 0.02)

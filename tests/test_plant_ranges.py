@@ -1,6 +1,6 @@
-"""Plant randomisation (jaxtrack.plant_ranges): a drawn plant is the stress cell's plant
-when its range has one value, the draws cover their ranges, the ranges travel with a run,
-and bad ranges are one sentence each."""
+"""Plant randomisation (jaxtrack.plant_ranges) and the history length: a drawn plant is
+the stress cell's plant when its range has one value, the draws cover their ranges, the
+ranges travel with a run, and bad ranges and lengths are one sentence each."""
 
 import jax
 import jax.numpy as jnp
@@ -160,3 +160,13 @@ def test_lag_blend_is_the_exact_discretisation():
 def test_a_bad_range_is_one_sentence(kwargs, sentence):
     with pytest.raises(ValueError, match="^" + sentence.replace("(", r"\(").replace(")", r"\)")):
         PlantRanges(**kwargs)
+
+
+@pytest.mark.parametrize("history", [0, 301, 2.5, -1])
+def test_a_bad_history_length_is_one_sentence(history):
+    with pytest.raises(ValueError) as info:
+        EnvConfig(history=history)
+    assert str(info.value) == (
+        "history must be None (eq. 13 alone) or a number of decisions from 1 to the "
+        f"episode's 300, got {history!r}."
+    )

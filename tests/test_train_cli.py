@@ -64,6 +64,16 @@ TINY = [
     "1",
     "--env.episode-seconds",
     "2",
+    # a history in the observation and randomised plants, so that every tiny-run test
+    # (resume after kill -9 included) runs through them
+    "--env.history",
+    "2",
+    "--env.plant.actuator-lag",
+    "0",
+    "0.1",
+    "--env.plant.latency-steps",
+    "0",
+    "3",
     "--no-progress",
 ]
 FINAL = ["--eval-robots", "2", "--eval-duration", "1", "--baselines", "smc"]
@@ -112,6 +122,10 @@ def test_tiny_run_writes_the_run_directory(tiny_run):
     config = learned.TrainConfig.from_dict(json.loads((run / "train_config.json").read_text()))
     assert (config.controller, config.num_envs, config.td3.hidden_sizes) == ("td3", 4, (16, 16))
     assert config.env.episode_seconds == 2.0
+    # the history and the plant ranges are recorded and restored
+    assert config.env.history == 2
+    assert config.env.plant.actuator_lag == (0.0, 0.1)
+    assert config.env.plant.latency_steps == (0, 3)
     rows = rows_of(run)
     assert [int(r["chunk"]) for r in rows] == list(range(1, CHUNKS + 1))
     assert set(learned.VALIDATION_FIELDS) <= set(rows[0])
@@ -388,6 +402,7 @@ def test_bad_options_are_one_sentence(argv, message, capsys, tmp_path):
             "plant range actuator_lag has low 0.2 > high 0.1.",
         ),
         (["--env.plant.actuator-lag", "-1", "0.1"], "plant range actuator_lag must be >= 0"),
+        (["--env.history", "0"], "history must be None (eq. 13 alone)"),
     ],
 )
 def test_bad_engine_options_are_one_sentence_in_tyros_box(argv, message, capsys, tmp_path):
@@ -751,6 +766,10 @@ def test_what_is_wrong_with_a_run_or_a_model_is_named_right(tiny_run, tmp_path, 
         f"error: {note} is a file; choose a new directory for the model."
     )
     # a run stopped before its first checkpoint has no selected model either
+    # the run's history travels into the NumPy export (tests/test_numpy_export.py runs one)
+    numpy_out = tmp_path / "numpy"
+    assert export.main([str(run), str(numpy_out), "--format", "numpy"]) == 0
+    assert int(np.load(numpy_out / "controller.npz")["history"]) == 2
     missing = tmp_path / "stopped"
     shutil.copytree(run, missing, ignore=shutil.ignore_patterns("checkpoints", learned.BEST_FILE))
     with pytest.raises(ValueError, match=r"before its first one\); start it again with train.py"):

@@ -8,6 +8,13 @@ measured error (eq. 13). :func:`policy_controller` adds the decisions: at every
 ``decision_interval``-th sample it computes the eq. 13 observation
 (:func:`decision_observation`, the environment's own), calls the actor and decodes its
 action, so ``simulate`` and the evaluation treat a trained run like any baseline.
+
+With a history of ``k`` decisions (``EnvConfig.history``; docs/HYBRID.md, "Observation
+history") the observation also holds, for each of the last ``k`` decisions, its action, the
+structure's last command of that interval and the measured body velocity at its end
+(:class:`History`, :func:`push_history`), so that the policy can tell a lagged, delayed or
+heavy robot from the nominal one; both the environment and :func:`policy_controller` keep it
+in the held state, the same way.
 """
 
 from __future__ import annotations
@@ -36,13 +43,32 @@ Array = jax.Array
 
 
 @struct.dataclass
+class History:
+    """The last decisions, newest first: ``rows[i]`` is ``[action, command / (v_max,
+    w_max), measured velocity / (v_max, w_max)]`` of the decision ``i + 1`` back (zeros
+    before the episode's first); ``action`` is the decision in force and ``command`` the
+    structure's last command (m/s, rad/s), the parts of the next row."""
+
+    rows: Array
+    action: Array
+    command: Array
+
+
+def history_width(action_size: int) -> int:
+    """Values per row of :class:`History`."""
+    return action_size + 4
+
+
+@struct.dataclass
 class HeldState:
     """Per-robot state between decisions: the held decoded action, the structure's own
-    controller state and the clipped integral of the measured error (m s, m s, rad s)."""
+    controller state, the clipped integral of the measured error (m s, m s, rad s) and, with
+    a history in the observation, the :class:`History` (``None`` without)."""
 
     decoded: Any
     inner: Any
     integral: Array
+    history: History | None = None
 
 
 @struct.dataclass
@@ -50,14 +76,46 @@ class HeldParams:
     structure: Structure
     scales: ObservationScales = struct.field(pytree_node=False)
     ts: float = struct.field(pytree_node=False)
+    history: int = struct.field(pytree_node=False, default=0)
+    limits: tuple[float, float] = struct.field(pytree_node=False, default=(1.0, 1.0))
 
 
 def _held_init(params: HeldParams, key: Array) -> HeldState:
+    size = params.structure.action_size
+    history = None
+    if params.history:
+        history = History(
+            rows=jnp.zeros((params.history, history_width(size)), jnp.float32),
+            action=jnp.zeros((size,), jnp.float32),
+            command=jnp.zeros((2,), jnp.float32),
+        )
     return HeldState(
-        decoded=params.structure.decode(jnp.zeros((params.structure.action_size,))),
+        decoded=params.structure.decode(jnp.zeros((size,))),
         inner=params.structure.init(key),
         integral=jnp.zeros((3,), jnp.float32),
+        history=history,
     )
+
+
+def take_decision(params: HeldParams, state: HeldState, action: Array) -> HeldState:
+    """``state`` holding ``action`` (decoded) from now on, remembered for the history."""
+    state = state.replace(decoded=params.structure.decode(action))
+    if state.history is None:
+        return state
+    return state.replace(history=state.history.replace(action=jnp.asarray(action, jnp.float32)))
+
+
+def push_history(params: HeldParams, state: HeldState, velocity: Array) -> HeldState:
+    """At the end of a decision interval: its row (the action held, the last command and
+    the measured ``velocity`` now, both scaled by the limits) becomes the newest."""
+    h = state.history
+    if h is None:
+        return state
+    limits = jnp.asarray(params.limits, jnp.float32)
+    row = jnp.concatenate([h.action, h.command / limits, velocity / limits])
+    row = jnp.where(jnp.isfinite(row), row, 0.0)
+    rows = jnp.concatenate([row[None], h.rows[:-1]], axis=0)
+    return state.replace(history=h.replace(rows=rows))
 
 
 def held_apply(
@@ -68,31 +126,52 @@ def held_apply(
     error = tracking_error(measurement.pose, ref)
     u, inner = params.structure.command(state.decoded, state.inner, measurement, ref)
     integral = clip_integral(state.integral + params.ts * error, params.scales)
-    return u, state.replace(inner=inner, integral=integral)
+    state = state.replace(inner=inner, integral=integral)
+    if state.history is not None:
+        state = state.replace(history=state.history.replace(command=u))
+    return u, state
 
 
 def held_controller(
-    structure: Structure, robot: RobotParams, scales: ObservationScales | None = None
+    structure: Structure,
+    robot: RobotParams,
+    scales: ObservationScales | None = None,
+    history: int = 0,
 ) -> Controller:
     """The per-sample law of ``structure`` with a held decision (initially the zero
-    action's); the environment sets ``state.decoded`` at every decision."""
+    action's); the environment sets it at every decision (:func:`take_decision`) and,
+    with ``history`` decisions in the observation, keeps the :class:`History`."""
     scales = ObservationScales() if scales is None else scales
-    params = HeldParams(structure=structure, scales=scales, ts=float(robot.ts))
+    params = HeldParams(
+        structure=structure,
+        scales=scales,
+        ts=float(robot.ts),
+        history=int(history),
+        limits=(float(robot.v_max), float(robot.w_max)),
+    )
     return Controller(params, _held_init, held_apply, f"held-{structure.name}")
 
 
+def observation_size(action_size: int, history: int = 0) -> int:
+    """Length of :func:`decision_observation`: eq. 13's 13 values and the history."""
+    return 13 + history * history_width(action_size)
+
+
 def decision_observation(
-    integral: Array,
+    state: HeldState,
     measurement: Measurement,
     ref: ReferenceSample,
     robot: RobotParams,
     scales: ObservationScales,
 ) -> Array:
     """Eq. 13 (13 values, scaled by :func:`jaxtrack.tracking.observation`) from the
-    measured pose and velocities; non-finite entries (a diverged robot) become 0."""
+    measured pose and velocities and the error integral of ``state``, then its history's
+    rows, newest first; non-finite entries (a diverged robot) become 0."""
     error = tracking_error(measurement.pose, ref)
     rates = error_rates(error, measurement.velocity, ref)
-    obs = observation(error, rates, integral, ref, robot, scales)
+    obs = observation(error, rates, state.integral, ref, robot, scales)
+    if state.history is not None:
+        obs = jnp.concatenate([obs, state.history.rows.reshape(-1)])
     return jnp.where(jnp.isfinite(obs), obs, 0.0)
 
 
@@ -118,16 +197,18 @@ def _policy_init(params: PolicyParams, key: Array) -> PolicyState:
 def _policy_apply(
     params: PolicyParams, state: PolicyState, measurement: Measurement, ref: ReferenceSample
 ) -> tuple[Array, PolicyState]:
-    held = state.held
     decide = state.sample % params.decision_interval == 0
 
-    def new_decision(h: HeldState) -> Any:
-        obs = decision_observation(h.integral, measurement, ref, params.robot, params.held.scales)
-        action = params.actor_apply(params.actor_params, obs)
-        return params.held.structure.decode(action)
+    def new_decision(h: HeldState) -> HeldState:
+        # the interval that ends now becomes the history's newest row (none before the first)
+        pushed = push_history(params.held, h, measurement.velocity)
+        if h.history is not None:
+            h = jax.tree_util.tree_map(lambda a, b: jnp.where(state.sample > 0, a, b), pushed, h)
+        obs = decision_observation(h, measurement, ref, params.robot, params.held.scales)
+        return take_decision(params.held, h, params.actor_apply(params.actor_params, obs))
 
-    decoded = jax.lax.cond(decide, new_decision, lambda h: h.decoded, held)
-    u, held = held_apply(params.held, held.replace(decoded=decoded), measurement, ref)
+    held = jax.lax.cond(decide, new_decision, lambda h: h, state.held)
+    u, held = held_apply(params.held, held, measurement, ref)
     return u, PolicyState(held=held, sample=state.sample + 1)
 
 
@@ -142,9 +223,10 @@ def policy_controller(
     environment's observation and holds the decoded action in between.
 
     ``env_config`` is the :class:`jaxtrack.env.EnvConfig` the actor was trained with
-    (decision interval, observation scales, robot)."""
+    (decision interval, observation scales, history, robot)."""
     robot = env_config.robot_params()
-    held = held_controller(structure, robot, env_config.scales()).params
+    history = env_config.history or 0
+    held = held_controller(structure, robot, env_config.scales(), history).params
     params = PolicyParams(
         held=held,
         actor_params=actor_params,

@@ -1,5 +1,7 @@
-"""A trained run's actor (ReLU MLP, tanh output), its decoding and held decision, and
-:class:`NumpyController`, which runs any exported controller one control sample at a time.
+"""A trained run's actor (ReLU MLP, tanh output), its decoding and held decision (and the
+history of its last decisions when it was trained with one, ``jaxtrack.controllers.policy
+.History``), and :class:`NumpyController`, which runs any exported controller one control
+sample at a time.
 """
 
 from __future__ import annotations
@@ -125,6 +127,8 @@ class NumpyController:
             p["layers"] = [(p[f"actor_kernel_{i}"], p[f"actor_bias_{i}"]) for i in range(n)]
             p["decision_interval"] = int(p["decision_interval"])
             p["ts"] = F32(p["ts"])
+            # exports written before the history existed have none
+            p["history"] = int(p["history"]) if "history" in p else 0
         if "lqr_v_floor" in p:
             p["lqr_v_floor"] = F32(p["lqr_v_floor"])
         self.params = p
@@ -149,6 +153,11 @@ class NumpyController:
             state["decoded"] = self._decode(zero)
             state["integral"] = np.zeros(shape + (3,), F32)
             state["sample"] = np.zeros(shape, np.int64)
+            if p["history"]:
+                width = self._action_size() + 4
+                state["history_rows"] = np.zeros(shape + (p["history"], width), F32)
+                state["history_action"] = zero
+                state["history_command"] = np.zeros(shape + (2,), F32)
         return state
 
     def _action_size(self) -> int:
@@ -192,11 +201,19 @@ class NumpyController:
         decide = sample % p["decision_interval"] == 0
         decoded = state["decoded"]
         rates = error_rates(e, velocity, ref)
+        new = dict(state)
         if np.any(decide):
             obs = observation(p, state["integral"], e, rates, ref)
-            fresh = self._decode(actor(p["layers"], obs))
+            if p["history"]:
+                new["history_rows"] = self._pushed(state, velocity, decide & (sample > 0))
+                rows = new["history_rows"]
+                obs = np.concatenate([obs, rows.reshape(rows.shape[:-2] + (-1,))], -1)
+            action = actor(p["layers"], obs)
+            fresh = self._decode(action)
             decoded = np.where(decide[..., None], fresh, decoded) if np.ndim(decide) else fresh
-        new = dict(state)
+            if p["history"]:
+                held = state["history_action"]
+                new["history_action"] = np.where(decide[..., None], action, held)
         if self.structure == "hybrid":
             u, new["nnfz"] = hybrid_command(p, decoded, state["nnfz"], e, velocity, ref, rates)
         elif self.structure == "td3":
@@ -207,4 +224,16 @@ class NumpyController:
         new["integral"] = _clip(state["integral"] + p["ts"] * e, -clip, clip)
         new["decoded"] = decoded
         new["sample"] = sample + 1
+        if p["history"]:
+            new["history_command"] = np.asarray(u, F32)
         return u, new
+
+    def _pushed(self, state, velocity, push):
+        """The history's rows with the interval that ends now as the newest, where ``push``."""
+        limits = self.params["obs_reference_scale"][:2]
+        command = state["history_command"] / limits
+        row = np.concatenate([state["history_action"], command, velocity / limits], -1)
+        row = np.where(np.isfinite(row), row, F32(0)).astype(F32)
+        rows = state["history_rows"]
+        moved = np.concatenate([row[..., None, :], rows[..., :-1, :]], -2)
+        return np.where(np.asarray(push)[..., None, None], moved, rows)

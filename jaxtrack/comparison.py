@@ -374,6 +374,15 @@ def ratio_tables(
 #: Cells of the final comparison: (reference, scenario), feasible variant (evaluate.py).
 COMPARISON_REFERENCES = ("circle", "figure_eight")
 COMPARISON_SCENARIOS = ("nominal", "noise")
+#: The stress cells a run trained on randomised plants is compared in as well (its ranges
+#: cover them; docs/HYBRID.md, "Plant randomisation").
+COMPARISON_STRESS = ("lag", "latency-5", "heavy")
+
+
+def comparison_scenarios(randomised_plants: bool) -> tuple[str, ...]:
+    """The final comparison's scenarios: nominal and noise, and the stress cells for a run
+    trained on randomised plants."""
+    return COMPARISON_SCENARIOS + (COMPARISON_STRESS if randomised_plants else ())
 
 
 def compare(
@@ -383,11 +392,13 @@ def compare(
     duration: float = 60.0,
     seed: int = 0,
     name: str = "trained",
+    scenarios: Sequence[str] = COMPARISON_SCENARIOS,
 ) -> list[dict]:
     """Per cell: RMSE of ``trained`` and of each baseline, and the paired per-robot ratio
     RMSE(trained) / RMSE(baseline) (mean and 95 % CI over robots), on the feasible
-    circle and figure-eight, nominal and noise, with evaluate.py's draws."""
-    return compare_all({name: trained}, baselines, robots, duration, seed)[name]
+    circle and figure-eight in ``scenarios`` (nominal and noise), with evaluate.py's
+    draws."""
+    return compare_all({name: trained}, baselines, robots, duration, seed, None, scenarios)[name]
 
 
 def compare_all(
@@ -397,10 +408,11 @@ def compare_all(
     duration: float = 60.0,
     seed: int = 0,
     robot: RobotParams | None = None,
+    scenarios: Sequence[str] = COMPARISON_SCENARIOS,
 ) -> dict[str, list[dict]]:
     """:func:`compare` for several trained controllers (name -> controller) in one sweep:
     the baselines are simulated once, on the same draws as every trained one, on ``robot``
-    (default Table 1's)."""
+    (default Table 1's), in ``scenarios``."""
     clash = sorted(set(trained) & set(baselines))
     if clash:
         raise ValueError(f"trained controllers may not be named like a baseline: {clash}.")
@@ -409,7 +421,7 @@ def compare_all(
         controllers,
         references=COMPARISON_REFERENCES,
         variants=("feasible",),
-        scenarios=COMPARISON_SCENARIOS,
+        scenarios=tuple(scenarios),
         robots=robots,
         duration=duration,
         seed=seed,
@@ -421,7 +433,7 @@ def compare_all(
     for name in trained:
         rows = out.setdefault(name, [])
         for reference in COMPARISON_REFERENCES:
-            for scenario in COMPARISON_SCENARIOS:
+            for scenario in scenarios:
                 ours = per_robot(cells[(name, reference, scenario)])
                 row: dict[str, Any] = {
                     "reference": reference,

@@ -23,9 +23,10 @@ TD3 agent's environment of eq. 13-17; docs/HYBRID.md), for Gymnasium 1.x.
   ``reset(seed=s)`` gives sub-environment ``i`` the key ``jax.random.split(jax.random.key(s),
   num_envs + 1)[i]``; the last key seeds the autoresets.
 
-``structure`` is ``"hybrid"``, ``"td3"`` or ``"lqr-rl"``; ``reference`` is ``None`` (a random
-training reference per episode, as in training), ``"circle"`` or ``"figure_eight"`` (the
-paper's eq. 41-42 time-scaled to be feasible) or a ``jaxtrack.references.Reference``;
+``structure`` is ``"hybrid"``, ``"td3"``, ``"td3-pd"`` or ``"lqr-rl"``; ``reference`` is
+``None`` (a random training reference per episode, as in training), ``"circle"`` or
+``"figure_eight"`` (the paper's eq. 41-42 time-scaled to be feasible) or a
+``jaxtrack.references.Reference``;
 ``config`` is an :class:`~jaxtrack.env.EnvConfig` or a dict of its fields.
 """
 

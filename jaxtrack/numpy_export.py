@@ -21,7 +21,11 @@ from jaxtrack.controllers import REGISTRY
 from jaxtrack.controllers.base import Controller
 from jaxtrack.controllers.lqr import table_axes
 from jaxtrack.controllers.policy import PolicyParams
-from jaxtrack.controllers.structures import HybridStructureParams, LQRRLParams
+from jaxtrack.controllers.structures import (
+    HybridStructureParams,
+    LQRRLParams,
+    PDStructureParams,
+)
 from jaxtrack.learned import load_controller
 from jaxtrack.paths import check_new_directory
 
@@ -102,6 +106,13 @@ def _policy_arrays(params: Any) -> dict[str, np.ndarray]:
         )
     elif structure.name == "td3":
         out["limits"] = _f32(sp)
+    elif structure.name == "td3-pd" and isinstance(sp, PDStructureParams):
+        out.update(
+            ranges_low=_f32(sp.ranges.low),
+            ranges_centre=_f32(sp.ranges.centre),
+            ranges_high=_f32(sp.ranges.high),
+            ranges_log=np.asarray(sp.ranges.log, bool),
+        )
     elif structure.name == "lqr-rl" and isinstance(sp, LQRRLParams):
         out.update(bound=_f32(sp.bound), **_lqr_arrays(sp.lqr))
     else:

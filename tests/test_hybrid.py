@@ -1,4 +1,4 @@
-"""The hybrid command (eq. 31-32), hybrid-fixed and the three policy structures
+"""The hybrid command (eq. 31-32), hybrid-fixed and the four policy structures
 (jaxtrack/controllers/hybrid.py, structures.py; docs/HYBRID.md)."""
 
 import jax
@@ -15,6 +15,7 @@ from jaxtrack.controllers.structures import (
     hybrid_structure,
     lqr_rl_structure,
     squash,
+    td3_pd_structure,
     td3_structure,
 )
 
@@ -126,3 +127,28 @@ def test_td3_and_lqr_rl_actions_scale_to_the_limits():
     )
     with pytest.raises(ValueError, match="unknown policy structure"):
         structure("mpc")
+
+
+def test_td3_pd_sets_the_pd_gains_in_the_hybrid_ranges():
+    """Zero action: the registry's pd gains exactly; +-1: kp x4 and /4 (log space), kd from
+    0 up to 0.5 (linear, never below 0); the command is the PD law of those gains."""
+    s = td3_pd_structure()
+    centre = pd().params
+    zero = s.decode(jnp.zeros(6))
+    np.testing.assert_array_equal(np.asarray(zero.kp), np.asarray(centre.kp))
+    np.testing.assert_array_equal(np.asarray(zero.kd), np.asarray(centre.kd))
+    high, low = s.decode(jnp.ones(6)), s.decode(-jnp.ones(6))
+    np.testing.assert_allclose(np.asarray(high.kp), 4 * np.asarray(centre.kp), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(low.kp), np.asarray(centre.kp) / 4, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(high.kd), np.asarray(centre.kd) + 0.5, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(low.kd), np.zeros(3, np.float32))
+    gains = s.decode(jnp.array([0.5, -0.3, 0.2, 0.9, 0.1, 0.4]))
+    measurement = jt.tracking.Measurement(
+        pose=jnp.array([0.1, -0.2, 0.3]), velocity=jnp.array([0.1, 0.2])
+    )
+    ref = jt.references.sample(jt.references.circle(), jnp.float32(1.0))
+    u, _ = s.command(gains, (), measurement, ref)
+    expected, _ = pd(kp=gains.kp, kd=gains.kd).apply((), measurement, ref)
+    np.testing.assert_allclose(np.asarray(u), np.asarray(expected), rtol=1e-6)
+    with pytest.raises(ValueError, match="fixed must be a pd"):
+        td3_pd_structure(fixed=hybrid_fixed())

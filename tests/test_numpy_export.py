@@ -189,12 +189,14 @@ def test_bad_input_is_refused_with_one_sentence(exported, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_a_policy_with_a_history_exports_and_tracks_like_the_jax_one():
-    """A hybrid policy with three decisions of history in its observation (random actor
-    weights), exported and run in NumPy under noise: the same closed loop as in JAX, 5 s
-    (50 decisions, so the history fills and rolls over). (With the weights scaled up 3x, the
-    fed-back commands make a high-gain loop in which the rounding differences of NumPy and
-    XLA grow to 4e-5 m within 2 s, so the check uses the weights as initialised.)"""
+@pytest.mark.parametrize("name", ["hybrid", "td3-pd"])
+def test_a_policy_with_a_history_exports_and_tracks_like_the_jax_one(name):
+    """A hybrid (and a td3-pd) policy with three decisions of history in its observation
+    (random actor weights), exported and run in NumPy under noise: the same closed loop as
+    in JAX, 5 s (50 decisions, so the history fills and rolls over). (With the weights
+    scaled up 3x, the fed-back commands make a high-gain loop in which the rounding
+    differences of NumPy and XLA grow to 4e-5 m within 2 s, so the check uses the weights
+    as initialised.)"""
     from jaxtrack.controllers.policy import observation_size, policy_controller
     from jaxtrack.controllers.registry import structure as make_structure
     from jaxtrack.env_config import EnvConfig
@@ -202,7 +204,7 @@ def test_a_policy_with_a_history_exports_and_tracks_like_the_jax_one():
     from jaxtrack.rl.networks import Actor
 
     config = EnvConfig(history=3)
-    structure = make_structure("hybrid", config.robot_params())
+    structure = make_structure(name, config.robot_params())
     actor = Actor(hidden_sizes=(16, 16), action_size=structure.action_size)
     obs = jnp.zeros((observation_size(structure.action_size, 3),))
     params = actor.init(jax.random.key(2), obs)

@@ -42,7 +42,7 @@ def test_derived_views_follow_the_entries(monkeypatch):
     monkeypatch.setitem(registry.ENTRIES, "extra", extra)
     assert registry.builders()["extra"] is jt.controllers.kanayama
     assert REGISTRY["extra"] is jt.controllers.kanayama and "extra" not in registry.STRUCTURES
-    assert set(registry.STRUCTURES) == {"td3", "lqr-rl", "hybrid"}
+    assert set(registry.STRUCTURES) == {"td3", "td3-pd", "lqr-rl", "hybrid"}
     assert registry.structure("td3").name == "td3"
     assert registry.paper_names()["extra"] == "Extra"
     raw = [name for name in tuning.GRIDS if not name.endswith(jt.pose_filter.SUFFIX)]

@@ -149,7 +149,9 @@ def test_tiny_run_writes_the_run_directory(tiny_run):
     zero = summary["zero_action_validation"]  # the dashed line of the learning curve
     assert set(zero) == set(learned.VALIDATION_FIELDS) and 0 < zero["val_rmse"] < 10
     cells = {(c["reference"], c["scenario"]) for c in summary["comparison"]}
-    assert cells == {(r, s) for r in ("circle", "figure_eight") for s in ("nominal", "noise")}
+    # trained on randomised plants: compared in the stress cells too
+    scenarios = ("nominal", "noise", "lag", "latency-5", "heavy")
+    assert cells == {(r, s) for r in ("circle", "figure_eight") for s in scenarios}
     for cell in summary["comparison"]:
         assert set(cell["rmse"]) == {"td3", "smc"} and set(cell["ratio"]) == {"smc"}
         assert cell["ratio"]["smc"]["n"] == 2
@@ -376,7 +378,10 @@ def test_seeds_that_the_devices_do_not_divide_are_refused(env_vars, tmp_path):
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["--controller", "pid"], "unknown controller 'pid'; choose from td3, lqr-rl, hybrid."),
+        (
+            ["--controller", "pid"],
+            "unknown controller 'pid'; choose from td3, td3-pd, lqr-rl, hybrid.",
+        ),
         (["--seeds", "0"], "--seeds must be a positive integer, got 0."),
         (
             ["--seeds", "2", "--batching", "scan"],

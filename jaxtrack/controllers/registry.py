@@ -27,6 +27,7 @@ from jaxtrack.controllers.structures import (
     Structure,
     hybrid_structure,
     lqr_rl_structure,
+    td3_pd_structure,
     td3_structure,
 )
 from jaxtrack.robot import RobotParams
@@ -65,6 +66,12 @@ ENTRIES: dict[str, Entry] = {
         hybrid_fixed, None, "the hybrid's zero action: PD, NNFZ and SMC fused at fixed weights"
     ),
     "td3": Entry(None, "TD3", "a trained run: the agent commands (v, w) directly", td3_structure),
+    "td3-pd": Entry(
+        None,
+        None,
+        "a trained run: the agent sets the gains of the TD3 layer's PD law (eq. 14)",
+        td3_pd_structure,
+    ),
     "lqr-rl": Entry(
         None,
         "LQR+RL",

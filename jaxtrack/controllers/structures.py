@@ -1,4 +1,4 @@
-"""The three learned policy structures on one TD3 engine (docs/HYBRID.md, "Policy structures").
+"""The four learned policy structures on one TD3 engine (docs/HYBRID.md, "Policy structures").
 
 A :class:`Structure` turns an agent action in ``[-1, 1]^action_size`` into a per-robot
 command law. Every decision interval the action is ``decode``-d once (gains, or a command
@@ -11,6 +11,9 @@ sample with the structure's own controller state (the NNFZ of the hybrid adapts 
   ZERO action is exactly ``hybrid-fixed``.
 * ``td3`` (2 actions): the agent outputs ``(v, w) = a * (v_max, w_max)`` directly (the
   paper's "TD3" baseline).
+* ``td3-pd`` (6 actions): the agent sets the gains ``Kp, Kd`` of the hybrid's TD3 layer
+  ``u_TD3`` (eq. 14, the PD law with the reference's feed-forward), squashed as the
+  hybrid's are around the ``pd`` registry gains; the zero action is that ``pd``.
 * ``lqr-rl`` (2 actions): the scheduled LQR (``lqr()``, tuned) plus a bounded learned
   residual ``a * RESIDUAL_FRACTION * (v_max, w_max)`` (the paper's "LQR+RL"); the zero
   action is the tuned LQR.
@@ -29,9 +32,10 @@ from flax import struct
 from jaxtrack.controllers import hybrid as hy
 from jaxtrack.controllers.anfis import nnfz_init
 from jaxtrack.controllers.lqr import LQRParams, lqr, lqr_command
+from jaxtrack.controllers.pd import PDGains, pd, pd_command
 from jaxtrack.references import ReferenceSample
 from jaxtrack.robot import RobotParams
-from jaxtrack.tracking import Measurement, tracking_error
+from jaxtrack.tracking import Measurement, error_rates, tracking_error
 
 Array = jax.Array
 
@@ -114,12 +118,12 @@ GAIN_FIELDS = ("kp", "kd", "lam", "eta", "logits")
 GAIN_SIZES = {"kp": 3, "kd": 3, "lam": 2, "eta": 2, "logits": 3}
 
 
-def hybrid_ranges(centre: hy.HybridGains) -> GainRanges:
-    """:data:`HYBRID_RANGES` around ``centre``. A ``"factor"`` gain with a zero centre
-    falls back to the linear span ``[0, f]``; a linear gain never goes below 0 (the
-    logits may)."""
+def hybrid_ranges(centre: Any, fields: tuple[str, ...] = GAIN_FIELDS) -> GainRanges:
+    """:data:`HYBRID_RANGES` of ``fields`` around ``centre`` (gains with those fields). A
+    ``"factor"`` gain with a zero centre falls back to the linear span ``[0, f]``; a linear
+    gain never goes below 0 (the logits may)."""
     lows, highs, logs = [], [], []
-    for name in GAIN_FIELDS:
+    for name in fields:
         kind, size = HYBRID_RANGES[name]
         c = np.asarray(getattr(centre, name), np.float64)
         s = np.broadcast_to(np.asarray(size, np.float64), c.shape)
@@ -134,7 +138,7 @@ def hybrid_ranges(centre: hy.HybridGains) -> GainRanges:
         logs.append((lo > 0) if kind == "factor" else np.zeros(c.shape, bool))
     f32 = lambda xs: jnp.asarray(np.concatenate(xs), jnp.float32)  # noqa: E731
     # The centre is kept as the float32 gains themselves, so decode(0) == centre bitwise.
-    centre_f32 = jnp.concatenate([jnp.ravel(getattr(centre, n)) for n in GAIN_FIELDS])
+    centre_f32 = jnp.concatenate([jnp.ravel(getattr(centre, n)) for n in fields])
     return GainRanges(
         low=f32(lows),
         centre=centre_f32.astype(jnp.float32),
@@ -206,6 +210,42 @@ def td3_structure(robot: RobotParams | None = None) -> Structure:
     robot = RobotParams() if robot is None else robot
     limits = jnp.asarray([robot.v_max, robot.w_max], jnp.float32)
     return Structure(limits, _td3_decode, _stateless, _held_command, 2, "td3")
+
+
+# --------------------------------------------------------------------------------------
+# td3-pd: the agent's gains of the TD3 layer's PD law
+# --------------------------------------------------------------------------------------
+
+#: The gains the ``td3-pd`` agent sets, in action order (3 each).
+PD_FIELDS = ("kp", "kd")
+
+
+@struct.dataclass
+class PDStructureParams:
+    ranges: GainRanges
+
+
+def _pd_decode(params: PDStructureParams, action: Array) -> PDGains:
+    flat = squash(params.ranges, action)
+    return PDGains(kp=flat[:3], kd=flat[3:])
+
+
+def _pd_command(params: PDStructureParams, decoded: PDGains, state, measurement, ref):
+    del params
+    error = tracking_error(measurement.pose, ref)
+    return pd_command(decoded, error, error_rates(error, measurement.velocity, ref), ref), state
+
+
+def td3_pd_structure(robot: RobotParams | None = None, fixed: Any = None) -> Structure:
+    """The ``td3-pd`` structure centred on ``fixed`` (a ``pd()`` controller, default the
+    registry's gains): ``decode(0)`` gives its gains exactly. ``robot`` is unused (the PD
+    law takes no limits), for the registry's one signature."""
+    del robot
+    fixed = pd() if fixed is None else fixed
+    if not isinstance(fixed.params, PDGains):
+        raise ValueError(f"fixed must be a pd() controller, got {fixed.name!r}.")
+    params = PDStructureParams(ranges=hybrid_ranges(fixed.params, PD_FIELDS))
+    return Structure(params, _pd_decode, _stateless, _pd_command, 6, "td3-pd")
 
 
 # --------------------------------------------------------------------------------------

@@ -238,7 +238,8 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult | l
     final_s = 0.0
     if config.final_evaluation:
         t0 = time.perf_counter()
-        cells = len(comparison.COMPARISON_REFERENCES) * len(comparison.COMPARISON_SCENARIOS)
+        scenarios = comparison.comparison_scenarios(not config.env.plant.is_identity)
+        cells = len(comparison.COMPARISON_REFERENCES) * len(scenarios)
         status(
             f"final comparison: {len(names)} trained + {len(config.baselines)} baseline "
             f"controllers x {cells} cells x {config.eval_robots} robots x "
@@ -252,6 +253,7 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult | l
             config.eval_duration,
             config.eval_seed,
             config.env.robot_params(),
+            scenarios,
         )
         final_s = time.perf_counter() - t0
         status(f"final comparison done in {final_s:.0f} s")

@@ -165,7 +165,7 @@ class NumpyController:
 
     def _decode(self, action):
         p = self.params
-        if self.structure == "hybrid":
+        if self.structure in ("hybrid", "td3-pd"):
             return squash(p, action)
         bound = p["limits"] if self.structure == "td3" else p["bound"]
         return _clip(action, -1, 1) * bound
@@ -218,6 +218,8 @@ class NumpyController:
             u, new["nnfz"] = hybrid_command(p, decoded, state["nnfz"], e, velocity, ref, rates)
         elif self.structure == "td3":
             u = decoded
+        elif self.structure == "td3-pd":
+            u = pd_command(decoded[..., :3], decoded[..., 3:], e, rates, ref)
         else:
             u = lqr_command(p, e, ref) + decoded
         clip = p["obs_integral_clip"]

@@ -68,6 +68,7 @@ STRUCTURE_REQUIRED = {
         *NNFZ_ARRAYS,
     ),
     "td3": ("limits",),
+    "td3-pd": ("ranges_low", "ranges_centre", "ranges_high", "ranges_log"),
     "lqr-rl": ("bound", "lqr_table", "lqr_v_axis", "lqr_w_axis", "lqr_v_floor"),
 }
 

@@ -194,10 +194,13 @@ class EnvConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> EnvConfig:
-        """Inverse of :meth:`to_dict` (a run written before ``robot`` or ``plant`` existed
-        has the default robot and the nominal plant, which is what it trained on)."""
+        """Inverse of :meth:`to_dict`; also takes a partial dict, whose ``robot`` and
+        ``plant`` may be given as dicts or as objects (a run written before ``robot`` or
+        ``plant`` existed has the default robot and the nominal plant, which is what it
+        trained on)."""
         d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-        if "robot" in d:
+        if isinstance(d.get("robot"), dict):
             d["robot"] = RobotParams(**d["robot"])
-        d["plant"] = PlantRanges.from_dict(d["plant"]) if "plant" in d else PlantRanges()
+        if isinstance(d.get("plant"), dict):
+            d["plant"] = PlantRanges.from_dict(d["plant"])
         return cls(**d)

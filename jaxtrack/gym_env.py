@@ -55,7 +55,7 @@ def _config(config: EnvConfig | dict | None) -> EnvConfig:
     if config is None or isinstance(config, EnvConfig):
         return EnvConfig() if config is None else config
     if isinstance(config, dict):
-        return EnvConfig.from_dict(config) if "robot" in config else EnvConfig(**config)
+        return EnvConfig.from_dict(config)
     raise ValueError(f"config must be an EnvConfig or a dict, got {type(config).__name__}.")
 
 

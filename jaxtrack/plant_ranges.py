@@ -97,7 +97,7 @@ class PlantRanges:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PlantRanges:
         """Inverse of :meth:`to_dict`."""
-        return cls(**{k: tuple(v) for k, v in d.items()})
+        return cls(**{k: tuple(v) if isinstance(v, list | tuple) else v for k, v in d.items()})
 
 
 @struct.dataclass

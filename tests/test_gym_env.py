@@ -104,3 +104,21 @@ def test_a_named_reference_and_bad_arguments():
         gym_env.make_tracking_env(STRUCTURE, "square", CONFIG)
     with pytest.raises(ValueError, match="render_mode must be None or 'rgb_array'"):
         gym_env.TrackingGymEnv(STRUCTURE, config=CONFIG, render_mode="human")
+
+
+@pytest.mark.slow
+def test_plant_ranges_and_a_history_are_make_keywords():
+    """``config`` as a dict of EnvConfig fields, the plant ranges and the history among
+    them (as JSON would give them: lists): the spaces follow the history."""
+    config = {
+        "reference_pool": 8,
+        "episode_seconds": 1.0,
+        "history": 2,
+        "plant": {"actuator_lag": [0.0, 0.15], "latency_steps": 3},
+    }
+    env = gymnasium.make(gym_env.ENV_ID, structure=STRUCTURE, config=config)
+    inner = env.unwrapped.env
+    assert inner.config.plant.actuator_lag == (0.0, 0.15)
+    assert inner.config.plant.latency_steps == (3,)
+    assert env.observation_space.shape == (13 + 2 * (2 + 4),)
+    env.close()

@@ -132,7 +132,7 @@ def advance(
     """:func:`control_step`, also returning the measured pose the controller saw (3,)
     (for the observe hook of ``jaxtrack.batch.Traces``)."""
     robot = dist.true_robot(scenario, robot)
-    blend = dist.lag_blend(state.disturbance, robot.ts)
+    blend = dist.drawn_lag_blend(state.disturbance, robot.ts)
     t = state.step.astype(jnp.float32) * robot.ts
     error = tracking_error(state.plant.pose, ref)
     measured = dist.measure(scenario, state.disturbance, state.plant.pose, state.step)
@@ -140,7 +140,7 @@ def advance(
         state.controller, Measurement(pose=measured, velocity=state.plant.velocity), ref
     )
     u, actuator = actuate(
-        robot, state.actuator, u_raw, dist.delay(scenario, state.disturbance, robot)
+        robot, state.actuator, u_raw, dist.drawn_delay(scenario, state.disturbance, robot)
     )
     if plant == "kinematic":
         plant_state = kinematic_step(robot, state.plant, u, blend=blend)

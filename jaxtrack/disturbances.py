@@ -161,7 +161,7 @@ def true_robot(scenario_: Scenario, robot: RobotParams) -> RobotParams:
     to the robot's, its ``actuator_lag`` (when positive) as the robot's ``velocity_lag``.
     The controllers never see it: they get no robot at all (``rollout.control_step``).
     Under ``plant_ranges`` the delay line is longer by the largest drawn latency
-    (:func:`delay`)."""
+    (:func:`drawn_delay`)."""
     latency, lag = scenario_.plant_change[:2]
     if scenario_.plant_ranges is not None:
         latency += scenario_.plant_ranges.max_latency
@@ -173,7 +173,7 @@ def true_robot(scenario_: Scenario, robot: RobotParams) -> RobotParams:
     )
 
 
-def delay(scenario_: Scenario, d: DisturbanceDraw, true: RobotParams) -> Array | None:
+def drawn_delay(scenario_: Scenario, d: DisturbanceDraw, true: RobotParams) -> Array | None:
     """A drawn plant's total command delay (samples) on the :func:`true_robot` ``true``
     (``None``: the robot's own, ``true.latency_steps``)."""
     if d.plant is None:
@@ -181,7 +181,7 @@ def delay(scenario_: Scenario, d: DisturbanceDraw, true: RobotParams) -> Array |
     return true.latency_steps - scenario_.plant_ranges.max_latency + d.plant.latency
 
 
-def lag_blend(d: DisturbanceDraw, ts: float) -> Array | None:
+def drawn_lag_blend(d: DisturbanceDraw, ts: float) -> Array | None:
     """A drawn plant's actuator-lag blend (``None``: the robot's own lag)."""
     return None if d.plant is None else plant_lag_blend(d.plant.actuator_lag, ts)
 

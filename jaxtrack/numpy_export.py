@@ -76,6 +76,16 @@ def _hybrid_layers(layers: Any) -> dict[str, np.ndarray]:
     return {**_nnfz_arrays(layers.nnfz), "phi": _f32(layers.phi)}
 
 
+def _range_arrays(ranges: Any) -> dict[str, np.ndarray]:
+    """A structure's gain ranges (``structures.GainRanges``)."""
+    return {
+        "ranges_low": _f32(ranges.low),
+        "ranges_centre": _f32(ranges.centre),
+        "ranges_high": _f32(ranges.high),
+        "ranges_log": np.asarray(ranges.log, bool),
+    }
+
+
 def _policy_arrays(params: Any) -> dict[str, np.ndarray]:
     structure = params.held.structure
     out: dict[str, np.ndarray] = {"structure": np.asarray(structure.name)}
@@ -97,22 +107,11 @@ def _policy_arrays(params: Any) -> dict[str, np.ndarray]:
     )
     sp = structure.params
     if structure.name == "hybrid" and isinstance(sp, HybridStructureParams):
-        out.update(
-            ranges_low=_f32(sp.ranges.low),
-            ranges_centre=_f32(sp.ranges.centre),
-            ranges_high=_f32(sp.ranges.high),
-            ranges_log=np.asarray(sp.ranges.log, bool),
-            **_hybrid_layers(sp.layers),
-        )
+        out.update(**_range_arrays(sp.ranges), **_hybrid_layers(sp.layers))
     elif structure.name == "td3":
         out["limits"] = _f32(sp)
     elif structure.name == "td3-pd" and isinstance(sp, PDStructureParams):
-        out.update(
-            ranges_low=_f32(sp.ranges.low),
-            ranges_centre=_f32(sp.ranges.centre),
-            ranges_high=_f32(sp.ranges.high),
-            ranges_log=np.asarray(sp.ranges.log, bool),
-        )
+        out.update(_range_arrays(sp.ranges))
     elif structure.name == "lqr-rl" and isinstance(sp, LQRRLParams):
         out.update(bound=_f32(sp.bound), **_lqr_arrays(sp.lqr))
     else:

@@ -3,7 +3,7 @@
 :func:`prepare` checks everything (options, the run directory, a resumable checkpoint)
 before anything is written; :func:`run_plan` trains with the TD3 engine of
 :mod:`jaxtrack.rl`, validates every few chunks (:mod:`jaxtrack.learned.validation`), compares
-the trained policy with the tuned baselines (:func:`jaxtrack.comparison.compare_all`) and
+the trained policy with the tuned baselines (:func:`jaxtrack.final_comparison.compare_all`) and
 writes the run directory (:mod:`jaxtrack.learned.store`). ``--seeds K`` trains K agents in one
 program (:func:`jaxtrack.rl.make_train_many`), each into its own run ``seed-<s>/``.
 """
@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxtrack import comparison
+from jaxtrack import final_comparison
 from jaxtrack.evaluation import strict_json
 from jaxtrack.learned.config import TrainConfig, check_config
 from jaxtrack.learned.policy import make_env, policy_from_params
@@ -238,15 +238,15 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult | l
     final_s = 0.0
     if config.final_evaluation:
         t0 = time.perf_counter()
-        scenarios = comparison.comparison_scenarios(not config.env.plant.is_identity)
-        cells = len(comparison.COMPARISON_REFERENCES) * len(scenarios)
+        scenarios = final_comparison.comparison_scenarios(not config.env.plant.is_identity)
+        cells = len(final_comparison.COMPARISON_REFERENCES) * len(scenarios)
         status(
             f"final comparison: {len(names)} trained + {len(config.baselines)} baseline "
             f"controllers x {cells} cells x {config.eval_robots} robots x "
             f"{config.eval_duration:g} s (this compiles and simulates every controller; "
             "minutes at the default size)..."
         )
-        comparisons = comparison.compare_all(
+        comparisons = final_comparison.compare_all(
             {n: policy_from_params(config, p) for n, p in zip(names, actors, strict=True)},
             config.baselines,
             config.eval_robots,
@@ -305,8 +305,8 @@ def run_plan(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult | l
                 f"robots for every controller (seed {config.eval_seed}). A ratio below 1 means "
                 f"{name} tracks with a lower RMSE than the baseline:\n"
             )
-            log(comparison.run_table(comparisons[name], name))
-            summary["verdict"] = comparison.run_verdict(comparisons[name], name)
+            log(final_comparison.run_table(comparisons[name], name))
+            summary["verdict"] = final_comparison.run_verdict(comparisons[name], name)
             log("\n" + summary["verdict"])
         write_json_atomic(agent_run / SUMMARY_FILE, strict_json(summary))
         log(

@@ -16,7 +16,7 @@ from jaxtrack import inspection as ins
 from jaxtrack import learned
 from jaxtrack import metrics as M
 from jaxtrack.controllers import hybrid_fixed, kanayama
-from jaxtrack.controllers.policy import decision_observation
+from jaxtrack.controllers.policy import HeldState, decision_observation
 from jaxtrack.learned import notebook_run
 from jaxtrack.references import feasible_variant, figure_eight, sample
 from jaxtrack.rl.networks import Actor
@@ -70,7 +70,8 @@ def test_gains_are_the_decoded_actions_of_the_recorded_states(setup):
             if k % interval == 0:
                 rs = sample(ref, jnp.float32(k * ts))
                 m = Measurement(pose=jnp.asarray(pose[r, k]), velocity=jnp.asarray(velocity[r, k]))
-                obs = decision_observation(integral, m, rs, robot, scales)
+                held = HeldState(decoded=None, inner=None, integral=integral)  # no history
+                obs = decision_observation(held, m, rs, robot, scales)
                 expected = ins.flat_gains(env.structure.decode(actor.apply(params, obs)))
                 np.testing.assert_allclose(gains[r, k], np.asarray(expected), rtol=2e-5, atol=2e-5)
             else:

@@ -132,7 +132,6 @@ def advance(
     """:func:`control_step`, also returning the measured pose the controller saw (3,)
     (for the observe hook of ``jaxtrack.batch.Traces``)."""
     robot = dist.true_robot(scenario, robot)
-    blend = dist.drawn_lag_blend(state.disturbance, robot.ts)
     t = state.step.astype(jnp.float32) * robot.ts
     error = tracking_error(state.plant.pose, ref)
     measured = dist.measure(scenario, state.disturbance, state.plant.pose, state.step)
@@ -143,14 +142,16 @@ def advance(
         robot, state.actuator, u_raw, dist.drawn_delay(scenario, state.disturbance, robot)
     )
     if plant == "kinematic":
-        plant_state = kinematic_step(robot, state.plant, u, blend=blend)
+        plant_state = kinematic_step(robot, state.plant, u)
     else:
         load = (
             dist.body_load(scenario, state.disturbance, robot, t, state.plant.pose[2])
             if scenario.needs_dynamics
             else nominal_load(robot)
         )
-        plant_state = dynamic_step(robot, state.plant, u, load, blend)
+        plant_state = dynamic_step(
+            robot, state.plant, u, load, dist.drawn_lag_blend(state.disturbance)
+        )
     # One sum is non-finite exactly when any term is (inf - inf is NaN): one check, no stack.
     p = plant_state
     finite = jnp.isfinite(p.x + p.y + p.theta + p.v + p.w + u[0] + u[1])
@@ -198,7 +199,7 @@ def init_robot(
         plant=plant_init(initial_pose(reference, offset)),
         actuator=actuator_init(dist.true_robot(scenario, robot)),
         controller=controller.init(k_ctrl),
-        disturbance=dist.draw(scenario, k_dist, duration),
+        disturbance=dist.draw(scenario, k_dist, duration, robot.ts),
         step=jnp.int32(0),
         diverged=jnp.bool_(False),
     )

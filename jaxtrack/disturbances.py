@@ -49,7 +49,6 @@ import numpy as np
 from flax import struct
 
 from jaxtrack.plant_ranges import PlantDraw, PlantRanges, draw_plant
-from jaxtrack.plant_ranges import lag_blend as plant_lag_blend
 from jaxtrack.robot import BodyLoad, RobotParams, wrap_angle
 
 Array = jax.Array
@@ -181,9 +180,9 @@ def drawn_delay(scenario_: Scenario, d: DisturbanceDraw, true: RobotParams) -> A
     return true.latency_steps - scenario_.plant_ranges.max_latency + d.plant.latency
 
 
-def drawn_lag_blend(d: DisturbanceDraw, ts: float) -> Array | None:
+def drawn_lag_blend(d: DisturbanceDraw) -> Array | None:
     """A drawn plant's actuator-lag blend (``None``: the robot's own lag)."""
-    return None if d.plant is None else plant_lag_blend(d.plant.actuator_lag, ts)
+    return None if d.plant is None else d.plant.lag_blend
 
 
 def as_superset(scenario_: Scenario, template: Scenario) -> Scenario:
@@ -249,8 +248,11 @@ def _scale(scenario_: Scenario, factor: float, spread: Array, key: Array) -> Arr
     return scale if factor == 1.0 else jnp.float32(factor) * scale
 
 
-def draw(scenario_: Scenario, key: Array, duration: float) -> DisturbanceDraw:
-    """Sample one robot's disturbances for an episode of ``duration`` seconds."""
+def draw(
+    scenario_: Scenario, key: Array, duration: float, ts: float | None = None
+) -> DisturbanceDraw:
+    """Sample one robot's disturbances for an episode of ``duration`` seconds (``ts``, the
+    sample time, is needed under ``plant_ranges``: the drawn lag's blend)."""
     k_mass, k_inertia, k_gap, k_dir, k_off, k_noise = jax.random.split(key, 6)
     spread = jnp.asarray(scenario_.param_spread, jnp.float32)
     n = impulse_count(scenario_, duration)
@@ -262,7 +264,9 @@ def draw(scenario_: Scenario, key: Array, duration: float) -> DisturbanceDraw:
     plant = None
     if scenario_.plant_ranges is not None:
         # a key of its own, so that the other draws are those without ranges
-        plant = draw_plant(scenario_.plant_ranges, jax.random.fold_in(key, 7))
+        if ts is None:
+            raise ValueError("a scenario with plant_ranges needs the sample time ts to draw.")
+        plant = draw_plant(scenario_.plant_ranges, jax.random.fold_in(key, 7), ts)
         mass_scale = mass_scale * plant.mass_factor
         inertia_scale = inertia_scale * plant.inertia_factor
     return DisturbanceDraw(

@@ -29,9 +29,15 @@ Array = jax.Array
 
 #: The largest extra latency a range may draw (samples): the delay line is this long.
 MAX_LATENCY_STEPS = 50
-#: Uniform ranges ``(low, high)`` of :class:`PlantRanges` and the value each must exceed
-#: (``None``: zero is allowed).
-UNIFORM_FIELDS = ("actuator_lag", "mass_factor", "inertia_factor", "friction_factor")
+#: The uniform ranges ``(low, high)`` of :class:`PlantRanges`; the factors must be positive,
+#: the others >= 0.
+UNIFORM_FIELDS = (
+    "actuator_lag",
+    "mass_factor",
+    "inertia_factor",
+    "friction_factor",
+    "noise_factor",
+)
 FACTOR_FIELDS = ("mass_factor", "inertia_factor", "friction_factor")
 
 
@@ -53,7 +59,7 @@ class PlantRanges:
     """Measurement noise over the scenario's (0 under noise-free scenarios), uniform."""
 
     def __post_init__(self) -> None:
-        for name in (*UNIFORM_FIELDS, "noise_factor"):
+        for name in UNIFORM_FIELDS:
             value = getattr(self, name)
             pair = tuple(value) if isinstance(value, tuple | list) else (value,)
             if len(pair) != 2 or not all(
@@ -102,10 +108,12 @@ class PlantRanges:
 
 @struct.dataclass
 class PlantDraw:
-    """One robot's true plant for an episode: actuator lag time constant (s, 0: none),
-    extra latency (samples), mass, inertia, friction and noise factors."""
+    """One robot's true plant for an episode: actuator lag time constant (s, 0: none) and
+    its blend at the sample time (:func:`lag_blend`, computed once per episode), extra
+    latency (samples), mass, inertia, friction and noise factors."""
 
     actuator_lag: Array
+    lag_blend: Array
     latency: Array
     mass_factor: Array
     inertia_factor: Array
@@ -113,16 +121,18 @@ class PlantDraw:
     noise_factor: Array
 
 
-def draw_plant(ranges: PlantRanges, key: Array) -> PlantDraw:
-    """Sample one robot's :class:`PlantDraw` from ``ranges``."""
+def draw_plant(ranges: PlantRanges, key: Array, ts: float) -> PlantDraw:
+    """Sample one robot's :class:`PlantDraw` from ``ranges`` (``ts``: the sample time)."""
     keys = jax.random.split(key, 6)
 
     def uniform(k: Array, pair: tuple[float, float]) -> Array:
         return jax.random.uniform(k, (), jnp.float32, minval=pair[0], maxval=pair[1])
 
     choices = jnp.asarray(ranges.latency_steps, jnp.int32)
+    lag = uniform(keys[0], ranges.actuator_lag)
     return PlantDraw(
-        actuator_lag=uniform(keys[0], ranges.actuator_lag),
+        actuator_lag=lag,
+        lag_blend=lag_blend(lag, ts),
         latency=choices[jax.random.randint(keys[1], (), 0, len(ranges.latency_steps))],
         mass_factor=uniform(keys[2], ranges.mass_factor),
         inertia_factor=uniform(keys[3], ranges.inertia_factor),

@@ -324,20 +324,19 @@ def plant_init(pose: Array, velocity: Array | None = None) -> PlantState:
 
 
 def kinematic_step(
-    robot: RobotParams,
-    state: PlantState,
-    u: Array,
-    integrator: str = "exact",
-    blend: Array | None = None,
+    robot: RobotParams, state: PlantState, u: Array, integrator: str = "exact"
 ) -> PlantState:
     """Advance the kinematic plant one sample with the applied command ``u = (v, w)``.
 
-    The body velocity follows ``u`` through a first-order lag (discretised exactly) of
-    ``robot.velocity_lag > 0``, or of a drawn plant's ``blend`` when given; else it is ``u``.
+    With ``robot.velocity_lag > 0`` the body velocity follows ``u`` through a first-order
+    lag (discretised exactly); otherwise it equals ``u``. (A drawn plant needs the dynamic
+    plant, ``disturbances.Scenario.needs_dynamics``.)
     """
-    if blend is None and robot.velocity_lag > 0:
+    if robot.velocity_lag > 0:
         blend = 1.0 - math.exp(-robot.ts / robot.velocity_lag)
-    velocity = u if blend is None else state.velocity + blend * (u - state.velocity)
+        velocity = state.velocity + blend * (u - state.velocity)
+    else:
+        velocity = u
     v, w = velocity[0], velocity[1]
     if integrator == "exact":
         pose = integrate_pose_exact(state.pose, v, w, robot.ts)

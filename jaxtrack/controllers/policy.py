@@ -105,9 +105,12 @@ def take_decision(params: HeldParams, state: HeldState, action: Array) -> HeldSt
     return state.replace(history=state.history.replace(action=jnp.asarray(action, jnp.float32)))
 
 
-def push_history(params: HeldParams, state: HeldState, velocity: Array) -> HeldState:
+def push_history(
+    params: HeldParams, state: HeldState, velocity: Array, push: Array | bool = True
+) -> HeldState:
     """At the end of a decision interval: its row (the action held, the last command and
-    the measured ``velocity`` now, both scaled by the limits) becomes the newest."""
+    the measured ``velocity`` now, both scaled by the limits) becomes the newest, where
+    ``push`` (a traced flag: no interval has ended before an episode's first decision)."""
     h = state.history
     if h is None:
         return state
@@ -115,7 +118,7 @@ def push_history(params: HeldParams, state: HeldState, velocity: Array) -> HeldS
     row = jnp.concatenate([h.action, h.command / limits, velocity / limits])
     row = jnp.where(jnp.isfinite(row), row, 0.0)
     rows = jnp.concatenate([row[None], h.rows[:-1]], axis=0)
-    return state.replace(history=h.replace(rows=rows))
+    return state.replace(history=h.replace(rows=jnp.where(push, rows, h.rows)))
 
 
 def held_apply(
@@ -201,9 +204,7 @@ def _policy_apply(
 
     def new_decision(h: HeldState) -> HeldState:
         # the interval that ends now becomes the history's newest row (none before the first)
-        pushed = push_history(params.held, h, measurement.velocity)
-        if h.history is not None:
-            h = jax.tree_util.tree_map(lambda a, b: jnp.where(state.sample > 0, a, b), pushed, h)
+        h = push_history(params.held, h, measurement.velocity, state.sample > 0)
         obs = decision_observation(h, measurement, ref, params.robot, params.held.scales)
         return take_decision(params.held, h, params.actor_apply(params.actor_params, obs))
 

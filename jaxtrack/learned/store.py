@@ -313,9 +313,9 @@ def load_run(
     if model:
         return _load_model(run, config, trainer, actor)
     if checkpoint == "best":  # the selected model is its own file, whatever the checkpoints
-        best = read_best(run, state_template(trainer, config.seed).agent.actor_params)
+        template = state_template(trainer, config.seed).agent.actor_params
+        best = read_best(run, template)
         if best is not None:
-            template = state_template(trainer, config.seed).agent.actor_params
             _check_fits(run / BEST_FILE, config, best["actor"], template)
             actor = jax.tree_util.tree_map(jnp.asarray, best["actor"])
             return LoadedRun(run, config, actor, best["chunk"])

@@ -19,9 +19,16 @@ TD3 agent's environment of eq. 13-17; docs/HYBRID.md), for Gymnasium 1.x.
   small NumPy rasteriser.
 * :class:`TrackingVectorEnv`, a ``gymnasium.vector.VectorEnv``: ``num_envs`` robots in one
   jitted call per step, with Gymnasium's default ``NEXT_STEP`` autoreset: the step after a
-  sub-environment ended resets it (its action is ignored, reward 0, no end flags).
-  ``reset(seed=s)`` gives sub-environment ``i`` the key ``jax.random.split(jax.random.key(s),
-  num_envs + 1)[i]``; the last key seeds the autoresets.
+  sub-environment ended resets it (its action is ignored, reward 0, no end flags). With
+  ``autoreset_mode="same_step"`` (``AutoresetMode.SAME_STEP``, what Stable-Baselines3's
+  ``VecEnv`` and other libraries of that family expect) the step in which a sub-environment
+  ends resets it at once: it returns the new episode's first observation, and the ended
+  episode's last one in ``info["final_obs"]`` (its end-of-episode info in
+  ``info["final_info"]``), both ``(num_envs, ...)`` arrays valid where the mask
+  ``info["_final_obs"]`` is set. ``reset(seed=s)`` gives sub-environment ``i`` the key
+  ``jax.random.split(jax.random.key(s), num_envs + 1)[i]``; the last key seeds the
+  autoresets, and a same-step reset draws the key that the next call of a next-step
+  environment would, so both modes reset to the same states.
 
 ``structure`` is ``"hybrid"``, ``"td3"``, ``"td3-pd"`` or ``"lqr-rl"``; ``reference`` is
 ``None`` (a random training reference per episode, as in training), ``"circle"`` or
@@ -103,6 +110,19 @@ def _spaces(env: TrackingEnv) -> tuple[spaces.Box, spaces.Box]:
 
 def _info(state: EnvState) -> dict[str, Any]:
     return {k: np.asarray(v) for k, v in state.info.items()}
+
+
+def _autoreset_mode(mode: AutoresetMode | str) -> AutoresetMode:
+    """``NEXT_STEP`` or ``SAME_STEP`` (or their names, any case); one sentence otherwise."""
+    names = {m.name.lower(): m for m in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP)}
+    if isinstance(mode, AutoresetMode) and mode in names.values():
+        return mode
+    if isinstance(mode, str) and mode.lower() in names:
+        return names[mode.lower()]
+    raise ValueError(
+        f"autoreset_mode must be 'next_step' or 'same_step' (gymnasium.vector.AutoresetMode), "
+        f"got {mode!r}."
+    )
 
 
 class TrackingGymEnv(gymnasium.Env):
@@ -210,7 +230,8 @@ def rasterise(reference: np.ndarray, trail: np.ndarray, pose: np.ndarray) -> np.
 
 class TrackingVectorEnv(VectorEnv):
     """``num_envs`` robots of :class:`jaxtrack.env.TrackingEnv` stepped in one jitted call,
-    with Gymnasium's ``NEXT_STEP`` autoreset (module docstring)."""
+    with Gymnasium's ``NEXT_STEP`` autoreset or, with ``autoreset_mode="same_step"``, its
+    ``SAME_STEP`` one (module docstring)."""
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
@@ -221,10 +242,14 @@ class TrackingVectorEnv(VectorEnv):
         reference: Any = None,
         config: EnvConfig | dict | None = None,
         render_mode: str | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
     ):
         num_envs = positive_int(num_envs, "num_envs")
         if render_mode is not None:
             raise ValueError("the vector environment does not render; use TrackingGymEnv.")
+        mode = _autoreset_mode(autoreset_mode)
+        self.metadata = {**self.metadata, "autoreset_mode": mode}
+        self.same_step = mode == AutoresetMode.SAME_STEP
         self.env = make_tracking_env(structure, reference, config)
         self.num_envs = num_envs
         self.render_mode = None
@@ -238,8 +263,15 @@ class TrackingVectorEnv(VectorEnv):
         def reset_all(keys):
             return jax.vmap(env.reset)(keys)
 
+        same_step = self.same_step
+
         def step_all(states, actions, needs_reset, key):
+            """``(stepped, next_states)``: every robot stepped, then the robots of
+            ``needs_reset`` (next step: those whose episode ended in the previous call;
+            same step: those whose episode ends in this one) replaced by fresh episodes."""
             stepped = jax.vmap(env.step)(states, actions)
+            if same_step:
+                needs_reset = (stepped.terminated > 0) | (stepped.truncated > 0)
 
             def with_resets(stepped):
                 fresh = jax.vmap(env.reset)(jax.random.split(key, num_envs))
@@ -250,8 +282,9 @@ class TrackingVectorEnv(VectorEnv):
 
                 return jax.tree_util.tree_map(pick, fresh, stepped)
 
-            # The resets run only in the calls after which some robot's episode ended.
-            return jax.lax.cond(jnp.any(needs_reset), with_resets, lambda s: s, stepped)
+            # The resets run only in the calls in which some robot's episode is to restart.
+            after = jax.lax.cond(jnp.any(needs_reset), with_resets, lambda s: s, stepped)
+            return stepped, after
 
         self._reset_all = jax.jit(reset_all)
         self._step_all = jax.jit(step_all)
@@ -276,12 +309,23 @@ class TrackingVectorEnv(VectorEnv):
             raise RuntimeError("call reset() before step().")
         actions = np.asarray(actions, np.float32).reshape(self.action_space.shape)
         self._key, key = jax.random.split(self._key)
-        self.states = self._step_all(self.states, actions, jnp.asarray(self._needs_reset), key)
-        s = self.states
+        if self.same_step:
+            # the key a next-step environment would reset with in the following call
+            key = jax.random.split(self._key)[1]
+        stepped, self.states = self._step_all(
+            self.states, actions, jnp.asarray(self._needs_reset), key
+        )
+        s = stepped if self.same_step else self.states
         terminated = np.asarray(s.terminated) > 0
         truncated = np.asarray(s.truncated) > 0
-        self._needs_reset = terminated | truncated
-        return np.asarray(s.obs), np.asarray(s.reward), terminated, truncated, _info(s)
+        ended = terminated | truncated
+        info = _info(self.states)
+        if self.same_step:
+            info.update(final_obs=np.asarray(s.obs), _final_obs=ended)
+            info.update(final_info=_info(s), _final_info=ended)
+        else:
+            self._needs_reset = ended
+        return np.asarray(self.states.obs), np.asarray(s.reward), terminated, truncated, info
 
 
 if ENV_ID not in gymnasium.registry:

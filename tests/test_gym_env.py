@@ -1,6 +1,6 @@
 """The Gymnasium adapters (jaxtrack.gym_env): Gymnasium's env checker, transitions equal
 to the jaxtrack environment's for the same seed and actions, the vector environment's
-NEXT_STEP autoreset, the registered id and rendering. The td3 structure (2 actions, the
+NEXT_STEP and SAME_STEP autoresets, the registered id and rendering. The td3 structure (2 actions, the
 cheapest to compile) on short episodes."""
 
 from __future__ import annotations
@@ -86,6 +86,48 @@ def test_the_vector_env_steps_each_robot_and_autoresets_next_step(reference_env)
     assert np.all(np.isfinite(obs)) and not np.allclose(obs, last)
     envs.close()
 
+
+
+@pytest.mark.slow
+def test_same_step_autoreset_returns_the_next_step_envs_transitions_one_call_earlier():
+    """The two modes side by side on the same seed and actions: the first episode is the
+    same call by call; in the call where it ends, the same-step env returns the ended
+    episode's last observation in ``final_obs`` (masked by ``_final_obs``) and, as its
+    observation, the fresh episode that the next-step env starts one call later."""
+
+    def make(mode):
+        return gymnasium.make_vec(
+            gym_env.ENV_ID,
+            num_envs=NUM_ENVS,
+            vectorization_mode="vector_entry_point",
+            structure=STRUCTURE,
+            config=CONFIG,
+            autoreset_mode=mode,
+        )
+
+    nxt, same = make("next_step"), make(gymnasium.vector.AutoresetMode.SAME_STEP)
+    assert same.metadata["autoreset_mode"] == gymnasium.vector.AutoresetMode.SAME_STEP
+    np.testing.assert_array_equal(nxt.reset(seed=7)[0], same.reset(seed=7)[0])
+    actions = _actions(CONFIG.episode_decisions + 1, 2 * NUM_ENVS, seed=2)
+    for batch in actions.reshape(-1, NUM_ENVS, 2)[:-1]:
+        obs_n, reward_n, term_n, trunc_n, _ = nxt.step(batch)
+        obs_s, reward_s, term_s, trunc_s, info = same.step(batch)
+        np.testing.assert_array_equal(reward_s, reward_n)
+        np.testing.assert_array_equal(term_s, term_n)
+        np.testing.assert_array_equal(trunc_s, trunc_n)
+        ended = term_n | trunc_n
+        np.testing.assert_array_equal(info["_final_obs"], ended)
+        np.testing.assert_array_equal(info["final_obs"], obs_n)
+        np.testing.assert_array_equal(obs_s[~ended], obs_n[~ended])
+    assert ended.all()  # every episode ended at its time limit in the last call
+    assert not np.allclose(obs_s, obs_n)
+    fresh, reward_n, *_ = nxt.step(actions.reshape(-1, NUM_ENVS, 2)[-1])  # its autoreset
+    np.testing.assert_array_equal(obs_s, fresh)
+    assert np.all(reward_n == 0)
+    with pytest.raises(ValueError, match="autoreset_mode must be 'next_step' or 'same_step'"):
+        make("disabled")
+    nxt.close()
+    same.close()
 
 def test_render_draws_the_reference_and_the_robot(env):
     env.reset(seed=0)

@@ -1,9 +1,11 @@
-"""Export trained runs in their small, loadable form (:func:`jaxtrack.learned.export_model`), or any
-controller as NumPy code plus weights (``--format numpy``, docs/DEPLOY.md).
+"""Export trained runs in their small, loadable form (:func:`jaxtrack.learned.export_model`), any
+controller as NumPy code plus weights (``--format numpy``), or a run's actor as ONNX (``--format
+onnx``; docs/DEPLOY.md).
 
     python -m jaxtrack.export runs/hybrid-seeds0-2/seed-0 models/hybrid-seed0
     python -m jaxtrack.export models/hybrid-seed0 deploy/hybrid --format numpy
     python -m jaxtrack.export smc deploy/smc --format numpy
+    python -m jaxtrack.export models/hybrid-seed0 deploy/hybrid-onnx --format onnx
 
 ``--format jax`` (the default) writes the run's ``train_config.json`` and its actor
 parameters (``actor.msgpack``; no replay buffer, critics or optimiser states: a few kB to a
@@ -15,6 +17,11 @@ few hundred kB). The directory it writes is a controller like the run: ``evaluat
 version) and ``jaxtrack_controller/`` (the package :mod:`jaxtrack.numpy_controller`,
 which needs NumPy only): a run directory, or a baseline by name (kanayama, smc, lqr, pd, nnfz,
 hybrid-fixed, default gains).
+
+``--format onnx`` writes a trained run's actor alone as ``actor.onnx`` (observation
+``[batch, obs]`` float32 -> action ``[batch, actions]`` in [-1, 1]) and ``actor_onnx.json``
+(the observation layout); :mod:`jaxtrack.onnx_export`, the optional extra ``pip install -e
+".[onnx]"``.
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ import tyro
 from jaxtrack import compile_cache
 from jaxtrack.learned import export_model
 from jaxtrack.numpy_export import export_numpy
+from jaxtrack.onnx_export import export_onnx
 from jaxtrack.paths import check_new_directory
 
 
@@ -41,10 +49,12 @@ class ExportConfig:
     --format numpy also a baseline name (kanayama, smc, lqr, pd, nnfz, hybrid-fixed)."""
     out: Annotated[Path, tyro.conf.Positional]
     """New (or empty) directory for the model."""
-    format: Literal["jax", "numpy"] = "jax"
-    """jax: train_config.json + actor.msgpack; numpy: controller.npz + jaxtrack_controller/."""
+    format: Literal["jax", "numpy", "onnx"] = "jax"
+    """jax: train_config.json + actor.msgpack; numpy: controller.npz + jaxtrack_controller/;
+    onnx: actor.onnx (the actor only, observation -> action in [-1, 1]) + actor_onnx.json
+    (its observation layout), trained runs only, needs pip install -e ".[onnx]"."""
     overwrite: bool = False
-    """With --format numpy: replace the weights and the package in an existing, non-empty OUT."""
+    """With --format numpy or onnx: replace the exported files in an existing, non-empty OUT."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,13 +62,16 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         # the output directory first, before the heavy imports and the load
-        check_new_directory(config.out, config.overwrite if config.format == "numpy" else None)
+        replaces = config.format in ("numpy", "onnx")
+        check_new_directory(config.out, config.overwrite if replaces else None)
         compile_cache.enable()
         if config.format == "numpy":
             out = export_numpy(config.run, config.out, overwrite=config.overwrite)
+        elif config.format == "onnx":
+            out = export_onnx(config.run, config.out, overwrite=config.overwrite)
         else:
             if config.overwrite:
-                raise ValueError("--overwrite applies to --format numpy only.")
+                raise ValueError("--overwrite applies to --format numpy and onnx only.")
             out = export_model(Path(config.run), config.out)
     except (ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)

@@ -165,7 +165,7 @@ def test_bad_input_is_refused_with_one_sentence(exported, tmp_path, capsys):
     assert "is not a training run" in capsys.readouterr().err
 
     with pytest.raises(SystemExit) as exit_info:
-        export.main(["smc", str(tmp_path / "o2"), "--format", "onnx"])
+        export.main(["smc", str(tmp_path / "o2"), "--format", "tflite"])
     assert exit_info.value.code == 2
     capsys.readouterr()
 

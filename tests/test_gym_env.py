@@ -1,7 +1,7 @@
 """The Gymnasium adapters (jaxtrack.gym_env): Gymnasium's env checker, transitions equal
 to the jaxtrack environment's for the same seed and actions, the vector environment's
-NEXT_STEP and SAME_STEP autoresets, the registered id and rendering. The td3 structure (2 actions, the
-cheapest to compile) on short episodes."""
+NEXT_STEP and SAME_STEP autoresets, the registered id and rendering. The td3 structure (2
+actions, the cheapest to compile) on short episodes."""
 
 from __future__ import annotations
 
@@ -87,7 +87,6 @@ def test_the_vector_env_steps_each_robot_and_autoresets_next_step(reference_env)
     envs.close()
 
 
-
 @pytest.mark.slow
 def test_same_step_autoreset_returns_the_next_step_envs_transitions_one_call_earlier():
     """The two modes side by side on the same seed and actions: the first episode is the
@@ -128,6 +127,7 @@ def test_same_step_autoreset_returns_the_next_step_envs_transitions_one_call_ear
         make("disabled")
     nxt.close()
     same.close()
+
 
 def test_render_draws_the_reference_and_the_robot(env):
     env.reset(seed=0)

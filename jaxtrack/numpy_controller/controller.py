@@ -202,7 +202,7 @@ class NumpyController:
         decoded = state["decoded"]
         rates = error_rates(e, velocity, ref)
         new = dict(state)
-        if np.any(decide):
+        if decide.any():
             obs = observation(p, state["integral"], e, rates, ref)
             if p["history"]:
                 new["history_rows"] = self._pushed(state, velocity, decide & (sample > 0))

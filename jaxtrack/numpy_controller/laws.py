@@ -59,9 +59,9 @@ def wrap_angle(a):
 
 def tracking_error(pose, ref):
     """Eq. 5-6: the robot-frame error ``(e1, e2, e3)``, shape ``(..., 3)``."""
-    ex, ey = ref.x - pose[..., 0], ref.y - pose[..., 1]
-    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
-    return _stack(c * ex + s * ey, -s * ex + c * ey, wrap_angle(ref.theta - pose[..., 2]))
+    ex, ey, theta = ref.x - pose[..., 0], ref.y - pose[..., 1], pose[..., 2]
+    c, s = np.cos(theta), np.sin(theta)
+    return _stack(c * ex + s * ey, -s * ex + c * ey, wrap_angle(ref.theta - theta))
 
 
 def error_rates(e, velocity, ref):
@@ -88,12 +88,9 @@ def pd_command(kp, kd, e, rates, ref, ff=None):
     """The PD law of eq. 14: ``v = v_d cos e3 + Kp1 e1 + Kd1 de1``,
     ``w = w_d + Kp2 e2 + Kp3 e3 + Kd2 de2 + Kd3 de3``."""
     ff = feed_forward(e, ref) if ff is None else ff
-    v = ff[..., 0] + kp[..., 0] * e[..., 0] + kd[..., 0] * rates[..., 0]
-    w = (
-        ff[..., 1]
-        + (kp[..., 1] * e[..., 1] + kp[..., 2] * e[..., 2])
-        + (kd[..., 1] * rates[..., 1] + kd[..., 2] * rates[..., 2])
-    )
+    p, d = kp * e, kd * rates  # the six products, per error component
+    v = ff[..., 0] + p[..., 0] + d[..., 0]
+    w = ff[..., 1] + (p[..., 1] + p[..., 2]) + (d[..., 1] + d[..., 2])
     return _stack(v, w)
 
 
@@ -106,14 +103,13 @@ def smc_command(lam, eta, phi, e, ref, ff=None):
     ``s = de(u_eq) + lambda e`` and ``u = u_eq + eta sat(s / phi)`` (``ff``: the
     feed-forward, if already computed)."""
     ff = feed_forward(e, ref) if ff is None else ff
-    e1, e2, e3 = e[..., 0], e[..., 1], e[..., 2]
-    v_eq = ff[..., 0] + lam[..., 0] * e1
-    w_eq = ff[..., 1] + lam[..., 1] * e2
-    s1 = (e2 * w_eq - v_eq + ref.v * np.cos(e3)) + lam[..., 0] * e1
-    s2 = (-e1 * w_eq + ref.v * np.sin(e3)) + lam[..., 1] * e2
-    v = v_eq + eta[..., 0] * _clip(s1 / phi[..., 0], -1, 1)
-    w = w_eq + eta[..., 1] * _clip(s2 / phi[..., 1], -1, 1)
-    return _stack(v, w)
+    e1, e2 = e[..., 0], e[..., 1]
+    lam_e = lam * e[..., :2]  # (lambda1 e1, lambda2 e2)
+    u_eq = ff + lam_e
+    v_eq, w_eq = u_eq[..., 0], u_eq[..., 1]
+    # ff[..., 0] is v_d cos e3
+    s = _stack(e2 * w_eq - v_eq + ff[..., 0], -e1 * w_eq + ref.v * np.sin(e[..., 2])) + lam_e
+    return u_eq + eta * _clip(s / phi, -1, 1)
 
 
 def _locate(axis, x):
@@ -136,5 +132,5 @@ def lqr_command(p, e, ref):
 
 
 def softmax(x):
-    z = np.exp(x - x.max(axis=-1, keepdims=True))
-    return z / z.sum(axis=-1, keepdims=True)
+    z = np.exp(x - np.maximum.reduce(x, axis=-1, keepdims=True))
+    return z / np.add.reduce(z, axis=-1, keepdims=True)

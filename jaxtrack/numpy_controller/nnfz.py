@@ -45,6 +45,10 @@ def nnfz_init_state(p, shape=()):
     }
 
 
+#: ``x.sum(axis)`` without the Python wrapper of ``ndarray.sum`` (the same reduction).
+_sum = np.add.reduce
+
+
 def _log_firing(log_mu):
     """Eq. 19 in log space on the grid (first input slowest): ``(..., channels, R)``."""
     total = log_mu[..., 0, :]
@@ -64,30 +68,33 @@ def nnfz_step(p, s, x, target):
     local RLS on the consequents and ``premise -= eta(k) dE/dpremise`` (eq. 22-24)."""
     centres, log_widths, theta = s["centres"], s["log_widths"], s["consequents"]
     x_rule = x[..., p["nnfz_inputs"]]  # (..., 2, n_in)
-    phi = np.concatenate([np.ones(x.shape[:-1] + (1,), F32), x], -1)  # (..., 4)
+    phi = np.empty(x.shape[:-1] + (4,), F32)  # (1, x)
+    phi[..., 0], phi[..., 1:] = 1, x
     inv_var = np.exp(-2 * log_widths)
     offset = x_rule[..., None] - centres
-    wbar = softmax(_log_firing(-0.5 * offset**2 * inv_var))  # (..., 2, R)
+    offset2 = offset**2
+    wbar = softmax(_log_firing(-0.5 * offset2 * inv_var))  # (..., 2, R)
     f = _combine(theta, phi)
-    y = (wbar * f).sum(-1)  # (..., 2), eq. 21
+    y = _sum(wbar * f, -1)  # (..., 2), eq. 21
     if not p["adapt"]:
         return y, s
     # Premise gradient of E = 1/2 (target - y)^2 (eq. 23), in closed form.
     n_in, n_mfs = centres.shape[-2], centres.shape[-1]
     g = -(target - y)[..., None] * wbar * (f - y[..., None])
     g = g.reshape(g.shape[:-1] + (n_mfs,) * n_in)
-    axes = [tuple(-n_in + a for a in range(n_in) if a != i) for i in range(n_in)]
-    d_log_mu = np.stack([g.sum(axis=ax) for ax in axes], -2)
+    d_log_mu = np.empty(centres.shape, F32)
+    for i in range(n_in):  # sum over every input's membership but the i-th
+        _sum(g, tuple(-n_in + a for a in range(n_in) if a != i), out=d_log_mu[..., i, :])
     # Local RLS with forgetting, P_j packed (jaxtrack.controllers.anfis.rls).
     cov = s["covariance"]  # (..., 10, 2, R)
     full = cov[..., _UNPACK, :, :]  # (..., 4, 4, 2, R)
     p_phi = np.einsum("...ijcr,...j->...icr", full, phi)  # (..., 4, 2, R)
     phi_b = phi[..., :, None, None]
     forgetting, p_max = p["forgetting"], p["p_max"]
-    scale = wbar / (forgetting + wbar * (p_phi * phi_b).sum(-3))
+    scale = wbar / (forgetting + wbar * _sum(p_phi * phi_b, -3))
     error = target[..., None] - f
     theta = theta + (scale * error)[..., None, :, :] * p_phi
-    trace = cov[..., _DIAG, :, :].sum(-3) - scale * (p_phi * p_phi).sum(-3)
+    trace = _sum(cov[..., _DIAG, :, :], -3) - scale * _sum(p_phi * p_phi, -3)
     factor = np.minimum(1 / forgetting, 4 * p_max / trace)
     outer = (factor * scale)[..., None, :, :]
     cov = factor[..., None, :, :] * cov - outer * p_phi[..., _PI_, :, :] * p_phi[..., _PJ_, :, :]
@@ -95,7 +102,7 @@ def nnfz_step(p, s, x, target):
     eta = p["eta0"] / (1 + p["beta"] * np.sqrt(s["k"].astype(F32)))
     eta = eta[..., None, None, None]
     centres = centres - eta * (d_log_mu * offset * inv_var)
-    log_widths = np.maximum(log_widths - eta * (d_log_mu * offset**2 * inv_var), _LOG_MIN_WIDTH)
+    log_widths = np.maximum(log_widths - eta * (d_log_mu * offset2 * inv_var), _LOG_MIN_WIDTH)
     new = {
         "centres": centres,
         "log_widths": log_widths,
@@ -137,5 +144,6 @@ def hybrid_command(p, gains, s, e, velocity, ref, rates=None):
     u_td3 = pd_command(kp, kd, e, rates, ref, ff)
     u_smc = smc_command(lam, eta, p["phi"], e, ref, ff)
     u_nnfz, s = nnfz_command(p, s, e, ref, SMCGains(lam, eta, p["phi"]), ff, u_smc)
-    commands = np.stack([u_td3, u_nnfz, u_smc], -2)
+    commands = np.empty(u_td3.shape[:-1] + (3, 2), F32)
+    commands[..., 0, :], commands[..., 1, :], commands[..., 2, :] = u_td3, u_nnfz, u_smc
     return (softmax(logits)[..., None, :] @ commands)[..., 0, :], s

@@ -4,6 +4,12 @@ numpy``), and the peak RSS of a process that only loads and runs the NumPy contr
 (docs/DEPLOY.md).
 
     python benchmarks/bench_deploy.py --cycles 10000
+    python benchmarks/bench_deploy.py --baseline ../old-checkout --rounds 5 --cycles 3000
+
+``--baseline ROOT`` times the NumPy package of another checkout (``ROOT/jaxtrack/
+numpy_controller``, e.g. a ``git worktree`` of an older commit) against this one's on the same
+exported arrays, interleaved round by round, and prints the ratio of the medians (median and
+range over ``--rounds``) instead of the table below.
 
 Each cycle feeds a fresh measurement (NumPy arrays, as a ROS callback would hold them)
 and takes the command back as NumPy: for JAX that is the jitted ``apply`` plus the
@@ -78,14 +84,16 @@ def time_jax(source: str, fields, poses, velocities, warmup: int) -> tuple[float
     return summary(wall, cpu, warmup)
 
 
-def time_numpy(out: Path, fields, poses, velocities, warmup: int) -> tuple[float, float, float]:
-    controller = nc.load(out)
+def time_numpy(
+    out: Path, fields, poses, velocities, warmup: int, package=nc
+) -> tuple[float, float, float]:
+    controller = package.load(out)
     state = controller.init()
     wall, cpu = [], []
     for k in range(poses.shape[0]):
         t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-        ref = nc.Reference(*(f[k] for f in fields))
-        u, state = controller.step(state, nc.Measurement(poses[k], velocities[k]), ref)
+        ref = package.Reference(*(f[k] for f in fields))
+        u, state = controller.step(state, package.Measurement(poses[k], velocities[k]), ref)
         wall.append(time.perf_counter_ns() - t0)
         cpu.append(time.thread_time_ns() - c0)
     return summary(wall, cpu, warmup)
@@ -145,14 +153,58 @@ def numpy_op_us(repeats: int = 20_000) -> float:
     return float(np.median(samples)) / 1e3
 
 
+def load_package(root: Path, name: str):
+    """The package ``root/jaxtrack/numpy_controller`` imported under ``name`` (its modules
+    import each other relatively, so another name keeps it apart from this checkout's)."""
+    import importlib.util
+
+    folder = root / "jaxtrack" / "numpy_controller"
+    if not (folder / "__init__.py").is_file():
+        raise SystemExit(f"error: {folder} is not a NumPy controller package.")
+    spec = importlib.util.spec_from_file_location(
+        name, folder / "__init__.py", submodule_search_locations=[str(folder)]
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def compare(args, fields, poses, velocities) -> None:
+    """This checkout's NumPy controllers against ``--baseline``'s, interleaved."""
+    baseline = load_package(args.baseline.resolve(), "baseline_numpy_controller")
+    print("| controller | this checkout: median (us) | baseline: median (us) | ratio [range] |")
+    print("|---|---:|---:|---:|")
+    with tempfile.TemporaryDirectory() as tmp:
+        for source in args.controllers:
+            out = export_numpy(source, Path(tmp) / source.replace("/", "_"))
+            ours, theirs = [], []
+            for _ in range(args.rounds):
+                ours.append(time_numpy(out, fields, poses, velocities, args.warmup)[0])
+                theirs.append(time_numpy(out, fields, poses, velocities, args.warmup, baseline)[0])
+            ratio = np.asarray(ours) / np.asarray(theirs)
+            print(
+                f"| {source} | {np.median(ours):.0f} | {np.median(theirs):.0f} "
+                f"| {np.median(ratio):.3f} [{ratio.min():.3f}, {ratio.max():.3f}] |",
+                flush=True,
+            )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cycles", type=int, default=10_000)
     parser.add_argument("--warmup", type=int, default=200)
     parser.add_argument("--controllers", nargs="+", default=list(CONTROLLERS))
+    parser.add_argument("--baseline", type=Path, default=None, help="another checkout's root")
+    parser.add_argument("--rounds", type=int, default=5, help="rounds of --baseline")
     args = parser.parse_args()
     load0 = os.getloadavg()[0]
     fields, poses, velocities = inputs(args.cycles + args.warmup)
+    if args.baseline is not None:
+        compare(args, fields, poses, velocities)
+        load1 = os.getloadavg()[0]
+        print(f"\n{args.cycles} cycles per round; load average {load0:.1f} -> {load1:.1f}")
+        return
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         scratch = Path(tmp)

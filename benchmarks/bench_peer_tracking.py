@@ -32,6 +32,7 @@ import argparse
 import csv
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -49,6 +50,22 @@ ROOT = Path(__file__).resolve().parents[1]
 COLD = {**os.environ, "JAXTRACK_COMPILE_CACHE": "off"}
 
 
+def run_child(command: list[str], stdout: int | None = None) -> str:
+    """Run ``command`` (cache off, from the repository's root) and return its stdout; if
+    this process is interrupted or terminated meanwhile, the child is stopped too (no
+    training left running into the next call's folders)."""
+    with subprocess.Popen(command, cwd=ROOT, env=COLD, stdout=stdout, text=True) as child:
+        try:
+            out, _ = child.communicate()
+        except BaseException:
+            child.terminate()
+            child.wait()
+            raise
+    if child.returncode:
+        raise subprocess.CalledProcessError(child.returncode, command)
+    return out or ""
+
+
 def run_jaxtrack(seed: int, out: Path, total_steps: int | None) -> dict:
     """train.py with its defaults; the validation curve and throughput from metrics.csv."""
     run = out / f"jaxtrack-seed{seed}"
@@ -57,7 +74,7 @@ def run_jaxtrack(seed: int, out: Path, total_steps: int | None) -> dict:
     if total_steps is not None:
         command += ["--total-steps", str(total_steps)]
     t0 = time.perf_counter()
-    subprocess.run(command, check=True, cwd=ROOT, stdout=subprocess.DEVNULL, env=COLD)
+    run_child(command, stdout=subprocess.DEVNULL)
     process_s = time.perf_counter() - t0
     with open(run / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
@@ -84,8 +101,7 @@ def run_peer(python: str, library: str, seed: int, seconds: float, out: Path, th
     command = [python, str(ROOT / "benchmarks" / "sb3_tracking.py"), "--seed", str(seed)]
     command += ["--wall-seconds", f"{seconds:.1f}", "--snapshot-seconds", f"{seconds / 20:.2f}"]
     command += ["--out", str(snapshots), "--torch-threads", str(threads), "--library", library]
-    result = subprocess.run(command, check=True, cwd=ROOT, capture_output=True, text=True, env=COLD)
-    payload = json.loads(result.stdout.strip().splitlines()[-1])
+    payload = json.loads(run_child(command, stdout=subprocess.PIPE).strip().splitlines()[-1])
     payload["dir"] = str(snapshots)
     return payload
 
@@ -157,6 +173,7 @@ def main() -> None:
     )
     parser.add_argument("--report", type=Path, default=None, help="also write the report here")
     args = parser.parse_args()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # stops the child (run_child)
     if not Path(args.sb3_python).exists():
         sys.exit(f"error: {args.sb3_python} not found; run bash benchmarks/setup_sb3_env.sh.")
     args.out.mkdir(parents=True, exist_ok=True)

@@ -8,8 +8,9 @@ numpy``), and the peak RSS of a process that only loads and runs the NumPy contr
 
 ``--baseline ROOT`` times the NumPy package of another checkout (``ROOT/jaxtrack/
 numpy_controller``, e.g. a ``git worktree`` of an older commit) against this one's on the same
-exported arrays, interleaved round by round, and prints the ratio of the medians (median and
-range over ``--rounds``) instead of the table below.
+exported arrays, both in every round (in alternating order), and prints the median and range
+over ``--rounds`` of the per-round ratio of their medians, and whether the two give bitwise
+the same commands and states along the same cycles, instead of the table below.
 
 Each cycle feeds a fresh measurement (NumPy arrays, as a ROS callback would hold them)
 and takes the command back as NumPy: for JAX that is the jitted ``apply`` plus the
@@ -27,6 +28,7 @@ import tempfile
 import textwrap
 import time
 from pathlib import Path
+from types import ModuleType
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
 
@@ -85,7 +87,7 @@ def time_jax(source: str, fields, poses, velocities, warmup: int) -> tuple[float
 
 
 def time_numpy(
-    out: Path, fields, poses, velocities, warmup: int, package=nc
+    out: Path, fields, poses, velocities, warmup: int, package: ModuleType = nc
 ) -> tuple[float, float, float]:
     controller = package.load(out)
     state = controller.init()
@@ -153,7 +155,7 @@ def numpy_op_us(repeats: int = 20_000) -> float:
     return float(np.median(samples)) / 1e3
 
 
-def load_package(root: Path, name: str):
+def load_package(root: Path, name: str) -> ModuleType:
     """The package ``root/jaxtrack/numpy_controller`` imported under ``name`` (its modules
     import each other relatively, so another name keeps it apart from this checkout's)."""
     import importlib.util
@@ -170,22 +172,52 @@ def load_package(root: Path, name: str):
     return module
 
 
-def compare(args, fields, poses, velocities) -> None:
-    """This checkout's NumPy controllers against ``--baseline``'s, interleaved."""
+def same_bits(out: Path, fields, poses, velocities, baseline: ModuleType) -> bool:
+    """Whether this checkout's and ``baseline``'s controllers give bitwise the same command
+    and state at every cycle of the inputs (float32 bytes compared)."""
+    ours, theirs = nc.load(out), baseline.load(out)
+    state_a, state_b = ours.init(), theirs.init()
+
+    def flat(state: dict) -> bytes:
+        return b"".join(
+            flat(v) if isinstance(v, dict) else np.asarray(v).tobytes()
+            for _, v in sorted(state.items())
+        )
+
+    for k in range(poses.shape[0]):
+        ref_a = nc.Reference(*(f[k] for f in fields))
+        ref_b = baseline.Reference(*(f[k] for f in fields))
+        u_a, state_a = ours.step(state_a, nc.Measurement(poses[k], velocities[k]), ref_a)
+        u_b, state_b = theirs.step(state_b, baseline.Measurement(poses[k], velocities[k]), ref_b)
+        if np.asarray(u_a).tobytes() != np.asarray(u_b).tobytes() or flat(state_a) != flat(state_b):
+            return False
+    return True
+
+
+def compare(args: argparse.Namespace, fields, poses, velocities) -> None:
+    """This checkout's NumPy controllers against ``--baseline``'s: per round both timed, in
+    alternating order; then whether they agree bitwise along the same cycles."""
     baseline = load_package(args.baseline.resolve(), "baseline_numpy_controller")
-    print("| controller | this checkout: median (us) | baseline: median (us) | ratio [range] |")
-    print("|---|---:|---:|---:|")
+    print(
+        "| controller | this checkout: median (us) | baseline: median (us) "
+        "| per-round ratio: median [range] | bitwise equal |"
+    )
+    print("|---|---:|---:|---:|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for source in args.controllers:
             out = export_numpy(source, Path(tmp) / source.replace("/", "_"))
-            ours, theirs = [], []
-            for _ in range(args.rounds):
-                ours.append(time_numpy(out, fields, poses, velocities, args.warmup)[0])
-                theirs.append(time_numpy(out, fields, poses, velocities, args.warmup, baseline)[0])
-            ratio = np.asarray(ours) / np.asarray(theirs)
+            times: dict[str, list[float]] = {"ours": [], "theirs": []}
+            for r in range(args.rounds):
+                order = (("ours", nc), ("theirs", baseline))
+                for name, package in order if r % 2 == 0 else order[::-1]:
+                    median = time_numpy(out, fields, poses, velocities, args.warmup, package)[0]
+                    times[name].append(median)
+            ratio = np.asarray(times["ours"]) / np.asarray(times["theirs"])
+            equal = same_bits(out, fields, poses, velocities, baseline)
             print(
-                f"| {source} | {np.median(ours):.0f} | {np.median(theirs):.0f} "
-                f"| {np.median(ratio):.3f} [{ratio.min():.3f}, {ratio.max():.3f}] |",
+                f"| {source} | {np.median(times['ours']):.0f} | {np.median(times['theirs']):.0f} "
+                f"| {np.median(ratio):.3f} [{ratio.min():.3f}, {ratio.max():.3f}] "
+                f"| {'yes' if equal else 'NO'} |",
                 flush=True,
             )
 

@@ -95,7 +95,7 @@ def run_jaxtrack(seed: int, out: Path, total_steps: int | None) -> dict:
     }
 
 
-def run_peer(python: str, library: str, seed: int, seconds: float, out: Path, threads: int):
+def run_peer(python: str, library: str, seed: int, seconds: float, out: Path, threads: int) -> dict:
     """benchmarks/sb3_tracking.py in the SB3 virtualenv: its JSON line and snapshot folder."""
     snapshots = out / f"{library}-seed{seed}"
     command = [python, str(ROOT / "benchmarks" / "sb3_tracking.py"), "--seed", str(seed)]

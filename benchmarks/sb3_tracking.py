@@ -57,14 +57,14 @@ class TrackingSB3VecEnv(VecEnv):
         )
         self._seed, self._actions = seed, None
 
-    def reset(self):
+    def reset(self) -> np.ndarray:
         obs, _ = self.envs.reset(seed=self._seed)
         return obs
 
-    def step_async(self, actions):
+    def step_async(self, actions: np.ndarray) -> None:
         self._actions = actions
 
-    def step_wait(self):
+    def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
         obs, reward, terminated, truncated, info = self.envs.step(self._actions)
         dones = terminated | truncated
         infos = [{} for _ in range(self.num_envs)]
@@ -73,19 +73,19 @@ class TrackingSB3VecEnv(VecEnv):
             infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
         return obs, reward.astype(np.float32), dones, infos
 
-    def close(self):
+    def close(self) -> None:
         self.envs.close()
 
-    def get_attr(self, attr_name, indices=None):
+    def get_attr(self, attr_name: str, indices=None) -> list:
         return [getattr(self.envs, attr_name)] * len(self._get_indices(indices))
 
-    def set_attr(self, attr_name, value, indices=None):
+    def set_attr(self, attr_name: str, value, indices=None) -> None:
         setattr(self.envs, attr_name, value)
 
-    def env_method(self, method_name, *args, indices=None, **kwargs):
+    def env_method(self, method_name: str, *args, indices=None, **kwargs) -> list:
         raise NotImplementedError("the tracking VecEnv has no per-robot methods.")
 
-    def env_is_wrapped(self, wrapper_class, indices=None):
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
         return [False] * len(self._get_indices(indices))
 
 
@@ -94,11 +94,11 @@ class AnnealedNoise(VectorizedActionNoise):
     ``start`` to ``end`` over ``horizon`` environment steps (``jaxtrack.rl.td3
     .exploration_std``)."""
 
-    def __init__(self, n_envs: int, size: int, start: float, end: float, horizon: float):
+    def __init__(self, n_envs: int, size: int, start: float, end: float, horizon: float, seed: int):
         self.n_envs, self.size = n_envs, size
         self.start, self.end, self.horizon = start, end, horizon
         self.env_steps = 0
-        self.rng = np.random.default_rng(0)
+        self.rng = np.random.default_rng(seed)
 
     def __call__(self) -> np.ndarray:
         fraction = min(self.env_steps / self.horizon, 1.0)
@@ -123,7 +123,7 @@ class TwoRateTD3(TD3):
         update_learning_rate(self.critic.optimizer, self.critic_lr)
 
 
-def actor_arrays(model) -> dict[str, np.ndarray]:
+def actor_arrays(model: TD3) -> dict[str, np.ndarray]:
     """The actor's layers in flax's layout (``kernel_i`` ``(in, out)``, ``bias_i``): SB3's
     torch ``Linear`` (``kernel`` is ``weight.T``) or sbx's flax ``Dense`` layers."""
     out: dict[str, np.ndarray] = {}
@@ -140,9 +140,10 @@ def actor_arrays(model) -> dict[str, np.ndarray]:
     return out
 
 
-def scale_output_layer(model, scale: float) -> None:
-    """Multiply the actor's (and its target's) last layer by ``scale`` at initialisation, as
-    train.py's ``actor_output_scale`` does, so the policy starts near the zero action."""
+def scale_output_layer(model: TD3, scale: float) -> None:
+    """Multiply the actor's (and its target's) last kernel by ``scale`` at initialisation, as
+    train.py's ``actor_output_scale`` does, with a zero bias as flax's, so the policy starts
+    near the zero action."""
     if hasattr(model.policy, "actor_state"):  # sbx
         state = model.policy.actor_state
 
@@ -160,6 +161,7 @@ def scale_output_layer(model, scale: float) -> None:
         for actor in (model.actor, model.actor_target):
             last = [m for m in actor.mu if isinstance(m, torch.nn.Linear)][-1]
             last.weight.mul_(scale)
+            last.bias.zero_()  # torch's default is uniform; flax's (jaxtrack, sbx) zeros
 
 
 class WallBudget(BaseCallback):
@@ -231,6 +233,7 @@ def main() -> None:
         cfg.exploration_noise_start,
         cfg.exploration_noise_end,
         cfg.exploration_anneal_fraction * cfg.total_steps,
+        args.seed,
     )
     if args.library == "sbx":
         from sbx import TD3 as SbxTD3

@@ -12,7 +12,7 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$PY" -m venv "$VENV"
 fi
 "$VENV/bin/pip" install --quiet "torch==2.13.0"
-"$VENV/bin/pip" install --quiet stable-baselines3 gymnasium
-"$VENV/bin/pip" install --quiet sbx-rl  # SB3's API on JAX (bench_peer_tracking.py --libraries sbx)
+"$VENV/bin/pip" install --quiet "stable-baselines3==2.9.2" gymnasium  # the versions docs/PERFORMANCE_RL.md reports
+"$VENV/bin/pip" install --quiet "sbx-rl==0.28.0"  # SB3's API on JAX (bench_peer_tracking.py --libraries sbx)
 "$VENV/bin/pip" install --quiet -e "$(cd "$(dirname "$0")/.." && pwd)[gym]"
-"$VENV/bin/python" -c "import torch, stable_baselines3, gymnasium, jaxtrack.gym_env; print('torch', torch.__version__, 'sb3', stable_baselines3.__version__, 'gymnasium', gymnasium.__version__)"
+"$VENV/bin/python" -c "import torch, stable_baselines3, sbx, gymnasium, jax, jaxtrack.gym_env; print('torch', torch.__version__, 'sb3', stable_baselines3.__version__, 'sbx', sbx.__version__, 'gymnasium', gymnasium.__version__, 'jax', jax.__version__)"

@@ -268,7 +268,8 @@ class TrackingVectorEnv(VectorEnv):
         def step_all(states, actions, needs_reset, key):
             """``(stepped, next_states)``: every robot stepped, then the robots of
             ``needs_reset`` (next step: those whose episode ended in the previous call;
-            same step: those whose episode ends in this one) replaced by fresh episodes."""
+            same step: those whose episode ends in this one) replaced by fresh episodes;
+            ``stepped`` only in the same-step mode (``None`` otherwise)."""
             stepped = jax.vmap(env.step)(states, actions)
             if same_step:
                 needs_reset = (stepped.terminated > 0) | (stepped.truncated > 0)
@@ -284,7 +285,7 @@ class TrackingVectorEnv(VectorEnv):
 
             # The resets run only in the calls in which some robot's episode is to restart.
             after = jax.lax.cond(jnp.any(needs_reset), with_resets, lambda s: s, stepped)
-            return stepped, after
+            return (stepped, after) if same_step else (None, after)
 
         self._reset_all = jax.jit(reset_all)
         self._step_all = jax.jit(step_all)

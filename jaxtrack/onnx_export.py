@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from jaxtrack.learned import load_controller
+from jaxtrack.numpy_controller.controller import actor_layers
 from jaxtrack.numpy_export import BASELINES, controller_arrays
 from jaxtrack.paths import check_new_directory, write_atomic
 
@@ -58,14 +59,6 @@ def require_onnx() -> Any:
             "--format onnx needs the optional packages onnx and onnxruntime: "
             'pip install -e ".[onnx]".'
         ) from None
-
-
-def actor_layers(arrays: dict[str, np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``[(kernel [in, out], bias [out]), ...]`` of a policy's arrays (``controller_arrays``)."""
-    return [
-        (arrays[f"actor_kernel_{i}"], arrays[f"actor_bias_{i}"])
-        for i in range(int(arrays["actor_layers"]))
-    ]
 
 
 def actor_model(layers: list[tuple[np.ndarray, np.ndarray]]) -> Any:

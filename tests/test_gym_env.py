@@ -5,6 +5,8 @@ actions, the cheapest to compile) on short episodes."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import gymnasium
 import jax
 import numpy as np
@@ -87,12 +89,10 @@ def test_the_vector_env_steps_each_robot_and_autoresets_next_step(reference_env)
     envs.close()
 
 
-@pytest.mark.slow
-def test_same_step_autoreset_returns_the_next_step_envs_transitions_one_call_earlier():
-    """The two modes side by side on the same seed and actions: the first episode is the
-    same call by call; in the call where it ends, the same-step env returns the ended
-    episode's last observation in ``final_obs`` (masked by ``_final_obs``) and, as its
-    observation, the fresh episode that the next-step env starts one call later."""
+def _side_by_side(config, seed: int) -> bool:
+    """Step a next-step and a same-step vector env on the same seed and actions until every
+    robot's first episode has ended, checking each call against the other mode; whether some
+    call ended the episodes of some robots but not all."""
 
     def make(mode):
         return gymnasium.make_vec(
@@ -100,33 +100,58 @@ def test_same_step_autoreset_returns_the_next_step_envs_transitions_one_call_ear
             num_envs=NUM_ENVS,
             vectorization_mode="vector_entry_point",
             structure=STRUCTURE,
-            config=CONFIG,
+            config=config,
             autoreset_mode=mode,
         )
 
     nxt, same = make("next_step"), make(gymnasium.vector.AutoresetMode.SAME_STEP)
     assert same.metadata["autoreset_mode"] == gymnasium.vector.AutoresetMode.SAME_STEP
-    np.testing.assert_array_equal(nxt.reset(seed=7)[0], same.reset(seed=7)[0])
-    actions = _actions(CONFIG.episode_decisions + 1, 2 * NUM_ENVS, seed=2)
-    for batch in actions.reshape(-1, NUM_ENVS, 2)[:-1]:
-        obs_n, reward_n, term_n, trunc_n, _ = nxt.step(batch)
+    np.testing.assert_array_equal(nxt.reset(seed=seed)[0], same.reset(seed=seed)[0])
+    actions = _actions(config.episode_decisions + 1, 2 * NUM_ENVS, seed=seed)
+    aligned = np.ones(NUM_ENVS, bool)  # robots still in their first episode in both envs
+    pending = np.zeros(NUM_ENVS, bool)  # robots the same-step env reset in the last call
+    mixed, fresh = False, np.zeros(nxt.observation_space.shape, np.float32)
+    for batch in actions.reshape(-1, NUM_ENVS, 2):
+        if not (aligned.any() or pending.any()):
+            break
+        obs_n, reward_n, term_n, trunc_n, info_n = nxt.step(batch)
         obs_s, reward_s, term_s, trunc_s, info = same.step(batch)
-        np.testing.assert_array_equal(reward_s, reward_n)
-        np.testing.assert_array_equal(term_s, term_n)
-        np.testing.assert_array_equal(trunc_s, trunc_n)
-        ended = term_n | trunc_n
-        np.testing.assert_array_equal(info["_final_obs"], ended)
-        np.testing.assert_array_equal(info["final_obs"], obs_n)
-        np.testing.assert_array_equal(obs_s[~ended], obs_n[~ended])
-    assert ended.all()  # every episode ended at its time limit in the last call
-    assert not np.allclose(obs_s, obs_n)
-    fresh, reward_n, *_ = nxt.step(actions.reshape(-1, NUM_ENVS, 2)[-1])  # its autoreset
-    np.testing.assert_array_equal(obs_s, fresh)
-    assert np.all(reward_n == 0)
-    with pytest.raises(ValueError, match="autoreset_mode must be 'next_step' or 'same_step'"):
-        make("disabled")
+        # the next-step env's autoreset is the episode the same-step env began a call earlier
+        np.testing.assert_array_equal(obs_n[pending], fresh[pending])
+        assert np.all(reward_n[pending] == 0)
+        a = aligned
+        np.testing.assert_array_equal(reward_s[a], reward_n[a])
+        np.testing.assert_array_equal(term_s[a], term_n[a])
+        np.testing.assert_array_equal(trunc_s[a], trunc_n[a])
+        ended = (term_n | trunc_n) & a
+        np.testing.assert_array_equal(info["_final_obs"][a], ended[a])
+        np.testing.assert_array_equal(info["_final_info"][a], ended[a])
+        np.testing.assert_array_equal(info["final_obs"][ended], obs_n[ended])
+        for key, value in info["final_info"].items():
+            np.testing.assert_array_equal(value[ended], info_n[key][ended])
+        np.testing.assert_array_equal(obs_s[a & ~ended], obs_n[a & ~ended])
+        assert not ended.any() or not np.allclose(obs_s[ended], obs_n[ended])
+        mixed |= 0 < ended.sum() < NUM_ENVS
+        aligned, pending, fresh = aligned & ~ended, ended, obs_s
+    assert not aligned.any() and not pending.any()
     nxt.close()
     same.close()
+    with pytest.raises(ValueError, match="autoreset_mode must be 'next_step' or 'same_step'"):
+        make("disabled")
+    return mixed
+
+
+@pytest.mark.slow
+def test_same_step_autoreset_returns_the_next_step_envs_transitions_one_call_earlier():
+    """The two modes side by side (:func:`_side_by_side`): every robot's first episode is the
+    same call by call; in the call where it ends, the same-step env returns the ended
+    episode's last observation and info in ``final_obs`` and ``final_info`` (masked by
+    ``_final_obs``, ``_final_info``) and, as its observation, the fresh episode that the
+    next-step env starts one call later. First at the time limit (all robots at once), then
+    with a tight ``max_position_error``, where some robots end before the others."""
+    assert not _side_by_side(CONFIG, seed=7)  # every episode ends in the same call
+    tight = dataclasses.replace(CONFIG, max_position_error=0.2)
+    assert _side_by_side(tight, seed=3)
 
 
 def test_render_draws_the_reference_and_the_robot(env):

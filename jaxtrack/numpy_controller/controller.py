@@ -26,6 +26,13 @@ from .laws import (
 from .nnfz import hybrid_command, nnfz_command, nnfz_init_state
 
 
+def actor_layers(arrays) -> list:
+    """``[(kernel (in, out), bias (out,)), ...]`` of an export's ``actor_kernel_i`` and
+    ``actor_bias_i`` arrays (``actor_layers`` of them)."""
+    n = int(arrays["actor_layers"])
+    return [(arrays[f"actor_kernel_{i}"], arrays[f"actor_bias_{i}"]) for i in range(n)]
+
+
 def actor(layers, obs):
     """The actor's MLP: ReLU hidden layers, tanh output (jaxtrack.rl.networks.Actor)."""
     x = obs
@@ -123,8 +130,7 @@ class NumpyController:
             p["log_up"] = np.log(safe(p["ranges_high"]) / safe(p["ranges_centre"]))
             p["log_down"] = np.log(safe(p["ranges_centre"]) / safe(p["ranges_low"]))
         if "actor_layers" in p:
-            n = int(p["actor_layers"])
-            p["layers"] = [(p[f"actor_kernel_{i}"], p[f"actor_bias_{i}"]) for i in range(n)]
+            p["layers"] = actor_layers(p)
             p["decision_interval"] = int(p["decision_interval"])
             p["ts"] = F32(p["ts"])
             # exports written before the history existed have none

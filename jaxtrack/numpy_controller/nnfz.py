@@ -68,7 +68,7 @@ def nnfz_step(p, s, x, target):
     local RLS on the consequents and ``premise -= eta(k) dE/dpremise`` (eq. 22-24)."""
     centres, log_widths, theta = s["centres"], s["log_widths"], s["consequents"]
     x_rule = x[..., p["nnfz_inputs"]]  # (..., 2, n_in)
-    phi = np.empty(x.shape[:-1] + (4,), F32)  # (1, x)
+    phi = np.empty(x.shape[:-1] + (1 + x.shape[-1],), F32)  # (1, x)
     phi[..., 0], phi[..., 1:] = 1, x
     inv_var = np.exp(-2 * log_widths)
     offset = x_rule[..., None] - centres
@@ -82,7 +82,7 @@ def nnfz_step(p, s, x, target):
     n_in, n_mfs = centres.shape[-2], centres.shape[-1]
     g = -(target - y)[..., None] * wbar * (f - y[..., None])
     g = g.reshape(g.shape[:-1] + (n_mfs,) * n_in)
-    d_log_mu = np.empty(centres.shape, F32)
+    d_log_mu = np.empty(g.shape[:-n_in] + (n_in, n_mfs), F32)  # the batch of g, not the state's
     for i in range(n_in):  # sum over every input's membership but the i-th
         _sum(g, tuple(-n_in + a for a in range(n_in) if a != i), out=d_log_mu[..., i, :])
     # Local RLS with forgetting, P_j packed (jaxtrack.controllers.anfis.rls).

@@ -3,8 +3,7 @@ wall time, scored by train.py's own validation (docs/PERFORMANCE_RL.md, "On the 
 task").
 
     bash benchmarks/setup_sb3_env.sh                     # once: /tmp/sb3venv
-    python benchmarks/bench_peer_tracking.py --seeds 0 1 2 --out runs/peer
-    python benchmarks/bench_peer_tracking.py --seeds 0 1 2 --out runs/peer --libraries sbx
+    python benchmarks/bench_peer_tracking.py --seeds 0 1 2 --out runs/peer --libraries sb3 sbx
 
 For each seed in turn (interleaved, so that the libraries meet the same machine load):
 

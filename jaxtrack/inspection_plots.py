@@ -75,7 +75,7 @@ def gains_over_time(tr: Trace, robot: int = 0, large_error: float = 0.1) -> Any:
     g = _np(tr.gains[robot])
     force = _np(tr.force[robot]) > 0
     large = _np(tr.rollout.position_error[robot]) > large_error
-    fig, axes = plt.subplots(len(GAIN_FIELDS), 1, figsize=(9, 11), sharex=True)
+    fig, axes = plt.subplots(len(GAIN_FIELDS), 1, figsize=(10.5, 11), sharex=True)
     for ax, name in zip(axes, GAIN_FIELDS, strict=True):
         sl = GAIN_SLICES[name]
         values = _np(tr.weights[robot]) if name == "logits" else g[:, sl]
@@ -85,8 +85,8 @@ def gains_over_time(tr: Trace, robot: int = 0, large_error: float = 0.1) -> Any:
         _spans(ax, t, force, "red", "force impulse")
         _spans(ax, t, large, "grey", f"|e_p| > {large_error} m")
         ax.set_title(GROUP_TITLES[name], fontsize=9)
-        ax.set_ylabel("weight (-)" if name == "logits" else "gain")
-        ax.legend(loc="upper right", fontsize=7, ncol=2)
+        ax.set_ylabel("weight (-)" if name == "logits" else "gain (units in legend)")
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)  # off the curves
     axes[-1].set_xlabel("time (s)")
     fig.tight_layout()
     return fig

@@ -126,9 +126,9 @@ def row(scenario: str, ratios: dict, variant: str = "feasible", zero=(), referen
 @pytest.fixture
 def rows() -> list[dict]:
     return [
-        row("nominal", {"smc": entry(1.02, 1.0, 1.04), "kanayama": entry(0.98, 0.97, 0.99),
+        row("nominal", {"smc": entry(1.02, 0.99, 1.04), "kanayama": entry(0.98, 0.975, 0.99),
                         "hybrid": entry(1.05, 0.99, 1.11), "td3": entry(7.1, 6.5, 7.7)}),
-        row("lag", {"smc": entry(1.01, 0.99, 1.03), "kanayama": entry(0.99, 0.98, 1.0),
+        row("lag", {"smc": entry(1.01, 0.995, 1.05), "kanayama": entry(0.99, 0.96, 1.0),
                     "hybrid": entry(1.28, 1.2, 1.36), "td3": entry(6.9, 6.0, 7.8)}, zero=["pd"]),
         row("noise", {"smc": entry(1.0, 0.98, 1.02), "kanayama": entry(1.0, 0.98, 1.02),
                       "hybrid": entry(1.1, math.nan, math.nan), "td3": entry(7.3, 7.0, 7.6)}),

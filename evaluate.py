@@ -94,12 +94,20 @@ class EvaluateConfig:
     """Also write the tables as Markdown here."""
     report: Path | None = None
     """Write the results document here (e.g. docs/RESULTS.md): the command, the paper's
-    claims against our numbers, the tables, paired ratios, the certified floor and figures
-    (into <report>_figures/; docs/EVALUATION.md, "The results report")."""
+    claims against our numbers, the tables, the ratios, the oracle plan, the certified floor
+    and figures (into <report>_figures/; docs/EVALUATION.md, "The results report")."""
     floor_robots: int = 16
-    """With --report: robots per cell (the first ones) whose certified RMSE floor is
-    computed; 0 leaves the floor out (it costs about 0.1 s per robot of a 60 s feasible cell,
-    0.5 s on the paper variants; docs/BOUNDS.md)."""
+    """With --report: robots per (reference, variant) (the first ones, shared by its
+    scenarios) whose certified RMSE floor is computed; 0 leaves the floor out (it costs
+    about 0.1 s per robot and distance budget of a 60 s feasible cell, 0.5 s on the paper
+    variants; docs/BOUNDS.md)."""
+    transient: float = 10.0
+    """Seconds after which the steady-state RMSE is taken (docs/EVALUATION.md, "Metrics");
+    an episode that ends before it gives the last sample's error."""
+    oracle_robots: int = 0
+    """With --report: robots (the first ones) of each nominal cell whose oracle plan is
+    computed (about 0.8 s per robot of a 60 s cell; docs/BOUNDS.md); 0 leaves it out. The
+    floor is needed beside it: at most --floor-robots robots are compared."""
     overwrite: bool = False
     """Allow replacing existing output files."""
     distributed: Annotated[distributed.DistributedConfig, tyro.conf.OmitArgPrefixes] = (
@@ -272,8 +280,14 @@ def run(config: EvaluateConfig, argv: list[str] | None = None) -> int:
             f"got {config.duration:g}."
         )
     check_seed(config.seed, "--seed")
-    if config.floor_robots < 0:
-        raise ValueError(f"--floor-robots must be 0 or more, got {config.floor_robots}.")
+    if not (math.isfinite(config.transient) and config.transient > 0):
+        raise ValueError(
+            f"--transient must be a positive number of seconds, got {config.transient}."
+        )
+    for name in ("floor_robots", "oracle_robots"):
+        if getattr(config, name) < 0:
+            flag = "--" + name.replace("_", "-")
+            raise ValueError(f"{flag} must be 0 or more, got {getattr(config, name)}.")
     main_process = distributed.is_main_process()  # the only one that prints and writes
 
     def check_outputs() -> None:
@@ -307,6 +321,7 @@ def run(config: EvaluateConfig, argv: list[str] | None = None) -> int:
         robots=config.robots,
         duration=config.duration,
         seed=config.seed,
+        transient=config.transient,
         progress=(
             (lambda line: bar.write(f"  {line}; {time.perf_counter() - started:.0f} s elapsed"))
             if main_process
@@ -371,32 +386,60 @@ def paper_names(controllers: list[str]) -> dict[str, str]:
     return names
 
 
+def training_note(run: str, paper: str | None) -> str:
+    """How a trained run of the report was trained, from its ``train_config.json``."""
+    from jaxtrack.learned import RUN_FILE
+
+    c = json.loads((Path(run) / RUN_FILE).read_text())
+    row = f"the paper's {paper} row" if paper else "no row of the paper"
+    origin = c.get("exported_from")
+    return (
+        f"{run} ({row}): the {c['controller']} structure trained here by train.py, "
+        f"{c['total_steps'] / 1e6:g} M environment steps over {c['num_envs']} environments, "
+        f"seed {c['seed']}, on random references with the paper's five scenarios drawn per "
+        f"episode, the model selected by its validation RMSE"
+        + (f" (exported from {origin})" if origin else "")
+        + ". The paper does not give enough of its own training to repeat it, so the row "
+        "measures our training of that structure, not the paper's controller."
+    )
+
+
 def write_report(
     config: EvaluateConfig, result, built: dict, named, argv: list[str], started: float
 ) -> None:
-    """``--report``: the floor on the first robots, the figures, then the document (its
-    wall time is the whole command's after the import, compilation included)."""
-    from jaxtrack import comparison, plotting, report
+    """``--report``: the floor and the oracle plan on the first robots, the figures, then
+    the document (its wall time is the whole command's after the import, compilation
+    included)."""
+    from jaxtrack import comparison, plotting, report, report_bounds
 
     controllers = list(built)
-
-    floors = []
+    floor_cells, floors, scale = [], [], ""
     if config.floor_robots:
-        print(f"  certified floor: {config.floor_robots} robots per cell", file=sys.stderr)
-        floors = report.floor_rows(result, report.floor_cells(result, config.floor_robots))
+        print(f"  certified floor: {config.floor_robots} robots", file=sys.stderr)
+        floor_cells = report_bounds.floor_cells(result, config.floor_robots)
+        floors = report_bounds.floor_rows(result, floor_cells)
+    if config.oracle_robots:
+        print(f"  oracle plan: {config.oracle_robots} robots per nominal cell", file=sys.stderr)
+        oracles = report_bounds.oracle_cells(result, config.oracle_robots)
+        scale = report_bounds.scale_table(
+            report_bounds.scale_rows(result, floor_cells, oracles, named or None)
+        )
     figures = report_figures(config.report)
     plotting.use_file_backend()
-    written = plotting.sweep_figures(result, figures)
+    written = [(p, "") for p in plotting.sweep_figures(result, figures)]
     names = paper_names(controllers)
     hybrids = [c for c, paper in names.items() if paper == "Hybrid"]
     if hybrids:  # the gains and weights the first hybrid run chose, per scenario
-        written += report.gain_figures(
-            built[hybrids[0]],
-            result.config["references"][0],
-            result.config["scenarios"],
-            result.config["duration"],
-            figures,
-        )
+        written += [
+            (p, "")
+            for p in report.gain_figures(
+                built[hybrids[0]],
+                result.config["references"][0],
+                result.config["scenarios"],
+                result.config["duration"],
+                figures,
+            )
+        ]
     text = report.results_markdown(
         result,
         command=" ".join(["python evaluate.py", *(shlex.quote(a) for a in argv)]),
@@ -404,7 +447,9 @@ def write_report(
         baseline=config.baseline or comparison.BEST,
         pool=named or None,
         floors=floors,
-        figures=[f"{figures.name}/{p.name}" for p in written],
+        scale=scale,
+        figures=[(f"{figures.name}/{p.name}", caption or p.stem) for p, caption in written],
+        notes=[training_note(c, names.get(c)) for c in controllers if is_run(c)],
         wall_s=time.perf_counter() - started,
     )
     write_atomic(config.report, text)

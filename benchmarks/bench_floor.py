@@ -63,7 +63,7 @@ def main() -> None:
         )
     for name in args.references:
         reference = reference_variant(name, "feasible", robot)
-        key = cell_key(args.seed, name, "feasible", "nominal")
+        key = cell_key(args.seed, name, "feasible")
         k_offset, _ = jax.random.split(key)  # as simulate splits it
         offsets = random_offsets(k_offset, max(args.robots, args.compare_robots))
         starts = np.asarray(jax.vmap(lambda o, r=reference: initial_pose(r, o)[:2])(offsets))

@@ -79,7 +79,7 @@ def worker(args: argparse.Namespace) -> None:
     for name in args.controllers:
         controller = jt.controllers.REGISTRY[name]()
         _, specs = evaluation.segment_specs(controller, cells, plan)
-        draws = [evaluation.cell_draws(0, r, v, s.name, args.robots) for r, v, s in cells]
+        draws = [evaluation.cell_draws(0, r, v, args.robots) for r, v, _ in cells]
         supersets = [resolve_scenario(dist.as_superset(s, template), "dynamic") for *_, s in cells]
         scenario = jax.tree_util.tree_map(
             lambda *xs: jnp.repeat(jnp.stack(xs), args.robots, axis=0), *supersets

@@ -1,9 +1,12 @@
 """Paired comparisons of a sweep's controllers (docs/EVALUATION.md, "Paired ratios").
 
 Every controller of a sweep meets the same robots (initial offsets, disturbance draws) in
-a cell, so the per-robot ratio ``RMSE_c(i) / RMSE_b(i)`` compares the two on equal terms
-and its confidence interval is much narrower than that of the difference of two means. A
-robot that diverged under either controller has no ratio; ``n`` says how many remained.
+a cell, so a comparison of two controllers is paired robot by robot and its confidence
+interval is much narrower than that of the difference of two unpaired means. The headline
+statistic is the paper's: the ratio of mean RMSE (:func:`ratio_of_means`), and the best
+baseline of a cell is the one with the lowest mean (:func:`best_baseline`), the same
+statistic. A robot that diverged under either controller is left out; ``n`` says how many
+remained. No ratio is formed of levels below :data:`NUMERICAL_ZERO`.
 
 The paper reports improvements over SMC as ``100 (SMC - X) / SMC`` of the mean
 (:func:`improvement`); Table 4's RMSE, 0.061 for SMC and 0.048 for the hybrid, gives its
@@ -84,6 +87,41 @@ def ratio_of_means(
         half = student_t_quantile(0.5 + level / 2, n - 1) * spread
         out["low"], out["high"] = ratio - half, ratio + half
     return out
+
+
+#: Mean levels (m) at or below which an error is numerical zero, not a controller's: a
+#: converged robot's steady-state RMSE is float32 rounding of a 10 m scale position,
+#: about 1e-6 m. A ratio of two such levels is noise over noise, so no table forms one.
+NUMERICAL_ZERO = 1e-4
+
+
+def bootstrap_ratio_of_means(
+    numerator: np.ndarray,
+    denominator: np.ndarray,
+    level: float = 0.95,
+    resamples: int = 2000,
+    seed: int = 0,
+) -> dict[str, float]:
+    """:func:`ratio_of_means` with a paired percentile-bootstrap interval: the robots are
+    resampled with replacement ``resamples`` times (both values of a robot together, a
+    NumPy generator seeded with ``seed``), and the interval holds the central ``level`` of
+    the resampled ratios of means. Every resample is a ratio of means of the same robots,
+    so where ``numerator >= denominator`` on every robot (a controller over its floor) no
+    end falls below 1, as a Student-t interval on a few skewed robots can.
+
+    Returns ``{"ratio", "low", "high", "n", "robots"}`` (``low`` and ``high`` NaN with
+    fewer than two robots)."""
+    out = ratio_of_means(numerator, denominator, level)
+    numerator, denominator = _paired(numerator, denominator)
+    both = np.isfinite(numerator) & np.isfinite(denominator)
+    a, b = numerator[both], denominator[both]
+    if not math.isfinite(out["ratio"]) or a.size < 2:
+        return {**out, "low": math.nan, "high": math.nan}
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, a.size, size=(int(resamples), a.size))
+    ratios = a[picks].mean(axis=1) / b[picks].mean(axis=1)
+    low, high = np.quantile(ratios, [0.5 - level / 2, 0.5 + level / 2])
+    return {**out, "low": float(low), "high": float(high)}
 
 
 #: Words of :func:`verdict`, by where a ratio's interval lies relative to 1; the last for a
@@ -184,11 +222,13 @@ def sweep_verdict(result: Any, name: str, pool: Sequence[str]) -> str:
 #: How to read the paired ratios; printed once above them.
 READING = (
     "How to read the ratios: every controller of a cell meets the same robots (start "
-    "offsets, disturbance draws), so a ratio compares them on equal terms: the "
-    "controller's RMSE over the baseline's. Below 1 means a lower tracking error than the "
-    "baseline; a 95 % CI that excludes 1 is a difference larger than the spread over "
-    "robots. The tables give the mean of the per-robot ratios; the verdicts at the end "
-    "give the ratio of the mean RMSE, the statistic of the paper's improvements."
+    "offsets, disturbance draws), so a ratio compares them on equal terms. Each ratio is "
+    "the paper's statistic, the controller's mean RMSE over the baseline's mean RMSE, with "
+    "a 95 % CI paired over robots (delta method), and the best baseline of a cell is the "
+    "one with the lowest mean, the same statistic. Below 1 means a lower tracking error "
+    "than the baseline; a CI that excludes 1 is a difference larger than the spread over "
+    "robots. No ratio is formed where either mean is at most "
+    f"{1000 * NUMERICAL_ZERO:g} mm (numerical zero, as a converged robot's steady state)."
 )
 
 
@@ -232,14 +272,17 @@ def cells_by_key(result: Any) -> dict[tuple[str, str, str, str], Any]:
 def ratio_rows(
     result: Any, baseline: str, pool: Sequence[str] | None = None, metric: str = "rmse"
 ) -> list[dict[str, Any]]:
-    """Per (reference, variant, scenario): each controller's paired ``metric`` ratio
-    (default the RMSE) against ``baseline`` (a controller of the sweep) or, with
-    :data:`BEST`, against the best other controller of ``pool`` (default: all of them) with
-    the same measurement pipeline (:func:`same_pipeline`) in that cell by the mean of
-    ``metric``, whose name is given per controller.
-    ``evaluate.py`` pools the registry controllers only, so that trained runs are compared
-    with the fixed-gain baselines, not with each other. Each row has the per-controller
-    summaries of ``metric`` (``"values"``), the ratios and the baseline of each ratio."""
+    """Per (reference, variant, scenario): each controller's ratio of mean ``metric``
+    (default the RMSE; :func:`ratio_of_means`, the paper's statistic) against ``baseline``
+    (a controller of the sweep) or, with :data:`BEST`, against the other controller of
+    ``pool`` (default: all of them) with the same measurement pipeline
+    (:func:`same_pipeline`) and the lowest mean ``metric`` in that cell (the same
+    statistic), whose name is given per controller. ``evaluate.py`` pools the registry
+    controllers only, so that trained runs are compared with the fixed-gain baselines, not
+    with each other. Each row has the per-controller summaries of ``metric``
+    (``"values"``), the ratios, the mean per-robot ratio beside each (``"per_robot"``), the
+    baseline of each ratio, and the controllers whose ratio is not formed because either
+    mean is at most :data:`NUMERICAL_ZERO` (``"numerical_zero"``)."""
     controllers = list(result.config["controllers"])
     check_baseline(baseline, controllers)
     pool = controllers if pool is None else list(pool)
@@ -252,24 +295,24 @@ def ratio_rows(
                     c: per_robot(cells[(c, reference, variant, scenario)], metric)
                     for c in controllers
                 }
-                means = {c: summary(values[c])["mean"] for c in controllers}
-                ratios, against = {}, {}
+                ratios, per_robot_ratios, against, zero = {}, {}, {}, []
                 for c in controllers:
                     if baseline == BEST:
-                        others = {
-                            o: m
-                            for o, m in means.items()
-                            if o != c and o in pool and same_pipeline(o, c) and math.isfinite(m)
-                        }
-                        if not others:
+                        others = [o for o in pool if o != c and o in values and same_pipeline(o, c)]
+                        b = best_baseline(values, others)
+                        if b is None:
                             continue
-                        b = min(others, key=others.get)
                     elif c == baseline:
                         continue
                     else:
                         b = baseline
-                    ratios[c] = paired_ratio(values[c], values[b])
                     against[c] = b
+                    entry = ratio_of_means(values[c], values[b])
+                    if not above_numerical_zero(values[c], values[b]):
+                        zero.append(c)
+                        continue
+                    ratios[c] = entry
+                    per_robot_ratios[c] = paired_ratio(values[c], values[b])
                 rows.append(
                     {
                         "reference": reference,
@@ -278,10 +321,18 @@ def ratio_rows(
                         "metric": metric,
                         "values": {c: summary(values[c]) for c in controllers},
                         "ratio": ratios,
+                        "per_robot": per_robot_ratios,
                         "baseline": against,
+                        "numerical_zero": zero,
                     }
                 )
     return rows
+
+
+def above_numerical_zero(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether both means over the robots that both kept exceed :data:`NUMERICAL_ZERO`."""
+    both = np.isfinite(a) & np.isfinite(b)
+    return bool(both.any()) and min(a[both].mean(), b[both].mean()) > NUMERICAL_ZERO
 
 
 def ratio_text(entry: dict[str, float]) -> str:
@@ -297,19 +348,43 @@ def ratio_text(entry: dict[str, float]) -> str:
 #: Metrics of :func:`ratio_tables`: the RMSE and the steady-state RMSE (after the
 #: transient, where measurement noise rather than the initial offset sets the error).
 RATIO_METRICS = ("rmse", "steady_rmse")
+#: Metrics of :func:`ratio_tables` also given as levels in millimetres.
+LEVEL_METRICS = ("steady_rmse",)
 
 
 def _ratio_block(rows: list[dict], shown: list[str], baseline: str, title: str) -> list[str]:
     lines = [title + "\n", "| Scenario | " + " | ".join(shown) + " |"]
     lines.append("|---" * (len(shown) + 1) + "|")
+    zero = f"n/a (< {1000 * NUMERICAL_ZERO:g} mm)"
     for r in rows:
         texts = []
         for c in shown:
+            if c in r["numerical_zero"]:
+                texts.append(zero)
+                continue
             if c not in r["ratio"]:
                 texts.append("n/a")
                 continue
-            text = ratio_text(r["ratio"][c])
+            text = interval_text(r["ratio"][c])
             texts.append(f"{text} vs {r['baseline'][c]}" if baseline == BEST else text)
+        lines.append(f"| {r['scenario']} | " + " | ".join(texts) + " |")
+    return [*lines, ""]
+
+
+def _level_block(rows: list[dict], controllers: list[str], title: str) -> list[str]:
+    lines = [title + "\n", "| Scenario | " + " | ".join(controllers) + " |"]
+    lines.append("|---" * (len(controllers) + 1) + "|")
+    for r in rows:
+        texts = []
+        for c in controllers:
+            v = r["values"][c]
+            if not math.isfinite(v["mean"]):
+                texts.append("n/a")
+            elif v["mean"] <= NUMERICAL_ZERO:
+                texts.append(f"< {1000 * NUMERICAL_ZERO:g}")
+            else:
+                half = f" ± {1000 * v['ci95']:.2f}" if math.isfinite(v["ci95"]) else ""
+                texts.append(f"{1000 * v['mean']:.2f}{half}")
         lines.append(f"| {r['scenario']} | " + " | ".join(texts) + " |")
     return [*lines, ""]
 
@@ -320,10 +395,11 @@ def ratio_tables(
     pool: Sequence[str] | None = None,
     metrics: Sequence[str] = RATIO_METRICS,
 ) -> str:
-    """Markdown: per (reference, variant) and metric of ``metrics``, the paired ratio (mean
-    [95 % CI]) of each controller against ``baseline`` (``pool`` as in :func:`ratio_rows`)
-    by scenario; and, when the sweep has ``smc``, the paper's improvement over SMC
-    (percent, of the mean RMSE)."""
+    """Markdown: per (reference, variant) and metric of ``metrics``, the ratio of mean
+    ``metric`` ([95 % CI], :func:`ratio_rows`) of each controller against ``baseline``
+    (``pool`` as in :func:`ratio_rows`) by scenario, after the level in millimetres (mean
+    ± 95 % CI) for the metrics of :data:`LEVEL_METRICS`; and, when the sweep has ``smc``,
+    the paper's improvement over SMC (percent, of the mean RMSE)."""
     by_metric = {
         m: ratio_rows(result, baseline, pool, m) for m in dict.fromkeys((*metrics, "rmse"))
     }
@@ -337,9 +413,16 @@ def ratio_tables(
             for m in metrics:
                 block = [r for r in by_metric[m] if (r["reference"], r["variant"]) == here]
                 name = METRICS[m].split(" (")[0]
+                if m in LEVEL_METRICS:
+                    title = (
+                        f"### {name} (mm), {reference}, {variant} variant (mean ± 95 % CI "
+                        f"over robots; levels at or below {1000 * NUMERICAL_ZERO:g} mm are "
+                        "numerical zero)"
+                    )
+                    lines += _level_block(block, controllers, title)
                 title = (
-                    f"### Paired {name} ratio against {against}, {reference}, {variant} "
-                    "variant (mean [95 % CI] over robots)"
+                    f"### Ratio of mean {name} against {against}, {reference}, {variant} "
+                    "variant ([95 % CI], paired over robots)"
                 )
                 lines += _ratio_block(block, shown, baseline, title)
             if "smc" not in controllers:

@@ -46,6 +46,7 @@ from jaxtrack.sweep_tables import (  # noqa: F401  (the sweep's tables, importab
     PAPER_TABLE4,
     PAPER_TABLE5,
     PAPER_TABLE6,
+    PAPER_TABLE6_HYBRID,
     TABLE4_COLUMNS,
     TABLE5_COLUMNS,
     Cell,
@@ -84,22 +85,26 @@ def reference_variant(name: str, variant: str, robot: RobotParams) -> Reference:
     return base if variant == "paper" else feasible_variant(base, robot)
 
 
-def cell_key(seed: int, reference: str, variant: str, scenario: str) -> jax.Array:
-    """A key that depends on the cell, not on the controller (paired comparisons).
+def cell_key(seed: int, reference: str, variant: str) -> jax.Array:
+    """A key that depends on the reference and variant, not on the controller (paired
+    comparisons) nor on the scenario (common random numbers).
 
-    A stress scenario (:data:`jaxtrack.disturbances.STRESS_SCENARIOS`) takes the nominal
-    cell's key: it has no random component, so its robots are the nominal cell's (same
-    offsets) and the difference between the two rows is the stress alone."""
-    if scenario in dist.STRESS_SCENARIOS:
-        scenario = "nominal"
-    tag = zlib.crc32(f"{reference}/{variant}/{scenario}".encode())
+    Every scenario of a (reference, variant) runs the same robots: the same start offsets
+    and per-robot keys, from which :func:`jaxtrack.disturbances.draw` splits each
+    component's draws (impulses, mass and inertia, noise) alike in every scenario that has
+    it. So the force cell's impulses are the combined cell's, and the difference between
+    two rows of a scenario table is the scenario's effect, not another draw of robots. The
+    tag is the one the nominal cell had when each scenario drew its own robots, so the
+    nominal and stress cells kept theirs."""
+    tag = zlib.crc32(f"{reference}/{variant}/nominal".encode())
     return jax.random.fold_in(jax.random.key(seed), tag)
 
 
-def cell_draws(seed: int, reference: str, variant: str, scenario: str, robots: int):
-    """The cell's initial offsets ``(robots, 3)`` and per-robot keys, split from
-    :func:`cell_key` exactly as ``simulate(..., key=cell_key(...))`` splits its key."""
-    k_offset, k_robots = jax.random.split(cell_key(seed, reference, variant, scenario))
+def cell_draws(seed: int, reference: str, variant: str, robots: int):
+    """The initial offsets ``(robots, 3)`` and per-robot keys of every scenario's cell of
+    (``reference``, ``variant``), split from :func:`cell_key` exactly as
+    ``simulate(..., key=cell_key(...))`` splits its key."""
+    k_offset, k_robots = jax.random.split(cell_key(seed, reference, variant))
     return random_offsets(k_offset, robots), jax.random.split(k_robots, robots)
 
 
@@ -192,13 +197,15 @@ class SweepOptions:
     """The keyword options of :func:`sweep`: the robot's parameters (default
     ``RobotParams()``), a ``progress`` callback given one line per compiled rollout
     (:func:`progress_line`) before it runs, a ``cells_done`` callback given ``(cells done,
-    cells in the sweep)`` after it ran (for a progress bar over cells), and the memory
-    budget ``max_memory_gb`` (``None``: no limit)."""
+    cells in the sweep)`` after it ran (for a progress bar over cells), the memory
+    budget ``max_memory_gb`` (``None``: no limit), and the ``transient`` (s) after which
+    the steady-state RMSE is taken."""
 
     robot: RobotParams | None = None
     progress: Callable[[str], None] | None = None
     cells_done: Callable[[int, int], None] | None = None
     max_memory_gb: float | None = MEMORY_BUDGET_GB
+    transient: float = metrics.TRANSIENT
 
 
 @dataclass(frozen=True)
@@ -242,8 +249,10 @@ def make_plan(
     duration: float,
     seed: int,
     robot: RobotParams,
+    transient: float = metrics.TRANSIENT,
 ) -> _Plan:
-    """What every compiled rollout of a sweep of these cells shares (checked arguments)."""
+    """What every compiled rollout of a sweep of these cells shares (checked arguments;
+    the steady-state RMSE from ``transient`` seconds on)."""
     steps = int(round(duration / robot.ts))
     names = tuple(references)
     curve = SwitchedCurve(tuple(REFERENCES[r]().curve for r in names))
@@ -252,7 +261,7 @@ def make_plan(
         for v in variants:
             exact = reference_variant(r, v, robot)
             members[r, v] = (exact, as_member(exact, names.index(r), curve, names))
-    config = metrics.MetricConfig(float(robot.ts), steps)
+    config = metrics.MetricConfig(float(robot.ts), steps, transient=float(transient))
     return _Plan(
         robots,
         duration,
@@ -328,7 +337,8 @@ def sweep(
     if steps < 1:
         raise ValueError(f"duration {duration} s is shorter than one sample ({robot.ts} s).")
     chosen = [dist.scenario(s) for s in scenarios]
-    plan = make_plan(references, variants, chosen, robots, duration, seed, robot)
+    transient = positive_seconds(o.transient, "transient")  # beyond the end: the last sample
+    plan = make_plan(references, variants, chosen, robots, duration, seed, robot, transient)
     feasibility = {
         r: {v: check_feasibility(plan.members[r, v][0], robot) for v in variants}
         for r in references
@@ -381,6 +391,7 @@ def sweep(
         "duration": duration,
         "seed": seed,
         "plant": "dynamic",
+        "transient": transient,
     }
     return SweepResult(cells, feasibility, plan.time_axis, result_config)
 
@@ -398,7 +409,7 @@ def segment_specs(
         by_scenario.setdefault(cell[2].name, []).append(cell)
     specs = []
     for name, group in by_scenario.items():
-        draws = [cell_draws(plan.seed, r, v, s.name, robots) for r, v, s in group]
+        draws = [cell_draws(plan.seed, r, v, robots) for r, v, _ in group]
         specs.append(
             batch.build_spec(
                 controller,

@@ -70,7 +70,7 @@ def check(
         for rname in references:
             reference = reference_variant(rname, "feasible", robot)
             for sc in chosen:
-                offsets, keys = cell_draws(seed, rname, "feasible", sc.name, robots)
+                offsets, keys = cell_draws(seed, rname, "feasible", robots)
                 rollout = simulate(
                     controller,
                     reference,

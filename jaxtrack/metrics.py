@@ -55,7 +55,7 @@ LYAPUNOV_BOUND = 0.05
 METRICS = {
     "rmse": "RMSE (m)",
     "iae": "IAE (m s)",
-    "effort": "Control effort",
+    "effort": "Control effort (m²/s + rad²/s)",
     "max_position_error": "Max position error (m)",
     "max_heading_error": "Max orientation error (rad)",
     "convergence_time": "Convergence time (s)",

@@ -1,10 +1,12 @@
 """The results document (``evaluate.py --report``; docs/EVALUATION.md, "The results report").
 
-One Markdown file from one sweep: the paper's Tables 4-6 with the paper's numbers beside
-ours (:func:`jaxtrack.evaluation.markdown_tables`), the paired ratios and the improvement
-over SMC (:func:`jaxtrack.comparison.ratio_tables`), the certified RMSE floor
-(:mod:`jaxtrack.floor`) on the first robots of every cell with each controller's paired
-ratio to it, the paper's headline claims recomputed from our numbers, and the figures.
+One Markdown file from one sweep: the paper's headline claims, each with where the paper
+states it, recomputed from our numbers by the paper's statistic (the ratio of mean RMSE);
+the paper's Tables 4-6 with the paper's numbers beside ours
+(:func:`jaxtrack.evaluation.markdown_tables`) and what their columns measure; the ratios,
+the steady-state levels in millimetres and the improvement over SMC
+(:func:`jaxtrack.comparison.ratio_tables`); the oracle plan and the certified floor as
+reference levels (:mod:`jaxtrack.report_bounds`); and the figures with their captions.
 Every number in it is computed here from the sweep or from the paper's tables in
 :mod:`jaxtrack.evaluation`; none is typed.
 """
@@ -12,182 +14,100 @@ Every number in it is computed here from the sweep or from the paper's tables in
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
 
-from jaxtrack import comparison, evaluation, floor, inspection
+from jaxtrack import comparison, evaluation, inspection, metrics
 from jaxtrack.inspection_plots import gains_over_time
+from jaxtrack.report_bounds import floor_table as bounds_floor_table
 from jaxtrack.robot import RobotParams
-from jaxtrack.rollout import initial_pose
 
-#: The paper's headline improvements over SMC (abstract, Tables 4-5), as (reference, metric,
-#: the paper's table): the percentages are computed from those tables with the paper's
-#: formula, 100 (SMC - Hybrid) / SMC.
+#: The paper's headline improvements over SMC, as (reference, metric, the paper's table,
+#: its columns, where the paper states it): the percentages are computed from those tables
+#: with the paper's formula, 100 (SMC - Hybrid) / SMC. Table 5 labels its row "Improvement
+#: over Best Individual (%)", but its numbers are against SMC.
 CLAIMS = (
-    ("circle", "rmse", evaluation.PAPER_TABLE4, evaluation.TABLE4_COLUMNS, "Table 4"),
-    ("circle", "iae", evaluation.PAPER_TABLE4, evaluation.TABLE4_COLUMNS, "Table 4"),
-    ("circle", "effort", evaluation.PAPER_TABLE4, evaluation.TABLE4_COLUMNS, "Table 4"),
-    ("figure_eight", "rmse", evaluation.PAPER_TABLE5, evaluation.TABLE5_COLUMNS, "Table 5"),
-    ("figure_eight", "iae", evaluation.PAPER_TABLE5, evaluation.TABLE5_COLUMNS, "Table 5"),
-)
+    ("circle", "rmse", evaluation.PAPER_TABLE4, evaluation.TABLE4_COLUMNS,
+     "abstract; Table 4, row 'Improvement over SMC (%)'"),
+    ("circle", "iae", evaluation.PAPER_TABLE4, evaluation.TABLE4_COLUMNS,
+     "abstract; Table 4, row 'Improvement over SMC (%)'"),
+    ("circle", "effort", evaluation.PAPER_TABLE4, evaluation.TABLE4_COLUMNS,
+     "abstract; Table 4, row 'Improvement over SMC (%)'"),
+    ("figure_eight", "rmse", evaluation.PAPER_TABLE5, evaluation.TABLE5_COLUMNS,
+     "abstract; Table 5, row 'Improvement over Best Individual (%)', against SMC"),
+    ("figure_eight", "iae", evaluation.PAPER_TABLE5, evaluation.TABLE5_COLUMNS,
+     "abstract; Table 5, row 'Improvement over Best Individual (%)', against SMC"),
+)  # fmt: skip
+#: The paper's scenarios of Table 6 (section 5.4), whose degradation it reports.
+TABLE6_SCENARIOS = ("force", "params", "noise", "combined")
 
 
-@dataclass
-class FloorCell:
-    """The certified floor of the first ``robots`` robots of one (reference, variant,
-    scenario) cell: their start positions (m), the floor per robot (m), the relative
-    duality gaps, and whether it holds."""
-
-    reference: str
-    variant: str
-    scenario: str
-    starts: np.ndarray
-    rmse_floor: np.ndarray
-    gap_rel: np.ndarray
-    certified: bool
-    reason: str
-
-
-def paper_claim(reference: str, metric: str, table: dict, columns: Sequence[str]) -> float:
-    """The paper's improvement of its Hybrid over its SMC (%) in ``metric``."""
+def paper_claim(
+    reference: str, metric: str, table: dict, columns: Sequence[str], against: str = "SMC"
+) -> float:
+    """The paper's improvement of its Hybrid over its ``against`` row (%) in ``metric``."""
     column = list(columns).index(metric)
-    return comparison.improvement(table["SMC"][column], table["Hybrid"][column])
+    return comparison.improvement(table[against][column], table["Hybrid"][column])
 
 
-def floor_cells(
-    result: evaluation.SweepResult,
-    robots: int,
-    robot: RobotParams | None = None,
-    iterations: int = floor.ITERATIONS,
-) -> list[FloorCell]:
-    """The floor for the first ``robots`` robots (the sweep's own draws) of every cell.
+def paper_degradation(row: str) -> float:
+    """The paper's worst degradation (%) over Table 6's disturbed scenarios: for
+    ``"Hybrid"`` the largest of its column "Performance Degradation %"; for another row
+    (TD3, NNFZ, SMC, LQR+RL) computed from its RMSE by scenario the same way."""
+    if row == "Hybrid":
+        return max(evaluation.PAPER_TABLE6_HYBRID[s][1] for s in TABLE6_SCENARIOS)
+    column = ("TD3", "NNFZ", "SMC", "LQR+RL").index(row)
+    nominal = evaluation.PAPER_TABLE6["nominal"][column]
+    return 100 * (max(evaluation.PAPER_TABLE6[s][column] for s in TABLE6_SCENARIOS) / nominal - 1)
 
-    The robots start where the sweep's robots start (:func:`jaxtrack.evaluation.cell_draws`
-    with the sweep's robot count, sliced), so robot ``i``'s floor bounds robot ``i``'s RMSE
-    under every controller. The cells of one reference path whose scenarios have the same
-    distance budget (nominal, noise, latency and lag) are solved in one call, the robots
-    they share (a stress cell has the nominal cell's) once."""
-    robot = RobotParams() if robot is None else robot
-    config = result.config
-    count = min(int(robots), int(config["robots"]))
-    steps = int(round(config["duration"] / robot.ts))
-    cells = []  # (reference, variant, scenario, starts, budget)
-    paths = {}
-    for reference in config["references"]:
-        for variant in config["variants"]:
-            path = paths[reference, variant] = evaluation.reference_variant(
-                reference, variant, robot
-            )
-            for scenario in config["scenarios"]:
-                offsets, _ = evaluation.cell_draws(
-                    config["seed"], reference, variant, scenario, config["robots"]
-                )
-                starts = jax.vmap(lambda o, p=path: initial_pose(p, o)[:2])(offsets[:count])
-                budget = np.asarray(floor.distance_budget(robot, steps, scenario))
-                cells.append((reference, variant, scenario, np.asarray(starts), budget))
-    groups: dict[tuple, dict[bytes, list[int]]] = {}  # one solve per path and budget
-    for i, (reference, variant, _, starts, budget) in enumerate(cells):
-        same_robots = groups.setdefault((reference, variant, budget.tobytes()), {})
-        same_robots.setdefault(starts.tobytes(), []).append(i)  # stress cells: nominal's
-    solved: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # cell: (floor, gap) per robot
-    for (reference, variant, _), same_robots in groups.items():
-        members = list(same_robots.values())
-        fr = floor.certified_floor(
-            paths[reference, variant],
-            np.concatenate([cells[m[0]][3] for m in members]),
-            robot,
-            config["duration"],
-            cells[members[0][0]][2],
-            iterations,
-        )
-        for j, m in enumerate(members):
-            part = slice(j * count, (j + 1) * count)
-            for i in m:
-                solved[i] = (np.asarray(fr.rmse_floor[part]), np.asarray(fr.gap_rel[part]))
+
+def _improvement_text(entry: dict) -> str:
+    """``+x.x % [lo, hi]``: the improvement ``100 (1 - r)`` of a ratio of means ``r``."""
+    if not np.isfinite(entry["ratio"]):
+        return "n/a"
+    text = f"{100 * (1 - entry['ratio']):+.1f} %"
+    if np.isfinite(entry["low"]):
+        text += f" [{100 * (1 - entry['high']):+.1f}, {100 * (1 - entry['low']):+.1f}]"
+    return text
+
+
+def headroom_claims(
+    floors: Sequence[dict], fixed: Sequence[str], variant: str, scenario: str
+) -> list[str]:
+    """Per certified floor row of (``variant``, ``scenario``): the best of the ``fixed``
+    baselines by mean RMSE on the floor's robots, its ratio of mean RMSE to the mean floor
+    (bootstrap CI) and the room it leaves any controller, ``1 - 1/r``."""
     out = []
-    for i, (reference, variant, scenario, starts, _) in enumerate(cells):
-        reason = floor.uncertified_reason(robot, steps, scenario)  # per scenario
+    for f in floors:
+        if not (f["certified"] and f["variant"] == variant and f["scenario"] == scenario):
+            continue
+        candidates = [c for c in fixed if c in f["rmse"]]
+        best_name = comparison.best_baseline(f["rmse"], candidates)
+        if best_name is None or best_name not in f["ratio"]:
+            continue
+        entry = f["ratio"][best_name]
+        room = 100 * (1 - 1 / entry["ratio"])
+        interval = (
+            f" (95 % CI {100 * (1 - 1 / entry['low']):.1f}-{100 * (1 - 1 / entry['high']):.1f} %)"
+            if np.isfinite(entry["low"])
+            else ""
+        )
+        claimed = [
+            paper_claim(r, m, t, c)
+            for r, m, t, c, _ in CLAIMS
+            if (r, m) == (f["reference"], "rmse")
+        ]
+        versus = f"; the paper claims {claimed[0]:.1f} % over SMC" if claimed else ""
         out.append(
-            FloorCell(
-                reference,
-                variant,
-                scenario,
-                starts,
-                np.asarray(solved[i][0], np.float64),
-                np.asarray(solved[i][1], np.float64),
-                not reason,
-                reason,
-            )
+            f"The best fixed-gain baseline on the {f['reference'].replace('_', '-')} ({variant}, "
+            f"{scenario}; lowest mean RMSE on the floor's {f['robots']} robots), {best_name}, "
+            f"has {comparison.interval_text(entry)} times the mean certified floor (ratio of "
+            "mean RMSE, 95 % paired bootstrap CI): on these robots no controller can lower "
+            f"the mean RMSE below it by more than {room:.1f} %{interval}{versus}."
         )
     return out
-
-
-def floor_rows(result: evaluation.SweepResult, cells: Sequence[FloorCell]) -> list[dict]:
-    """Per floor cell: the mean floor, the largest gap, and per controller its paired
-    RMSE / floor ratio over the floor's robots and how many robots beat the floor (a
-    certified floor is beaten by none)."""
-    by_cell = comparison.cells_by_key(result)
-    rows = []
-    for fc in cells:
-        n = fc.rmse_floor.size
-        row: dict[str, Any] = {
-            "reference": fc.reference,
-            "variant": fc.variant,
-            "scenario": fc.scenario,
-            "robots": n,
-            "certified": fc.certified,
-            "reason": fc.reason,
-            "floor": comparison.summary(fc.rmse_floor),
-            "gap_rel_max": float(np.max(fc.gap_rel)),
-            "ratio": {},
-            "below_floor": {},
-        }
-        for c in result.config["controllers"]:
-            rmse = comparison.per_robot(by_cell[(c, fc.reference, fc.variant, fc.scenario)])[:n]
-            row["ratio"][c] = comparison.paired_ratio(rmse, fc.rmse_floor)
-            row["below_floor"][c] = int(np.sum(rmse < fc.rmse_floor))
-        rows.append(row)
-    return rows
-
-
-def floor_table(rows: Sequence[dict], controllers: Sequence[str]) -> str:
-    """Markdown: per cell the mean floor, the largest duality gap, and each controller's
-    paired RMSE / floor ratio (mean [95 % CI]) with the robots below the floor."""
-    if not rows:
-        return ""
-    n = rows[0]["robots"]
-    lines = [
-        f"### Certified RMSE floor (first {n} robots of each cell): RMSE / floor, mean "
-        "[95 % CI], robots below the floor in parentheses\n",
-        "| Reference | Variant | Scenario | floor (mm) | largest gap | "
-        + " | ".join(controllers)
-        + " |",
-        "|---" * (len(controllers) + 5) + "|",
-    ]
-    for r in rows:
-        head = f"| {r['reference']} | {r['variant']} | {r['scenario']} | "
-        if not r["certified"]:
-            lines.append(
-                head
-                + f"no certified floor ({r['reason']}) | | "
-                + " | ".join("" for _ in controllers)
-                + " |"
-            )
-            continue
-        texts = [
-            f"{comparison.ratio_text(r['ratio'][c])} ({r['below_floor'][c]})" for c in controllers
-        ]
-        lines.append(
-            head
-            + f"{1000 * r['floor']['mean']:.2f} | {100 * r['gap_rel_max']:.3f} % | "
-            + " | ".join(texts)
-            + " |"
-        )
-    return "\n".join([*lines, ""])
 
 
 def claims(
@@ -197,87 +117,116 @@ def claims(
     pool: Sequence[str] | None = None,
     variant: str = "feasible",
 ) -> list[str]:
-    """The paper's headline claims, one sentence each, with our numbers (nominal scenario
-    of ``variant``; ``paper_names`` maps the sweep's controllers to the paper's rows,
-    ``pool`` names the fixed-gain baselines, default all controllers)."""
-    by_cell = comparison.cells_by_key(result)
+    """The paper's headline claims, one sentence each with where the paper states it and
+    our numbers by the paper's statistic, the ratio of mean RMSE (nominal scenario of
+    ``variant`` unless a claim is about scenarios; ``paper_names`` maps the sweep's
+    controllers to the paper's rows, ``pool`` names the fixed-gain baselines, default all
+    controllers). Improvements are ``100 (1 - r)`` with ``r`` the ratio of means and its
+    95 % CI."""
+    cells = comparison.cells_by_key(result)
     config = result.config
     hybrids = [c for c in config["controllers"] if paper_names.get(c) == "Hybrid"]
     out: list[str] = []
-    if "smc" not in config["controllers"] or variant not in config["variants"]:
+    if not hybrids or variant not in config["variants"]:
         return out
     scenario = "nominal" if "nominal" in config["scenarios"] else config["scenarios"][0]
-    for reference, metric, table, columns, where in CLAIMS:
-        if reference not in config["references"]:
+
+    def values(c: str, reference: str, s: str = scenario, metric: str = "rmse") -> np.ndarray:
+        return comparison.per_robot(cells[(c, reference, variant, s)], metric)
+
+    def span(texts: dict[str, str]) -> str:
+        if len(texts) == 1:
+            return next(iter(texts.values()))
+        return "; ".join(f"{h} {t}" for h, t in texts.items())
+
+    where = f"({variant} variant, {scenario}; improvement [95 % CI] of the mean)"
+    for reference, metric, table, columns, said in CLAIMS:
+        if reference not in config["references"] or "smc" not in config["controllers"]:
             continue
         theirs = paper_claim(reference, metric, table, columns)
-        smc = by_cell[("smc", reference, variant, scenario)].metrics[metric]["mean"]
         ours = {
-            h: comparison.improvement(
-                smc, by_cell[(h, reference, variant, scenario)].metrics[metric]["mean"]
+            h: comparison.ratio_of_means(
+                values(h, reference, metric=metric), values("smc", reference, metric=metric)
             )
             for h in hybrids
         }
-        if not ours:
-            continue
-        low, high = min(ours.values()), max(ours.values())
-        verdict = (
-            "holds" if low >= theirs else ("does not hold" if high < theirs else "partly holds")
-        )
-        span = (
-            f"{low:+.1f} %"
-            if len(ours) == 1
-            else f"{low:+.1f} to {high:+.1f} % over {len(ours)} hybrid runs"
-        )
+        holds = [e["ratio"] <= 1 - theirs / 100 for e in ours.values()]
+        verdict = "holds" if all(holds) else ("partly holds" if any(holds) else "does not hold")
         what = "control effort" if metric == "effort" else metric.upper()
+        texts = {h: _improvement_text(e) for h, e in ours.items()}
         out.append(
             f"The hybrid's {what} is {theirs:.1f} % below SMC's on the "
-            f"{reference.replace('_', '-')} (paper, {where}): {verdict} here, {span} "
-            f"({variant} variant, {scenario})."
+            f"{reference.replace('_', '-')} (paper: {said}): {verdict} here, "
+            f"{span(texts)} {where}."
         )
-    if hybrids:
-        cells = [(r, s) for r in config["references"] for s in config["scenarios"]]
-        best = {h: 0 for h in hybrids}
-        for r, s in cells:
-            means = {
-                c: by_cell[(c, r, variant, s)].metrics["rmse"]["mean"]
-                for c in config["controllers"]
+    if "figure_eight" in config["references"]:
+        individuals = [c for c in config["controllers"] if paper_names.get(c) != "Hybrid"]
+        rmse = {c: values(c, "figure_eight") for c in individuals}
+        best = comparison.best_baseline(rmse, individuals)
+        if best is not None:
+            t5, c5 = evaluation.PAPER_TABLE5, evaluation.TABLE5_COLUMNS
+            r_paper = paper_claim("figure_eight", "rmse", t5, c5, "LQR+RL")
+            i_paper = paper_claim("figure_eight", "iae", t5, c5, "LQR+RL")
+            texts = {
+                h: _improvement_text(
+                    comparison.ratio_of_means(values(h, "figure_eight"), rmse[best])
+                )
+                for h in hybrids
             }
-            winner = min(means, key=means.get)
-            if winner in best:
-                best[winner] += 1
-        out.append(
-            "The hybrid has the lowest RMSE of all controllers in every scenario (paper, "
-            f"section 5): the lowest mean RMSE in {sum(best.values())} of {len(cells)} "
-            f"{variant} cells here"
-            + (f", counting the {len(hybrids)} hybrid runs together." if len(hybrids) > 1 else ".")
-        )
-    nominal = [
-        f
-        for f in floors
-        if f["certified"] and f["variant"] == variant and f["scenario"] == scenario
-    ]
+            out.append(
+                "Table 5's row 'Improvement over Best Individual (%)' (19.2 % RMSE, 22.0 % "
+                "IAE) is computed against SMC; against the paper's own best individual "
+                f"controller, LQR+RL, its hybrid gains {r_paper:.1f} % in RMSE and "
+                f"{i_paper:.1f} % in IAE. Here, against the best individual controller of the "
+                f"figure-eight ({best}, lowest mean RMSE of the non-hybrid controllers), the "
+                f"hybrid's RMSE improvement is {span(texts)} {where}."
+            )
+    cells_here = [(r, s) for r in config["references"] for s in config["scenarios"]]
+    won = {h: 0 for h in hybrids}
+    for r, s in cells_here:
+        means = {c: float(np.nanmean(values(c, r, s))) for c in config["controllers"]}
+        winner = min(means, key=means.get)
+        if winner in won:
+            won[winner] += 1
+    out.append(
+        "The hybrid has the lowest RMSE of all controllers under every disturbance (paper: "
+        "section 6.3, Table 6, and section 6.4): the lowest mean RMSE in "
+        f"{sum(won.values())} of {len(cells_here)} {variant} cells here"
+        + (f", counting the {len(hybrids)} hybrid runs together." if len(hybrids) > 1 else ".")
+    )
+    disturbed = [s for s in TABLE6_SCENARIOS if s in config["scenarios"]]
+    if "figure_eight" in config["references"] and "nominal" in config["scenarios"] and disturbed:
+        worst = {}
+        for c in config["controllers"]:
+            if paper_names.get(c) not in ("Hybrid", "TD3"):
+                continue
+            entries = {
+                s: comparison.ratio_of_means(
+                    values(c, "figure_eight", s), values(c, "figure_eight", "nominal")
+                )
+                for s in disturbed
+            }
+            s_worst = max(entries, key=lambda s: entries[s]["ratio"])
+            e = entries[s_worst]
+            worst[c] = (
+                f"{c} {100 * (e['ratio'] - 1):+.1f} % [{100 * (e['low'] - 1):+.1f}, "
+                f"{100 * (e['high'] - 1):+.1f}] ({s_worst})"
+            )
+        if worst:
+            out.append(
+                "The hybrid's RMSE degrades by at most "
+                f"{paper_degradation('Hybrid'):.1f} % under disturbances, TD3's by "
+                f"{paper_degradation('TD3'):.1f} % (paper: Table 6, column 'Performance "
+                "Degradation %', figure-eight; section 6.4 and section 7): the worst ratio of "
+                "mean RMSE of a disturbed scenario over the nominal one on the same robots is, "
+                "here, "
+                + "; ".join(worst.values())
+                + f" ({variant} figure-eight; "
+                + ", ".join(disturbed)
+                + ")."
+            )
     fixed = list(config["controllers"]) if pool is None else list(pool)
-    for f in nominal:
-        ratios = {c: f["ratio"][c]["mean"] for c in fixed if c in f["ratio"]}
-        if not ratios:
-            continue
-        best_name = min(ratios, key=ratios.get)
-        entry = f["ratio"][best_name]
-        room = 100 * (1 - 1 / entry["mean"])
-        claimed = [
-            paper_claim(r, m, t, c)
-            for r, m, t, c, _ in CLAIMS
-            if (r, m) == (f["reference"], "rmse")
-        ]
-        versus = f"; the paper claims {claimed[0]:.1f} % over SMC" if claimed else ""
-        out.append(
-            f"The best fixed-gain baseline on the {f['reference'].replace('_', '-')} ({variant}, "
-            f"{scenario}), {best_name}, is {comparison.ratio_text(entry)} times the certified "
-            f"floor on the floor's {f['robots']} robots (paired mean [95 % CI]): on them no "
-            f"controller can beat it by more than {room:.1f} % in RMSE on average{versus}."
-        )
-    return out
+    return out + headroom_claims(floors, fixed, variant, scenario)
 
 
 def gain_figures(
@@ -311,6 +260,82 @@ def gain_figures(
     return written
 
 
+def max_error_note(result: evaluation.SweepResult) -> str:
+    """Why Tables 4-5 here leave out the maximum position error: on how many robots of the
+    nominal cells it is the start offset, measured from the sweep's draws."""
+    config = result.config
+    scenario = "nominal" if "nominal" in config["scenarios"] else config["scenarios"][0]
+    at_start = total = 0
+    for cell in result.cells:
+        if cell.scenario != scenario:
+            continue
+        offsets, _ = evaluation.cell_draws(
+            config["seed"], cell.reference, cell.variant, config["robots"]
+        )
+        start = np.hypot(*np.asarray(offsets[:, :2], np.float64).T)
+        largest = comparison.per_robot(cell, "max_position_error")
+        kept = np.isfinite(largest)
+        at_start += int(np.sum(largest[kept] <= start[kept] * (1 + 1e-5)))
+        total += int(kept.sum())
+    return (
+        "The paper's column 'Max Error (m)' is left out of Tables 4-5 here: the largest "
+        f"position error is the start offset itself on {at_start} of {total} robot runs of "
+        f"the {scenario} cells (every controller), so it measures the draw of start "
+        "offsets, not a controller. The steady-state RMSE below measures the error after "
+        "the transient."
+    )
+
+
+def steady_window_note(result: evaluation.SweepResult) -> str:
+    """Whether the steady-state window (from the sweep's ``transient``) leaves robots still
+    converging, measured on the noise cells (else the nominal ones): per controller, how
+    many robot runs are not settled (position error for good below the threshold) by the
+    window's start, and the mean position error at that start over its mean in the
+    window."""
+    config = result.config
+    scenario = next(
+        (s for s in ("noise", "nominal") if s in config["scenarios"]), config["scenarios"][0]
+    )  # noise sets the steady-state error; nominal robots converge to numerical zero
+    transient = float(config.get("transient", metrics.TRANSIENT))
+    start = int(np.searchsorted(result.time, transient - 1e-9))
+    if start >= len(result.time):
+        return (
+            f"The steady-state RMSE covers the last sample only: these {config['duration']:g} "
+            f"s episodes end before the {transient:g} s transient."
+        )
+    parts = []
+    for c in config["controllers"]:
+        late = total = 0
+        level = []
+        for cell in result.cells:
+            if (cell.controller, cell.scenario) != (c, scenario):
+                continue
+            settled = comparison.per_robot(cell, "settling_time")
+            late += int(np.sum(~(settled <= transient)))  # never settled counts
+            total += settled.size
+            curve = np.asarray(cell.mean_position_error, np.float64)
+            level.append(curve[start] / max(curve[start:].mean(), 1e-12))
+        parts.append(f"{c} {late} of {total} ({max(level):.3g}x)")
+    return (
+        f"The steady-state RMSE is taken from {transient:g} s to the end (`--transient`). "
+        f"Robot runs of the {scenario} cells not settled within "
+        f"{100 * metrics.THRESHOLD:g} cm by {transient:g} s, per controller, and in "
+        "parentheses the largest ratio over the references of the mean position error at "
+        f"{transient:g} s to its mean from there on (near 1 or below: the window starts "
+        "after the transient): " + "; ".join(parts) + "."
+    )
+
+
+#: What the control effort is, here and in the paper.
+EFFORT_NOTE = (
+    "Control effort is ours: the sum of v² + ω² times Ts over the episode, v the forward "
+    "speed in m/s and ω the turn rate in rad/s (so m²/s plus rad²/s, added as numbers; "
+    'docs/EVALUATION.md, "Metrics"). The paper gives no definition or unit for its '
+    "'Control Effort' (21.4-52.1), so its numbers and ours cannot be compared, only the "
+    "ratios between controllers within one table."
+)
+
+
 def results_markdown(
     result: evaluation.SweepResult,
     *,
@@ -319,10 +344,15 @@ def results_markdown(
     baseline: str = comparison.BEST,
     pool: Sequence[str] | None = None,
     floors: Sequence[dict] = (),
-    figures: Sequence[str] = (),
+    scale: str = "",
+    figures: Sequence[tuple[str, str]] = (),
+    notes: Sequence[str] = (),
     wall_s: float | None = None,
 ) -> str:
-    """The whole document: the command, the claims, the tables, the floor, the figures."""
+    """The whole document: the command, the claims, the tables with what their columns
+    mean (and ``notes`` on the trained rows), the ratios, the reference levels (the
+    ``scale`` table of :func:`jaxtrack.report_bounds.scale_table` and the floor), and the
+    ``figures`` as (path, caption)."""
     config = result.config
     lines = [
         "# Results",
@@ -335,22 +365,30 @@ def results_markdown(
         "",
         f"{len(config['controllers'])} controllers x {len(config['references'])} references x "
         f"{len(config['variants'])} variants x {len(config['scenarios'])} scenarios, "
-        f"{config['robots']} robots per cell (paired draws, seed {config['seed']}), "
-        f"{config['duration']:g} s episodes"
-        + (f"; {wall_s:.0f} s wall on the machine that wrote it." if wall_s is not None else "."),
+        f"{config['robots']} robots per cell, {config['duration']:g} s episodes"
+        + (f"; {wall_s:.0f} s wall on the machine that wrote it." if wall_s is not None else ".")
+        + f" Seed {config['seed']}. Every controller meets the same robots in a cell, and "
+        "every scenario of a reference runs the same robots (start offsets, and each "
+        "disturbance component's draws wherever a scenario has it), so the difference "
+        "between two rows of a scenario table is the scenario's effect.",
         "",
         "## The paper's claims against our numbers",
         "",
     ]
     lines += [f"* {c}" for c in claims(result, paper_names, floors, pool)] or [
-        "* (needs smc and a hybrid run)"
+        "* (needs a hybrid run)"
     ]
-    lines += ["", "## Tables 4-6", "", evaluation.markdown_tables(result), "## Paired ratios", ""]
+    lines += ["", "## Tables 4-6", ""]
+    lines += [max_error_note(result), "", EFFORT_NOTE, "", steady_window_note(result), ""]
+    lines += [f"* {n}" for n in notes]
+    lines += ["", evaluation.markdown_tables(result, omit=("max_position_error",))]
+    lines += ["## Ratios", "", comparison.READING, ""]
     lines.append(comparison.ratio_tables(result, baseline, pool))
-    if floors:
-        lines += ["## Certified floor", "", floor_table(floors, config["controllers"])]
+    if scale or floors:
+        lines += ["## Reference levels: the oracle plan and the certified floor", ""]
+        lines += [scale, bounds_floor_table(floors, config["controllers"])]
     if figures:
         lines += ["## Figures", ""]
-        lines += [f"![{name}]({name})" for name in figures]
-        lines.append("")
+        for path, caption in figures:
+            lines += [f"![{caption}]({path})", "", f"*{caption}*", ""]
     return "\n".join(lines)

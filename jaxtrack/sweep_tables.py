@@ -38,6 +38,15 @@ PAPER_TABLE6 = {  # RMSE by scenario: TD3, NNFZ, SMC, LQR+RL
     "noise": (0.098, 0.101, 0.083, 0.076),
     "combined": (0.156, 0.124, 0.102, 0.092),
 }
+#: Table 6's two hybrid columns by scenario: "Hybrid Improvement %" (over SMC) and
+#: "Performance Degradation %" (over its nominal RMSE; none for the nominal row).
+PAPER_TABLE6_HYBRID = {
+    "nominal": (19.2, None),
+    "force": (16.9, 17.5),
+    "params": (14.7, 28.6),
+    "noise": (16.9, 9.5),
+    "combined": (16.7, 34.9),
+}
 TABLE4_COLUMNS = (
     "rmse",
     "iae",
@@ -115,10 +124,11 @@ OVERSHOOT_NOTE = (
 )
 
 
-def markdown_tables(result: SweepResult) -> str:
-    """Tables 4 and 5 (nominal scenario, one per variant) and Table 6 (RMSE by scenario),
-    mean ± 95 % CI over robots, with the paper's numbers beside ours; then the Lyapunov
-    decrease fraction by scenario (docs/EVALUATION.md, "Lyapunov check")."""
+def markdown_tables(result: SweepResult, omit: Sequence[str] = ()) -> str:
+    """Tables 4 and 5 (nominal scenario, one per variant; without the columns of
+    ``omit``) and Table 6 (RMSE by scenario), mean ± 95 % CI over robots, with the paper's
+    numbers beside ours; then the Lyapunov decrease fraction by scenario
+    (docs/EVALUATION.md, "Lyapunov check")."""
     lines: list[str] = []
     explained = False  # the overshoot note, once
     controllers = result.config["controllers"]
@@ -126,9 +136,11 @@ def markdown_tables(result: SweepResult) -> str:
         ("circle", "Table 4: circle (eq. 41)", TABLE4_COLUMNS, PAPER_TABLE4),
         ("figure_eight", "Table 5: figure-eight (eq. 42)", TABLE5_COLUMNS, PAPER_TABLE5),
     ]
-    for rname, title, columns, paper in specs:
+    for rname, title, all_columns, paper in specs:
         if rname not in result.config["references"]:
             continue
+        shown = [i for i, c in enumerate(all_columns) if c not in omit]
+        columns = [all_columns[i] for i in shown]
         for variant in result.config["variants"]:
             scenario = (
                 "nominal"
@@ -150,7 +162,7 @@ def markdown_tables(result: SweepResult) -> str:
                 if PAPER_NAMES[cname] in paper:
                     lines.append(
                         f"| paper {PAPER_NAMES[cname]} | "
-                        + " | ".join(_paper_cells(cname, paper, columns))
+                        + " | ".join(_paper_cells(cname, paper, all_columns)[i] for i in shown)
                         + " | |"
                     )
             lines.append("")

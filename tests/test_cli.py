@@ -204,8 +204,8 @@ def test_tiny_sweep_of_every_registered_controller_writes_json_and_figures(tmp_p
         )
         assert cell["metrics"]["rmse"]["n"] == 2
     assert data["feasibility"]["circle"]["paper"]["feasible"] is False
-    assert "### Paired RMSE ratio against the best other baseline of the cell" in proc.stdout
-    assert "### Paired Steady-state RMSE ratio against the best other" in proc.stdout
+    assert "### Ratio of mean RMSE against the best other baseline of the cell" in proc.stdout
+    assert "### Ratio of mean Steady-state RMSE against the best other" in proc.stdout
     assert "### Improvement over SMC (%)" in proc.stdout
     (row,) = data["ratios"]["rows"]
     assert data["ratios"]["baseline"] == "best" and sorted(row["ratio"]) == names

@@ -60,12 +60,15 @@ def test_ratio_rows_against_a_named_and_the_best_other_controller() -> None:
     ]
     (named,) = comparison.ratio_rows(result(cells), "b")
     assert sorted(named["ratio"]) == ["a", "smc"]
-    assert named["ratio"]["a"]["mean"] == pytest.approx(0.75)
+    assert named["ratio"]["a"]["ratio"] == pytest.approx(1.5 / 2.0)  # ratio of means
     assert named["ratio"]["smc"]["n"] == 1  # its second robot diverged
+    assert named["ratio"]["smc"]["ratio"] == pytest.approx(4.0 / 2.0)  # on robot 0 alone
     (best,) = comparison.ratio_rows(result(cells), comparison.BEST)
-    # means: a 1.5, b 2.0, smc 4.0 (the robot it lost is left out)
+    # means: a 1.5, b 2.0, smc 4.0 (the robot it lost is left out): the lowest is the
+    # baseline, and the ratio is of the same means
     assert best["baseline"] == {"a": "b", "b": "a", "smc": "a"}
-    assert best["ratio"]["b"]["mean"] == pytest.approx((2.0 + 1.0) / 2)
+    assert best["ratio"]["b"]["ratio"] == pytest.approx(2.0 / 1.5)
+    assert best["per_robot"]["b"]["mean"] == pytest.approx((2.0 + 1.0) / 2)  # beside it
     # with a pool, only its controllers are baselines ("a" is a trained run, say)
     (pooled,) = comparison.ratio_rows(result(cells), comparison.BEST, pool=["b", "smc"])
     assert pooled["baseline"] == {"a": "b", "b": "smc", "smc": "b"}
@@ -73,9 +76,36 @@ def test_ratio_rows_against_a_named_and_the_best_other_controller() -> None:
     assert "| nominal | 0.750 [" in text and "vs b" in text
     # improvement over SMC of the mean RMSE: a (4 - 1.5) / 4 = +62.5 %, b +50.0 %
     assert "| nominal | +62.5 | +50.0 |" in text
-    assert "### Paired Steady-state RMSE ratio against the best other baseline" in text
+    assert "### Ratio of mean Steady-state RMSE against the best other baseline" in text
+    # the steady-state level in mm: a's steady RMSE is half its RMSE, 0.75 m
+    assert "| nominal | 750.00 ± " in text
     (steady,) = comparison.ratio_rows(result(cells), "b", metric="steady_rmse")
     assert steady["metric"] == "steady_rmse" and steady["values"]["a"]["mean"] == 0.75
+
+
+def test_no_ratio_is_formed_of_levels_at_numerical_zero() -> None:
+    """Converged robots' steady-state RMSE (float32 rounding, about 1e-6 m) gets a level
+    but no ratio; a level just above the line does."""
+    zero = comparison.NUMERICAL_ZERO
+    cells = [
+        cell("a", "nominal", [2e-6, 1e-6]),
+        cell("b", "nominal", [1e-6, 4e-6]),
+        cell("c", "nominal", [0.05, 0.06]),
+        cell("a", "noise", [2.2 * zero, 2.4 * zero]),  # steady: 1.1 and 1.2 x the line
+        cell("b", "noise", [2.4 * zero, 2.6 * zero]),
+        cell("c", "noise", [0.05, 0.06]),
+    ]
+    rows = comparison.ratio_rows(result(cells), comparison.BEST, metric="steady_rmse")
+    nominal, noise = rows
+    assert sorted(nominal["numerical_zero"]) == ["a", "b", "c"]  # c's baseline is at zero
+    assert nominal["ratio"] == {}
+    assert noise["numerical_zero"] == [] and sorted(noise["ratio"]) == ["a", "b", "c"]
+    text = comparison.ratio_tables(result(cells), comparison.BEST)
+    steady = text.split("### Ratio of mean Steady-state RMSE")[1].split("###")[0]
+    lines = [line for line in steady.splitlines() if line.startswith("| nominal")]
+    assert lines == ["| nominal | n/a (< 0.1 mm) | n/a (< 0.1 mm) | n/a (< 0.1 mm) |"]
+    levels = text.split("### Steady-state RMSE (mm)")[1].split("###")[0]
+    assert "| nominal | < 0.1 | < 0.1 | 27.50 ± " in levels
 
 
 def test_baseline_must_be_evaluated() -> None:
@@ -144,3 +174,44 @@ def test_best_baseline_is_the_lowest_mean_the_ratio_of_means_uses() -> None:
     values = {"a": np.array([0.02, 0.02, 0.02, 0.02]), "b": np.array([0.01, 0.01, 0.01, 0.06])}
     assert comparison.best_baseline(values, ["a", "b"]) == "a"
     assert comparison.best_baseline({"a": np.array([np.nan])}, ["a"]) is None
+
+
+def test_bootstrap_interval_of_a_ratio_bounded_by_one_never_reaches_below_it() -> None:
+    """A controller's RMSE is at least its floor on every robot, so the ratio of means is
+    at least 1; the bootstrap interval over 8 skewed robots (where a Student-t interval
+    on the per-robot ratios reached 0.93 and below) keeps both ends at 1 or above, in
+    each of 200 draws, and is that of the ratio of means on resampled robots."""
+    rng = np.random.default_rng(3)
+    t_below = 0
+    for _ in range(200):
+        bound = rng.lognormal(np.log(0.03), 0.8, 8)
+        rmse = bound * (1 + rng.lognormal(np.log(0.05), 1.5, 8))  # a few far above
+        entry = comparison.bootstrap_ratio_of_means(rmse, bound)
+        assert 1.0 <= entry["low"] <= entry["ratio"] <= entry["high"]
+        assert entry["ratio"] == pytest.approx(rmse.mean() / bound.mean())
+        per_robot = comparison.paired_ratio(rmse, bound)
+        t_below += per_robot["mean"] - per_robot["ci95"] < 1.0
+    assert t_below > 0  # the interval it replaces does go below 1 on such robots
+    # the same seed gives the same interval; lost robots are left out of both
+    a = np.array([2.0, 3.0, np.nan, 4.0])
+    b = np.array([1.0, 1.5, 1.0, 3.0])
+    one, two = (comparison.bootstrap_ratio_of_means(a, b) for _ in range(2))
+    assert one == two and (one["n"], one["robots"]) == (3, 4)
+    assert one["ratio"] == pytest.approx(9.0 / 5.5)
+
+
+def test_bootstrap_interval_covers_the_true_ratio() -> None:
+    """At least 93 % of 500 simulated paired samples of 128 skewed robots (the report's
+    floor robots) cover the true ratio of means (0.9). A percentile bootstrap covers less
+    on fewer robots (measured: 91.8 % at 64, 85 % at 8), which is why the report solves
+    the floor for 128 or more."""
+    rng = np.random.default_rng(11)
+    true, covered = 0.9, 0
+    for _ in range(500):
+        baseline = rng.lognormal(np.log(0.03), 0.5, 128)
+        noise = rng.lognormal(-0.5 * 0.2**2, 0.2, 128)
+        entry = comparison.bootstrap_ratio_of_means(
+            true * baseline * noise, baseline, resamples=1000
+        )
+        covered += entry["low"] <= true <= entry["high"]
+    assert 0.93 * 500 <= covered <= 0.99 * 500, covered

@@ -241,7 +241,7 @@ def test_certificate_bounds_an_independent_scipy_optimum():
 def test_cell(feasible_references):
     """An evaluation-like cell: the evaluation's offsets, 8 robots, 15 s."""
     reference = feasible_references["circle"]
-    k_offset, _ = jax.random.split(cell_key(0, "circle", "feasible", "nominal"))
+    k_offset, _ = jax.random.split(cell_key(0, "circle", "feasible"))
     offsets = random_offsets(k_offset, 8)
     starts = jax.vmap(lambda o: initial_pose(reference, o)[:2])(offsets)
     return reference, offsets, np.asarray(starts)

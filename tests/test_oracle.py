@@ -20,7 +20,7 @@ DURATION = 10.0
 def plan_cell(feasible_references):
     """Four robots of the nominal feasible circle, the evaluation's offsets, 10 s."""
     reference = feasible_references["circle"]
-    k_offset, _ = jax.random.split(cell_key(0, "circle", "feasible", "nominal"))
+    k_offset, _ = jax.random.split(cell_key(0, "circle", "feasible"))
     offsets = random_offsets(k_offset, 4)
     plan = oracle.oracle_plan(reference, offsets, ROBOT, DURATION, steps=40)
     return reference, offsets, plan

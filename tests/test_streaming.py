@@ -73,7 +73,7 @@ def test_mean_curves_and_traces_from_the_scan_equal_those_of_stored_trajectories
     kanayama = jt.controllers.kanayama()
     params = jax.tree_util.tree_map(lambda x: jax.numpy.full((2 * ROBOTS,), x), kanayama.params)
     controller = kanayama.replace(params=params.replace(kx=params.kx.at[1].set(np.nan)))
-    draws = [evaluation.cell_draws(0, "circle", v, "noise", ROBOTS) for v in ("paper", "feasible")]
+    draws = [evaluation.cell_draws(0, "circle", v, ROBOTS) for v in ("paper", "feasible")]
     offsets = np.concatenate([d[0] for d in draws])
     keys = jax.numpy.concatenate([d[1] for d in draws])
     scenario = jt.rollout.resolve_scenario("noise", "dynamic")
@@ -199,7 +199,7 @@ def test_sweep_does_not_depend_on_how_cells_are_batched_and_matches_per_cell_sim
         duration=2.0,
         scenario=jt.disturbances.as_superset(jt.disturbances.scenario("noise"), template),
         robots=ROBOTS,
-        key=evaluation.cell_key(0, "figure_eight", "feasible", "noise"),
+        key=evaluation.cell_key(0, "figure_eight", "feasible"),
     )
     old = metrics.aggregate(metrics.summarize(rollout))
     new = together["smc", "figure_eight", "feasible", "noise"][0]
@@ -237,13 +237,45 @@ def test_segmented_sweep_equals_per_cell_evaluate_metrics_in_every_scenario():
             duration=duration,
             scenario=cell.scenario,
             robots=robots,
-            key=evaluation.cell_key(0, cell.reference, cell.variant, cell.scenario),
+            key=evaluation.cell_key(0, cell.reference, cell.variant),
         )
         assert_metrics_close(cell.per_robot, alone)
     # the stress cells are not the nominal ones: the segments kept their own plants
     by = {(c.reference, c.scenario): c.per_robot["rmse"] for c in result.cells}
     for stress in jt.disturbances.STRESS_SCENARIOS:
         assert not np.allclose(by["circle", stress], by["circle", "nominal"], rtol=1e-4)
+
+
+@pytest.mark.slow
+def test_every_scenario_of_a_reference_runs_the_same_robots():
+    """Common random numbers: the scenarios of one (reference, variant) share their start
+    offsets and per-robot keys. So SMC, which never sees the force, follows bitwise the
+    same path in the nominal and force cells until each robot's first impulse (drawn from
+    its key), and not after it; the noise and combined cells' robots start where the
+    nominal ones do."""
+    duration = 4.0  # the first impulse falls within 2-3 s
+    scenarios = ["nominal", "force", "noise", "combined"]
+    result = evaluation.sweep(
+        ["smc"],
+        references=["circle"],
+        variants=["feasible"],
+        scenarios=scenarios,
+        robots=evaluation.TRACE_ROBOTS,
+        duration=duration,
+    )
+    traces = {c.scenario: np.asarray(c.traces) for c in result.cells}
+    for name in scenarios[1:]:
+        np.testing.assert_array_equal(traces[name][:, 0], traces["nominal"][:, 0])
+    _, keys = evaluation.cell_draws(0, "circle", "feasible", evaluation.TRACE_ROBOTS)
+    force = jt.disturbances.scenario("force")
+    time = np.arange(traces["nominal"].shape[1]) * jt.RobotParams().ts
+    for i in range(evaluation.TRACE_ROBOTS):
+        k_disturbance, _ = jax.random.split(keys[i])  # as closed_loop.init_robot splits it
+        start = float(jt.disturbances.draw(force, k_disturbance, duration).impulse_start[0])
+        assert 2.0 <= start <= 3.0
+        before = time <= start
+        np.testing.assert_array_equal(traces["force"][i, before], traces["nominal"][i, before])
+        assert not np.array_equal(traces["force"][i, ~before], traces["nominal"][i, ~before])
 
 
 @pytest.mark.slow

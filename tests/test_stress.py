@@ -36,7 +36,7 @@ def _rollout(feasible_references, scenario, robot=None):
         duration=DURATION,
         scenario=scenario,
         robots=ROBOTS,
-        key=evaluation.cell_key(0, "circle", "feasible", "nominal"),
+        key=evaluation.cell_key(0, "circle", "feasible"),
         robot=robot,
     )
     return np.asarray(out["rmse"])

@@ -411,6 +411,7 @@ def write_report(
     the document (its wall time is the whole command's after the import, compilation
     included)."""
     from jaxtrack import comparison, plotting, report, report_bounds
+    from jaxtrack import report_figures as figure_writers  # beside this module's report_figures
 
     controllers = list(built)
     floor_cells, floors, scale = [], [], ""
@@ -426,20 +427,15 @@ def write_report(
         )
     figures = report_figures(config.report)
     plotting.use_file_backend()
-    written = [(p, "") for p in plotting.sweep_figures(result, figures)]
+    written = figure_writers.sweep_figures_with_captions(result, figures)
+    rows = comparison.ratio_rows(result, config.baseline or comparison.BEST, named or None)
+    written += figure_writers.ratio_figures(rows, figures)
     names = paper_names(controllers)
     hybrids = [c for c, paper in names.items() if paper == "Hybrid"]
-    if hybrids:  # the gains and weights the first hybrid run chose, per scenario
-        written += [
-            (p, "")
-            for p in report.gain_figures(
-                built[hybrids[0]],
-                result.config["references"][0],
-                result.config["scenarios"],
-                result.config["duration"],
-                figures,
-            )
-        ]
+    if hybrids:  # the gains the first hybrid run chose: nominal, noise, its weakest cell
+        written += figure_writers.gain_figures_with_captions(
+            built[hybrids[0]], hybrids[0], result, figures, pool=named or None
+        )
     text = report.results_markdown(
         result,
         command=" ".join(["python evaluate.py", *(shlex.quote(a) for a in argv)]),
@@ -448,7 +444,7 @@ def write_report(
         pool=named or None,
         floors=floors,
         scale=scale,
-        figures=[(f"{figures.name}/{p.name}", caption or p.stem) for p, caption in written],
+        figures=[(f"{figures.name}/{p.name}", caption) for p, caption in written],
         notes=[training_note(c, names.get(c)) for c in controllers if is_run(c)],
         wall_s=time.perf_counter() - started,
     )

@@ -134,7 +134,8 @@ def _trajectory_figure(cells, time: np.ndarray, where: str) -> Figure:
                     label=cell.controller if j == 0 else None,
                 )
         ax.set(xlabel="x (m)", ylabel="y (m)")
-        ax.set_aspect("equal", adjustable="datalim")
+        # the zoom's limits are fixed (_frame): equal axes by the box, not the data limits
+        ax.set_aspect("equal", adjustable="box" if steps else "datalim")
     starts = np.asarray(cells[0].traces)[:, 0]  # the same robots under every controller
     zoom.plot(*starts.T, "ko", ms=4, zorder=4, label="start (robot)")
     _frame(zoom, np.concatenate([reference[:n], starts]))

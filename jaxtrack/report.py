@@ -14,15 +14,11 @@ Every number in it is computed here from the sweep or from the paper's tables in
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from jaxtrack import comparison, evaluation, inspection, metrics
-from jaxtrack.inspection_plots import gains_over_time
+from jaxtrack import comparison, evaluation, metrics
 from jaxtrack.report_bounds import floor_table as bounds_floor_table
-from jaxtrack.robot import RobotParams
 
 #: The paper's headline improvements over SMC, as (reference, metric, the paper's table,
 #: its columns, where the paper states it): the percentages are computed from those tables
@@ -227,37 +223,6 @@ def claims(
             )
     fixed = list(config["controllers"]) if pool is None else list(pool)
     return out + headroom_claims(floors, fixed, variant, scenario)
-
-
-def gain_figures(
-    controller: Any,
-    reference: str,
-    scenarios: Sequence[str],
-    duration: float,
-    directory: Any,
-    robot: RobotParams | None = None,
-) -> list[Any]:
-    """PNG per scenario of section 5.4 in ``scenarios``: the gains and fusion weights a
-    hybrid ``controller`` chose over time along one rollout of the feasible ``reference``
-    (:func:`jaxtrack.inspection.trace`, :func:`jaxtrack.inspection_plots.gains_over_time`)."""
-    import matplotlib.pyplot as plt
-
-    robot = RobotParams() if robot is None else robot
-    path = evaluation.reference_variant(reference, "feasible", robot)
-    table = inspection.scenarios()
-    written = []
-    for name in scenarios:
-        if name not in table:  # the stress cells change the plant, not the draws
-            continue
-        tr = inspection.trace(controller, path, table[name], duration, robots=1, robot=robot)
-        fig = gains_over_time(tr)
-        fig.suptitle(f"hybrid gains and fusion weights, {reference} (feasible), {name}")
-        fig.tight_layout()
-        target = Path(directory) / f"hybrid_gains_{reference}_{name}.png"
-        fig.savefig(target, dpi=90)
-        plt.close(fig)
-        written.append(target)
-    return written
 
 
 def max_error_note(result: evaluation.SweepResult) -> str:

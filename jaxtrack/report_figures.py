@@ -61,9 +61,8 @@ GAIN_SCENARIOS = ("nominal", "noise")
 
 
 def _ratio(entry: Mapping[str, float]) -> float:
-    """The ratio of a row's entry: ``ratio`` (the ratio of means of
-    :func:`jaxtrack.comparison.ratio_rows`), or ``mean`` in the older per-robot form."""
-    return float(entry["ratio"] if "ratio" in entry else entry["mean"])
+    """The ratio of means of a row's entry (:func:`jaxtrack.comparison.ratio_rows`)."""
+    return float(entry["ratio"])
 
 
 def _controllers(rows: Sequence[Mapping[str, Any]]) -> list[str]:
@@ -235,11 +234,12 @@ def weakest_cell(
     return max(ratios, key=ratios.get) if ratios else None
 
 
-def _robot_zero(result: evaluation.SweepResult, reference: str, variant: str, scenario: str):
-    """The key and start offset ``(1, 3)`` of the sweep's first robot of the cell."""
+def _robot_zero(result: evaluation.SweepResult, reference: str, variant: str):
+    """The key and start offset ``(1, 3)`` of the sweep's first robot of (reference,
+    variant), the same in every scenario."""
     seed, robots = result.config["seed"], result.config["robots"]
-    offsets, _ = evaluation.cell_draws(seed, reference, variant, scenario, robots)
-    return evaluation.cell_key(seed, reference, variant, scenario), offsets[:1]
+    offsets, _ = evaluation.cell_draws(seed, reference, variant, robots)
+    return evaluation.cell_key(seed, reference, variant), offsets[:1]
 
 
 def _gains_caption(tr: inspection.Trace, name: str, where: str, why: str) -> str:
@@ -308,7 +308,7 @@ def _trace_robot_zero(
 ) -> inspection.Trace:
     """The :class:`jaxtrack.inspection.Trace` of the sweep's first robot of the feasible
     cell (its key and start offset; under a stress cell, its true plant)."""
-    key, offset = _robot_zero(result, reference, "feasible", scenario)
+    key, offset = _robot_zero(result, reference, "feasible")
     path = evaluation.reference_variant(reference, "feasible", robot)
     duration = float(result.config["duration"])
     return inspection.trace(controller, path, scenario, duration, robots=1, key=key,

@@ -99,7 +99,7 @@ def test_claims_are_recomputed_from_the_sweep(tiny_sweep):
     entry = comparison.ratio_of_means(rmse("hybrid-fixed"), rmse("smc"))
     rmse_line = next(line for line in lines if line.startswith("The hybrid's RMSE"))
     expected = 100 * (1 - entry["ratio"])
-    assert f"Table 4, row 'Improvement over SMC (%)'): " in rmse_line
+    assert "Table 4, row 'Improvement over SMC (%)'): " in rmse_line
     assert f"here, {expected:+.1f} % [{100 * (1 - entry['high']):+.1f}, " in rmse_line
     assert ("does not hold" in rmse_line) == (expected < 21.3)
     best = next(line for line in lines if "lowest RMSE of all controllers" in line)
@@ -160,15 +160,6 @@ def test_evaluate_writes_the_report_and_refuses_to_overwrite_it(tmp_path, capsys
     bad = [*args[:-1], "-1", "--overwrite"]
     assert evaluate.main(bad) == 2
     assert "--floor-robots must be 0 or more, got -1." in capsys.readouterr().err
-
-
-@pytest.mark.slow
-def test_gain_figures_draw_one_rollout_per_paper_scenario(tmp_path):
-    written = report.gain_figures(
-        REGISTRY["hybrid-fixed"](), "circle", ["nominal", "lag"], 1.0, tmp_path
-    )
-    assert [p.name for p in written] == ["hybrid_gains_circle_nominal.png"]  # lag: a stress cell
-    assert written[0].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_the_report_forms_no_ratio_of_levels_at_numerical_zero(tiny_sweep):

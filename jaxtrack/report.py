@@ -14,6 +14,7 @@ Every number in it is computed here from the sweep or from the paper's tables in
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -225,29 +226,42 @@ def claims(
     return out + headroom_claims(floors, fixed, variant, scenario)
 
 
-def max_error_note(result: evaluation.SweepResult) -> str:
-    """Why Tables 4-5 here leave out the maximum position error: on how many robots of the
-    nominal cells it is the start offset, measured from the sweep's draws."""
+def max_error_note(result: evaluation.SweepResult, pool: Sequence[str] | None = None) -> str:
+    """Why Tables 4-5 here leave out the maximum position error: on the same robot, the
+    fixed-gain controllers (``pool``, default every controller) reach almost the same
+    largest error, set by the start offset and the plant's acceleration from rest;
+    measured on the nominal cells as the spread of a robot's largest error over them."""
     config = result.config
     scenario = "nominal" if "nominal" in config["scenarios"] else config["scenarios"][0]
-    at_start = total = 0
-    for cell in result.cells:
-        if cell.scenario != scenario:
-            continue
-        offsets, _ = evaluation.cell_draws(
-            config["seed"], cell.reference, cell.variant, config["robots"]
-        )
-        start = np.hypot(*np.asarray(offsets[:, :2], np.float64).T)
-        largest = comparison.per_robot(cell, "max_position_error")
-        kept = np.isfinite(largest)
-        at_start += int(np.sum(largest[kept] <= start[kept] * (1 + 1e-5)))
-        total += int(kept.sum())
+    names = list(config["controllers"]) if pool is None else list(pool)
+    cells = comparison.cells_by_key(result)
+    spread, largest, start = [], [], []
+    for reference in config["references"]:
+        for variant in config["variants"]:
+            per_controller = np.stack(
+                [
+                    comparison.per_robot(
+                        cells[(c, reference, variant, scenario)], "max_position_error"
+                    )
+                    for c in names
+                ]
+            )
+            spread.append(np.nanmax(per_controller, 0) - np.nanmin(per_controller, 0))
+            largest.append(np.nanmean(per_controller, 0))
+            offsets, _ = evaluation.cell_draws(config["seed"], reference, variant, config["robots"])
+            start.append(np.hypot(*np.asarray(offsets[:, :2], np.float64).T))
+    spread, largest, start = (np.concatenate(v) for v in (spread, largest, start))
     return (
-        "The paper's column 'Max Error (m)' is left out of Tables 4-5 here: the largest "
-        f"position error is the start offset itself on {at_start} of {total} robot runs of "
-        f"the {scenario} cells (every controller), so it measures the draw of start "
-        "offsets, not a controller. The steady-state RMSE below measures the error after "
-        "the transient."
+        "The paper's column 'Max Error (m)' is left out of Tables 4-5 here. Every robot "
+        f"starts at rest, {1000 * np.mean(start):.0f} mm from the reference on average, and "
+        "the reference moves on while the robot accelerates: the largest position error "
+        f"(mean {1000 * np.nanmean(largest):.0f} mm) is reached there, and on the same robot "
+        f"the {len(names)} controllers {', '.join(names)} reach it to within "
+        f"{1000 * np.nanmedian(spread):.2f} mm of each other at the median robot "
+        f"({1000 * np.nanpercentile(spread, 95):.2f} mm at the 95th percentile; {scenario} "
+        "cells). It measures the draw of start offsets and the plant's acceleration limit, "
+        "not a controller; the steady-state RMSE below measures the error after the "
+        "transient."
     )
 
 
@@ -344,7 +358,7 @@ def results_markdown(
         "* (needs a hybrid run)"
     ]
     lines += ["", "## Tables 4-6", ""]
-    lines += [max_error_note(result), "", EFFORT_NOTE, "", steady_window_note(result), ""]
+    lines += [max_error_note(result, pool), "", EFFORT_NOTE, "", steady_window_note(result), ""]
     lines += [f"* {n}" for n in notes]
     lines += ["", evaluation.markdown_tables(result, omit=("max_position_error",))]
     lines += ["## Ratios", "", comparison.READING, ""]
@@ -355,5 +369,5 @@ def results_markdown(
     if figures:
         lines += ["## Figures", ""]
         for path, caption in figures:
-            lines += [f"![{caption}]({path})", "", f"*{caption}*", ""]
+            lines += [f"![{Path(path).stem}]({path})", "", f"*{caption}*", ""]
     return "\n".join(lines)

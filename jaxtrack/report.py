@@ -294,7 +294,7 @@ def steady_window_note(result: evaluation.SweepResult) -> str:
             total += settled.size
             curve = np.asarray(cell.mean_position_error, np.float64)
             level.append(curve[start] / max(curve[start:].mean(), 1e-12))
-        parts.append(f"{c} {late} of {total} ({max(level):.3g}x)")
+        parts.append(f"{c} {late} of {total} ({max(level):.2f}x)")
     return (
         f"The steady-state RMSE is taken from {transient:g} s to the end (`--transient`). "
         f"Robot runs of the {scenario} cells not settled within "

@@ -88,8 +88,11 @@ def ratio_plot(rows: Sequence[Mapping[str, Any]], title: str, clip: float = CLIP
             if c in r.get("numerical_zero", ()):
                 ax.plot(k + x0, 1.0, "x", color=f"C{i}", ms=6)
     edge = _edge(rows, controllers, clip)
+    stacked: dict[int, int] = {}  # per scenario, the clipped values written so far
     for x, e, color in clipped:
-        _clipped_marker(ax, x, e, color, edge)
+        below = stacked.get(round(x), 0)
+        stacked[round(x)] = below + 1
+        _clipped_marker(ax, x, e, color, edge, below)
     ax.axhline(1.0, color="k", ls="--", lw=1, label="1: the baseline's level")
     if any(r.get("numerical_zero") for r in rows):
         ax.plot([], [], "x", color="0.3", label="no ratio (both levels\nnumerical zero)")
@@ -138,13 +141,16 @@ def _edge(rows: Sequence[Mapping[str, Any]], controllers: list[str], clip: float
     return top + max(0.3 * (top - bottom), 0.02)
 
 
-def _clipped_marker(ax: Any, x: float, entry: Mapping[str, float], color: str, edge: float):
-    """A ratio above the clip: a triangle at ``edge``, its value and CI written below."""
+def _clipped_marker(
+    ax: Any, x: float, entry: Mapping[str, float], color: str, edge: float, below: int = 0
+):
+    """A ratio above the clip: a triangle at ``edge``, its value and CI written below it,
+    ``below`` text blocks lower where other clipped values of the scenario are written."""
     ax.plot(x, edge, "^", color=color, ms=7, clip_on=False)
     text = f"{_ratio(entry):.2f}"
     if math.isfinite(entry.get("low", math.nan)):
         text += f"\n[{entry['low']:.2f}, {entry['high']:.2f}]"
-    ax.annotate(text, (x, edge), xytext=(0, -6), textcoords="offset points",
+    ax.annotate(text, (x, edge), xytext=(0, -6 - 20 * below), textcoords="offset points",
                 ha="center", va="top", fontsize=7, color=color)  # fmt: skip
 
 
@@ -181,11 +187,16 @@ def _ratio_caption(rows, controllers: list[str], name: str, clip: float | None) 
         f"{where}, per scenario, with its 95 % CI: below the dashed line at 1 is a lower "
         "error than the baseline"
     )
+    on_scale = entries if clip is None else [e for e in entries if e[0] <= clip]
     if clip is not None:
-        text += f", ratios above {clip:g} sit at the top edge with their value written"
-    if entries:
-        ratio, c, scenario = max(entries)
-        text += f"; the highest is {c}'s in {scenario}, {ratio:.2f}"
+        above = sorted({c for ratio, c, _ in entries if ratio > clip})
+        text += (
+            f", ratios above {clip:g} ({', '.join(above)}) sit at the top edge with their value "
+            "written"
+        )
+    if on_scale:
+        ratio, c, scenario = max(on_scale)
+        text += f"; the highest on the scale is {c}'s in {scenario}, {ratio:.2f}"
     return text + "."
 
 

@@ -168,11 +168,21 @@ def test_the_ratio_figure_is_written_with_its_caption(rows, tmp_path):
     ((path, caption),) = report_figures.ratio_figures(rows, tmp_path)
     assert path == tmp_path / "ratios_rmse_circle_feasible.png"
     assert path.read_bytes()[:8] == PNG
-    assert "the highest is td3's in noise, 7.30" in caption
-    assert "ratios above 2 sit at the top edge" in caption
+    assert "ratios above 2 (td3) sit at the top edge" in caption
+    assert "the highest on the scale is hybrid's in lag, 1.28" in caption
     near = [{**r, "ratio": {c: e for c, e in r["ratio"].items() if c != "td3"}} for r in rows]
     _, caption = report_figures.ratio_figure(near, tmp_path / "near.png", "near")
-    assert "top edge" not in caption and "the highest is hybrid's in lag, 1.28" in caption
+    assert "top edge" not in caption and "the highest on the scale is hybrid's in lag" in caption
+
+
+def test_clipped_values_of_one_scenario_are_written_one_below_the_other(rows):
+    rows[1]["ratio"]["smc"] = entry(2.5, 2.2, 2.8)  # a second ratio above the clip in lag
+    fig = report_figures.ratio_plot(rows, "circle")
+    (ax,) = fig.axes
+    offsets = {t.get_text().split("\n")[0]: t.xyann[1] for t in ax.texts}
+    assert offsets["6.90"] != offsets["2.50"]  # lag: stacked, not on top of each other
+    assert offsets["7.10"] == offsets["7.30"]  # one per scenario: the same height
+    matplotlib.pyplot.close(fig)
 
 
 def test_the_weakest_cell_is_the_one_with_the_highest_ratio(rows):

@@ -8,8 +8,9 @@ cells are consecutive blocks of the robot axis (the references through one
 :class:`SwitchedCurve`, the variants through the time scale, a pytree leaf). The metrics
 accumulate inside the scan (``jaxtrack.metrics``); only per-cell mean curves and a few
 traces come back. Every cell uses the same initial offsets and disturbance draws for every
-controller (a paired comparison): the cell key depends on (reference, variant, scenario)
-and the seed only.
+controller (a paired comparison), and every scenario of a (reference, variant) runs the same
+robots (common random numbers): the cell key depends on the reference, the variant and the
+seed only (:func:`cell_key`).
 """
 
 from __future__ import annotations

@@ -90,8 +90,8 @@ def ratio_of_means(
 
 
 #: Mean levels (m) at or below which an error is numerical zero, not a controller's: a
-#: converged robot's steady-state RMSE is float32 rounding of a 10 m scale position,
-#: about 1e-6 m. A ratio of two such levels is noise over noise, so no table forms one.
+#: converged robot's steady-state RMSE is float32 rounding of positions of a few metres,
+#: 1e-7 to 1e-6 m. A ratio of two such levels is noise over noise, so no table forms one.
 NUMERICAL_ZERO = 1e-4
 
 
@@ -307,11 +307,10 @@ def ratio_rows(
                     else:
                         b = baseline
                     against[c] = b
-                    entry = ratio_of_means(values[c], values[b])
                     if not above_numerical_zero(values[c], values[b]):
                         zero.append(c)
                         continue
-                    ratios[c] = entry
+                    ratios[c] = ratio_of_means(values[c], values[b])
                     per_robot_ratios[c] = paired_ratio(values[c], values[b])
                 rows.append(
                     {

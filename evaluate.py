@@ -106,8 +106,8 @@ class EvaluateConfig:
     an episode that ends before it gives the last sample's error."""
     oracle_robots: int = 0
     """With --report: robots (the first ones) of each nominal cell whose oracle plan is
-    computed (about 0.8 s per robot of a 60 s cell; docs/BOUNDS.md); 0 leaves it out. The
-    floor is needed beside it: at most --floor-robots robots are compared."""
+    computed (about 0.8 s per robot of a 60 s cell; docs/BOUNDS.md); 0 leaves it out. It
+    needs --floor-robots above 0: at most --floor-robots robots are compared."""
     overwrite: bool = False
     """Allow replacing existing output files."""
     distributed: Annotated[distributed.DistributedConfig, tyro.conf.OmitArgPrefixes] = (
@@ -288,6 +288,11 @@ def run(config: EvaluateConfig, argv: list[str] | None = None) -> int:
         if getattr(config, name) < 0:
             flag = "--" + name.replace("_", "-")
             raise ValueError(f"{flag} must be 0 or more, got {getattr(config, name)}.")
+    if config.oracle_robots and not config.floor_robots:
+        raise ValueError(
+            "--oracle-robots needs --floor-robots above 0: the oracle plan is set beside the "
+            "floor on the floor's robots."
+        )
     main_process = distributed.is_main_process()  # the only one that prints and writes
 
     def check_outputs() -> None:

@@ -160,6 +160,10 @@ def test_evaluate_writes_the_report_and_refuses_to_overwrite_it(tmp_path, capsys
     bad = [*args[:-1], "-1", "--overwrite"]
     assert evaluate.main(bad) == 2
     assert "--floor-robots must be 0 or more, got -1." in capsys.readouterr().err
+    alone = [*args[:-1], "0", "--oracle-robots", "2", "--overwrite"]
+    assert evaluate.main(alone) == 2
+    assert "--oracle-robots needs --floor-robots above 0" in capsys.readouterr().err
+    assert target.read_bytes() == before
 
 
 def test_the_report_forms_no_ratio_of_levels_at_numerical_zero(tiny_sweep):

@@ -432,7 +432,7 @@ def write_report(
         )
     figures = report_figures(config.report)
     plotting.use_file_backend()
-    written = figure_writers.sweep_figures_with_captions(result, figures)
+    written = plotting.sweep_figures_with_captions(result, figures)
     rows = comparison.ratio_rows(result, config.baseline or comparison.BEST, named or None)
     written += figure_writers.ratio_figures(rows, figures)
     names = paper_names(controllers)

@@ -43,12 +43,11 @@ class FloorCell:
 @dataclass
 class OracleCell:
     """The oracle plan's RMSE (m) on the first robots of one nominal (reference, variant)
-    cell, and that of its warm start (the best of Kanayama, SMC and LQR per robot)."""
+    cell."""
 
     reference: str
     variant: str
     rmse: np.ndarray
-    warm_start_rmse: np.ndarray
 
 
 def _offsets(config: dict, reference: str, variant: str, count: int) -> np.ndarray:
@@ -128,14 +127,7 @@ def oracle_cells(
                 config["duration"],
                 steps,
             )
-            out.append(
-                OracleCell(
-                    reference,
-                    variant,
-                    np.asarray(plan.rmse, np.float64),
-                    np.asarray(plan.warm_start_rmse, np.float64),
-                )
-            )
+            out.append(OracleCell(reference, variant, np.asarray(plan.rmse, np.float64)))
     return out
 
 

@@ -1,9 +1,6 @@
 """The figures of the results report (``evaluate.py --report``; docs/EVALUATION.md, "The
 results report"), each written with a one-sentence caption computed from the sweep.
 
-* :func:`sweep_figures_with_captions`: per reference and variant, the paths (whole and the
-  first seconds), and the mean position error, orientation error and effort rate over time
-  (:func:`jaxtrack.plotting.sweep_figures_with_captions`).
 * :func:`ratio_figures`: per reference and variant, each controller's ratio of mean RMSE to
   the best other baseline of the cell by scenario, with its 95 % CI (:func:`ratio_figure`).
 * :func:`gain_figures_with_captions`: the gains and fusion weights a hybrid chose along one
@@ -30,7 +27,6 @@ from jaxtrack.controllers import REGISTRY
 from jaxtrack.controllers.base import Controller
 from jaxtrack.inspection_plots import gains_over_time
 from jaxtrack.metrics import METRICS
-from jaxtrack.plotting import sweep_figures_with_captions
 from jaxtrack.robot import RobotParams
 
 __all__ = [
@@ -40,7 +36,6 @@ __all__ = [
     "ratio_figure",
     "ratio_plot",
     "ratio_figures",
-    "sweep_figures_with_captions",
     "weakest_cell",
 ]
 

@@ -187,3 +187,39 @@ def test_the_report_forms_no_ratio_of_levels_at_numerical_zero(tiny_sweep):
     assert "| nominal | < 0.1 | < 0.1 | < 0.1 |" in text
     rmse = text.split("### Ratio of mean RMSE")[1].split("###")[0]
     assert rmse.count(" vs ") == 3
+
+
+def test_the_scale_table_sets_each_controller_between_the_floor_and_the_oracle_plan():
+    """On hand-made robots: the best fixed baseline is the lowest mean RMSE, every level's
+    ratio to the floor is its ratio of means with a bootstrap interval at or above 1, the
+    floor's ratio to the best baseline stays at or below 1, and the table lists the levels
+    from the lowest mean up."""
+    from jaxtrack.sweep_tables import Cell, SweepResult
+
+    empty = np.zeros(0)
+    bound = np.array([0.010, 0.020, 0.030, 0.040])
+    plan = bound * 1.05
+    rmse = {"a": bound * 1.10, "b": bound * np.array([1.01, 1.01, 1.01, 1.30])}
+    cells = [
+        Cell(c, "circle", "feasible", "nominal", {}, empty, empty, empty, empty, empty,
+             per_robot={"rmse": v, "diverged": np.zeros(4, bool)})
+        for c, v in rmse.items()
+    ]  # fmt: skip
+    config = {"controllers": ["a", "b"], "references": ["circle"], "variants": ["feasible"]}
+    result = SweepResult(cells, {}, empty, config)
+    floors = [
+        report_bounds.FloorCell("circle", "feasible", "nominal", empty, bound, bound, True, "")
+    ]
+    oracles = [report_bounds.OracleCell("circle", "feasible", plan)]
+    (row,) = report_bounds.scale_rows(result, floors, oracles)
+    # a has the lower mean RMSE, b the lower mean per-robot ratio to the floor (1.08 < 1.10)
+    assert row["best"] == "a" and row["robots"] == 4
+    for name, values in (("a", rmse["a"]), ("b", rmse["b"]), ("oracle plan", plan)):
+        entry = row["over_floor"][name]
+        assert entry["ratio"] == pytest.approx(values.mean() / bound.mean())
+        assert entry["low"] >= 1.0
+    assert row["over_best"]["floor"]["high"] <= 1.0
+    assert row["over_oracle"]["b"]["ratio"] == pytest.approx(rmse["b"].mean() / plan.mean())
+    table = report_bounds.scale_table([row])
+    levels = [line.split(" | ")[0][2:] for line in table.splitlines() if line.startswith("| ")]
+    assert levels[1:] == ["floor", "oracle plan", "a", "b"]

@@ -10,7 +10,8 @@ numpy``), and the peak RSS of a process that only loads and runs the NumPy contr
 numpy_controller``, e.g. a ``git worktree`` of an older commit) against this one's on the same
 exported arrays, both in every round (in alternating order), and prints the median and range
 over ``--rounds`` of the per-round ratio of their medians, and whether the two give bitwise
-the same commands and states along the same cycles, instead of the table below.
+the same commands and states along the same cycles (one robot, and a batch of ``BATCH``),
+instead of the table below.
 
 Each cycle feeds a fresh measurement (NumPy arrays, as a ROS callback would hold them)
 and takes the command back as NumPy: for JAX that is the jitted ``apply`` plus the
@@ -43,6 +44,8 @@ from jaxtrack.references import sample  # noqa: E402
 from jaxtrack.tracking import Measurement  # noqa: E402
 
 CONTROLLERS = ("models/hybrid-seed0", "kanayama", "smc", "lqr")
+#: Robots of the batch whose bits ``--baseline`` also compares.
+BATCH = 8
 
 
 def inputs(cycles: int):
@@ -172,11 +175,18 @@ def load_package(root: Path, name: str) -> ModuleType:
     return module
 
 
-def same_bits(out: Path, fields, poses, velocities, baseline: ModuleType) -> bool:
+def same_bits(
+    out: Path, fields, poses, velocities, baseline: ModuleType, robots: int | None = None
+) -> bool:
     """Whether this checkout's and ``baseline``'s controllers give bitwise the same command
-    and state at every cycle of the inputs (float32 bytes compared)."""
+    and state at every cycle of the inputs (float32 bytes compared): one robot, or with
+    ``robots`` a batch of that many (robot ``i``'s pose shifted by ``i`` cm)."""
     ours, theirs = nc.load(out), baseline.load(out)
-    state_a, state_b = ours.init(), theirs.init()
+    state_a, state_b = ours.init(robots), theirs.init(robots)
+    if robots is not None:
+        shift = 0.01 * np.arange(robots, dtype=np.float32)[:, None]
+        poses = poses[:, None, :] + shift
+        velocities = np.broadcast_to(velocities[:, None, :], (len(velocities), robots, 2))
 
     def flat(state: dict) -> bytes:
         return b"".join(
@@ -200,7 +210,7 @@ def compare(args: argparse.Namespace, fields, poses, velocities) -> None:
     baseline = load_package(args.baseline.resolve(), "baseline_numpy_controller")
     print(
         "| controller | this checkout: median (us) | baseline: median (us) "
-        "| per-round ratio: median [range] | bitwise equal |"
+        f"| per-round ratio: median [range] | bitwise equal: 1 / {BATCH} robots |"
     )
     print("|---|---:|---:|---:|---|")
     with tempfile.TemporaryDirectory() as tmp:
@@ -213,11 +223,14 @@ def compare(args: argparse.Namespace, fields, poses, velocities) -> None:
                     median = time_numpy(out, fields, poses, velocities, args.warmup, package)[0]
                     times[name].append(median)
             ratio = np.asarray(times["ours"]) / np.asarray(times["theirs"])
-            equal = same_bits(out, fields, poses, velocities, baseline)
+            equal = [
+                same_bits(out, fields, poses, velocities, baseline, robots)
+                for robots in (None, BATCH)
+            ]
             print(
                 f"| {source} | {np.median(times['ours']):.0f} | {np.median(times['theirs']):.0f} "
                 f"| {np.median(ratio):.3f} [{ratio.min():.3f}, {ratio.max():.3f}] "
-                f"| {'yes' if equal else 'NO'} |",
+                f"| {' / '.join('yes' if same else 'NO' for same in equal)} |",
                 flush=True,
             )
 

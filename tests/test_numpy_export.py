@@ -106,9 +106,10 @@ def _numpy_closed_loop(controller, reference, scenario_name, keys, duration=DURA
     return poses
 
 
-@pytest.mark.parametrize(("source", "scenario"), CELLS)
-@pytest.mark.slow
-def test_the_numpy_export_tracks_like_the_jax_controller(exported, source, scenario):
+def _gap_to_jax(exported, source, scenario, one_robot_each=False):
+    """The NumPy export of ``source`` and its JAX controller in ``simulate`` along the same
+    60 s closed loop: the largest distance between their positions (m) and the JAX poses.
+    ``one_robot_each``: each robot its own single-robot NumPy controller."""
     reference = jt.references.feasible_variant(jt.references.figure_eight())
     keys = jax.random.split(jax.random.key(7), ROBOTS)
     jax_rollout = jt.simulate(
@@ -121,15 +122,106 @@ def test_the_numpy_export_tracks_like_the_jax_controller(exported, source, scena
         robots=ROBOTS,
         robot_keys=keys,
     )
+    assert not np.any(np.asarray(jax_rollout.diverged))
     controller = _load_copied(exported[source]).load(exported[source])
+    if one_robot_each:
+        controller = _OneRobotEach(controller)
     poses = _numpy_closed_loop(controller, reference, scenario, keys)
     jax_poses = np.asarray(jax_rollout.pose)
-    assert not np.any(np.asarray(jax_rollout.diverged))
-    gap = np.max(np.linalg.norm(poses[..., :2] - jax_poses[..., :2], axis=-1))
+    return np.max(np.linalg.norm(poses[..., :2] - jax_poses[..., :2], axis=-1)), jax_poses
+
+
+@pytest.mark.parametrize(("source", "scenario"), CELLS)
+@pytest.mark.slow
+def test_the_numpy_export_tracks_like_the_jax_controller(exported, source, scenario):
+    gap, jax_poses = _gap_to_jax(exported, source, scenario)
     print(f"{source} under {scenario}: {gap:.3g} m apart at most")
     assert gap < 1e-5, f"{source} under {scenario}: {gap:.3g} m apart"
     # The loop is a real tracking run, not two robots standing still together.
     assert np.max(np.abs(jax_poses[:, -1, :2] - jax_poses[:, 0, :2])) > 0.5
+
+
+class _OneRobotEach:
+    """A batch's ``init(robots=N)`` and ``step`` run as N controllers of one robot each
+    (``init()``, pose ``(3,)``, NumPy scalars inside): the path a deployed controller takes."""
+
+    def __init__(self, controller):
+        self.controller = controller
+
+    def init(self, robots):
+        return [self.controller.init() for _ in range(robots)]
+
+    def step(self, states, measurement, reference):
+        pose, velocity = measurement
+        steps = [
+            self.controller.step(state, nc.Measurement(pose[i], velocity[i]), reference)
+            for i, state in enumerate(states)
+        ]
+        return np.stack([u for u, _ in steps]), [state for _, state in steps]
+
+
+@pytest.mark.parametrize(
+    ("source", "scenario"),
+    [
+        pytest.param(MODEL, "noise", marks=pytest.mark.slow),
+        ("lqr", "combined"),
+        ("kanayama", "combined"),
+    ],
+)
+def test_one_robot_at_a_time_tracks_like_the_jax_controller(exported, source, scenario):
+    """The single-robot path (NumPy scalars for the errors and laws, ``take`` for the
+    NNFZ's gathers) in the closed loop of the batch test, each robot its own controller."""
+    gap, _ = _gap_to_jax(exported, source, scenario, one_robot_each=True)
+    print(f"{source} under {scenario}, one robot at a time: {gap:.3g} m apart at most")
+    assert gap < 1e-5, f"{source} under {scenario}, one robot at a time: {gap:.3g} m apart"
+
+
+def test_one_robot_computes_the_same_bits_as_a_batch(exported):
+    """The errors, every fixed law and the hybrid's fusion weights on one robot's NumPy
+    scalars equal, bit for bit, the same robots as one batch of arrays: at headings on
+    both sides of +-pi (the wrap), sliding surfaces beyond the boundary layer (the
+    saturation), speeds off the LQR table's grid, and a NaN pose."""
+    from jaxtrack.numpy_controller.nnfz import _softmax
+
+    rng = np.random.default_rng(3)
+    n = 64
+    pose = np.stack(
+        [rng.normal(0, 0.5, n), rng.normal(0, 0.5, n), rng.uniform(-7, 7, n)], -1
+    ).astype(np.float32)
+    pose[:4, 2] = [np.pi, -np.pi, np.nextafter(np.float32(np.pi), 4), 3 * np.pi]
+    pose[4] = np.nan
+    velocity = rng.normal(0.1, 0.3, (n, 2)).astype(np.float32)
+    ref = nc.Reference(*rng.normal(0.1, 0.4, (7, n)).astype(np.float32))
+    ref = ref._replace(v=np.linspace(-0.3, 0.5, n, dtype=np.float32))  # the LQR grid's ends
+    params = {source: nc.load(path).params for source, path in exported.items()}
+    smc, lqr, kanayama = params["smc"], params["lqr"], params["kanayama"]
+    logits = [rng.normal(0, 3, n).astype(np.float32) for _ in range(3)]
+
+    def laws(pose, velocity, ref, logits):
+        e = nc.tracking_error(pose, ref)
+        rates = nc.error_rates(e, velocity, ref)
+        gains = [nc.components(smc[name]) for name in ("lam", "eta", "phi")]
+        kp, kd = [nc.components(np.float32([0.8, 2.0, 1.5]) * k) for k in (1, 0.1)]
+        out = [
+            e,
+            rates,
+            nc.kanayama_command(kanayama, e, ref),
+            nc.pd_command(kp, kd, e, rates, ref),
+            nc.smc_command(*gains, e, ref),
+            nc.lqr_command(lqr, e, ref),
+            _softmax(logits),
+        ]
+        assert all(type(x) is type(e[0]) for values in out for x in values)  # noqa: E721
+        return np.concatenate([np.stack(np.broadcast_arrays(*x), -1) for x in out], -1)
+
+    batch = laws(pose, velocity, ref, logits)
+    for i in range(n):
+        ref_i = nc.Reference(*(f[i] for f in ref))
+        assert type(nc.tracking_error(pose[i], ref_i)[0]) is np.float32  # scalars, not arrays
+        one = laws(pose[i], velocity[i], ref_i, [x[i] for x in logits])
+        np.testing.assert_array_equal(one, batch[i], err_msg=f"robot {i}")
+    # and the fusion weights are the array softmax's
+    np.testing.assert_array_equal(np.stack(_softmax(logits), -1), nc.softmax(np.stack(logits, -1)))
 
 
 def test_the_exported_controller_runs_without_jax(exported, tmp_path):

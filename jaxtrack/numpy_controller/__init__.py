@@ -32,6 +32,10 @@ What it computes, in float32 like the JAX controller (the equations are the pape
   structure's gains (``hybrid``), command (``td3``) or LQR residual (``lqr-rl``), and held
   in between; the error integral of eq. 13 advances every sample.
 
+The laws take the errors and gains as lists of their :func:`components` and return the
+command the same way (NumPy scalars for one robot, so a cycle costs scalar arithmetic rather
+than a NumPy call per small array; arrays for many); ``step`` returns ``u`` as an array.
+
 One module per job, every public name re-exported here: :mod:`.laws` (the errors and the
 fixed laws), :mod:`.nnfz` (the adapting ANFIS and the hybrid's fusion), :mod:`.controller`
 (a trained run's actor and :class:`NumpyController`) and :mod:`.files` (the ``.npz``
@@ -58,6 +62,7 @@ from .laws import (
     Measurement,
     Reference,
     SMCGains,
+    components,
     error_rates,
     feed_forward,
     kanayama_command,
@@ -87,6 +92,7 @@ __all__ = [
     "SMCGains",
     "actor",
     "check_arrays",
+    "components",
     "error_rates",
     "feed_forward",
     "hybrid_command",

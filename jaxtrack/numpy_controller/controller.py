@@ -13,9 +13,12 @@ import numpy as np
 
 from .laws import (
     F32,
+    Measurement,
     Reference,
     SMCGains,
     _clip,
+    _stack,
+    components,
     error_rates,
     kanayama_command,
     lqr_command,
@@ -53,28 +56,32 @@ def squash(p, a):
 
 def observation(p, integral, e, rates, ref):
     """Eq. 13, scaled (``jaxtrack.tracking.observation``), for the error ``e``, its rates
-    ``rates`` (eq. 7-9 at the measured velocity) and the error integral; non-finite
-    entries become 0."""
+    ``rates`` (eq. 7-9 at the measured velocity; both as :func:`~.laws.components`) and
+    the error integral ``(..., 3)``; non-finite entries become 0."""
     clip = p["obs_integral_clip"]
-    terms = np.stack(np.broadcast_arrays(ref.v, ref.w, ref.dv, ref.dw), -1)
-    terms = np.broadcast_to(terms, e.shape[:-1] + (4,))
-    obs = np.concatenate(
-        [
-            e / p["obs_error_scale"],
-            rates / p["obs_rate_scale"],
-            _clip(integral, -clip, clip) / clip,
-            terms / p["obs_reference_scale"],
-        ],
-        -1,
-    )
+    terms = (ref.v, ref.w, ref.dv, ref.dw)
+    scaled = [
+        *(x / scale for x, scale in zip(e, p["obs_error_scale"], strict=True)),
+        *(x / scale for x, scale in zip(rates, p["obs_rate_scale"], strict=True)),
+        *(_clip(x, -clip, clip) / clip for x in components(integral)),
+        *(x / scale for x, scale in zip(terms, p["obs_reference_scale"], strict=True)),
+    ]
+    obs = _stack(*scaled)  # the batch shape of e1; the reference's terms broadcast
     return np.where(np.isfinite(obs), obs, F32(0))
 
 
 def _as_f32(x):
-    return np.asarray(x, F32)
+    """``x`` as float32: a NumPy scalar where it has no axes (scalar arithmetic is the
+    cheap kind), else an array."""
+    if type(x) is F32:
+        return x
+    x = np.asarray(x, F32)
+    return x[()] if x.ndim == 0 else x
 
 
 def _reference(ref) -> Reference:
+    if type(ref) is Reference:  # the common case, without the lookups by name
+        return Reference(*map(_as_f32, ref))
     get = ref.get if isinstance(ref, Mapping) else lambda name: getattr(ref, name)
     try:
         return Reference(*(_as_f32(get(name)) for name in Reference._fields))
@@ -86,7 +93,9 @@ def _reference(ref) -> Reference:
 
 
 def _measurement(m) -> tuple[np.ndarray, np.ndarray]:
-    if isinstance(m, Mapping):
+    if type(m) is Measurement:  # the common case, first
+        pose, velocity = m
+    elif isinstance(m, Mapping):
         pose, velocity = m.get("pose"), m.get("velocity")
     elif hasattr(m, "pose"):
         pose, velocity = m.pose, getattr(m, "velocity", None)
@@ -117,12 +126,15 @@ class NumpyController:
         p: dict[str, Any] = {}
         for key, value in arrays.items():
             if value.dtype.kind == "f":
-                value = value.astype(F32)
+                value = _as_f32(value)
             p[key] = value
         if "nnfz_scalars" in p:
             forgetting, p0, p_max, eta0, beta = (F32(x) for x in p["nnfz_scalars"])
             p.update(forgetting=forgetting, p0=p0, p_max=p_max, eta0=eta0, beta=beta)
             p["adapt"] = bool(p["nnfz_adapt"])
+            p["nnfz_output_components"] = components(p["nnfz_output_scales"])
+        if "phi" in p:
+            p["phi_components"] = components(p["phi"])
         if "ranges_log" in p:
             log = p["ranges_log"].astype(bool)
             safe = lambda x: np.where(log, x, F32(1))  # noqa: E731
@@ -185,17 +197,19 @@ class NumpyController:
         p, kind = self.params, self.kind
         e = tracking_error(pose, ref)
         if kind == "kanayama":
-            return kanayama_command(p, e, ref), state
+            return _stack(*kanayama_command(p, e, ref)), state
         if kind == "pd":
-            return pd_command(p["kp"], p["kd"], e, error_rates(e, velocity, ref), ref), state
+            kp, kd = components(p["kp"]), components(p["kd"])
+            return _stack(*pd_command(kp, kd, e, error_rates(e, velocity, ref), ref)), state
         if kind == "smc":
-            return smc_command(p["lam"], p["eta"], p["phi"], e, ref), state
+            gains = SMCGains(*(components(p[name]) for name in SMCGains._fields))
+            return _stack(*smc_command(*gains, e, ref)), state
         if kind == "lqr":
-            return lqr_command(p, e, ref), state
+            return _stack(*lqr_command(p, e, ref)), state
         if kind == "nnfz":
-            teacher = SMCGains(p["lam"], p["eta"], p["phi"])
+            teacher = SMCGains(*(components(p[name]) for name in SMCGains._fields))
             u, s = nnfz_command(p, state["nnfz"], e, ref, teacher)
-            return u, {**state, "nnfz": s}
+            return _stack(*u), {**state, "nnfz": s}
         if kind == "hybrid-fixed":
             u, s = hybrid_command(p, p["hybrid_gains"], state["nnfz"], e, velocity, ref)
             return u, {**state, "nnfz": s}
@@ -208,7 +222,7 @@ class NumpyController:
         decoded = state["decoded"]
         rates = error_rates(e, velocity, ref)
         new = dict(state)
-        if decide.any():
+        if decide if isinstance(decide, np.bool_) else decide.any():
             obs = observation(p, state["integral"], e, rates, ref)
             if p["history"]:
                 new["history_rows"] = self._pushed(state, velocity, decide & (sample > 0))
@@ -225,11 +239,13 @@ class NumpyController:
         elif self.structure == "td3":
             u = decoded
         elif self.structure == "td3-pd":
-            u = pd_command(decoded[..., :3], decoded[..., 3:], e, rates, ref)
+            gains = components(decoded)
+            u = _stack(*pd_command(gains[:3], gains[3:], e, rates, ref))
         else:
-            u = lqr_command(p, e, ref) + decoded
+            u = _stack(*lqr_command(p, e, ref)) + decoded
         clip = p["obs_integral_clip"]
-        new["integral"] = _clip(state["integral"] + p["ts"] * e, -clip, clip)
+        integral = zip(components(state["integral"]), e, strict=True)
+        new["integral"] = _stack(*(_clip(i + p["ts"] * e_i, -clip, clip) for i, e_i in integral))
         new["decoded"] = decoded
         new["sample"] = sample + 1
         if p["history"]:

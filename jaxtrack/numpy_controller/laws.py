@@ -1,6 +1,11 @@
 """The tracking errors (eq. 5-9) and the fixed laws in NumPy: Kanayama's, the PD of eq. 14,
 the corrected SMC (eq. 25-30) and the scheduled LQR, on the :class:`Measurement` and
 :class:`Reference` a robot gives at each control step.
+
+The errors, their rates, the feed-forward, the gains and the commands are passed as lists of
+their :func:`components` (``[e1, e2, e3]``, ``[v, w]``): float32 scalars for one robot,
+``(robots,)`` arrays for many, so that one robot's cycle costs NumPy scalar arithmetic
+rather than a NumPy call per small array, with the float32 operations of the array form.
 """
 
 from __future__ import annotations
@@ -22,8 +27,8 @@ class Measurement(NamedTuple):
 
 
 class SMCGains(NamedTuple):
-    """The corrected SMC's gains ``(lambda, eta, phi)`` (eq. 25-30), each ``(..., 2)``:
-    the NNFZ's teacher (``jaxtrack.controllers.smc.SMCGains``)."""
+    """The corrected SMC's gains ``(lambda, eta, phi)`` (eq. 25-30), each as its two
+    :func:`components`: the NNFZ's teacher (``jaxtrack.controllers.smc.SMCGains``)."""
 
     lam: Any
     eta: Any
@@ -43,73 +48,105 @@ class Reference(NamedTuple):
 
 
 def _stack(*xs):
-    """``np.stack(xs, -1)`` of float32 arrays, the shape of the first (the others
+    """``np.stack(xs, -1)`` of float32 values, the shape of the first (the others
     broadcast to it), without ``np.stack``'s Python overhead."""
-    out = np.empty(np.shape(xs[0]) + (len(xs),), F32)
+    out = np.empty(_shape(xs[0]) + (len(xs),), F32)
     for i, x in enumerate(xs):
         out[..., i] = x
     return out
 
 
-def wrap_angle(a):
-    """To (-pi, pi], as ``jaxtrack.robot.wrap_angle``: ``a - 2 pi round(a / 2 pi)``."""
-    w = a - 2 * _PI * np.round(a / (2 * _PI))
-    return np.where(w <= -_PI, w + 2 * _PI, w)
+def _shape(x) -> tuple:
+    """``np.shape(x)`` of a NumPy value or Python number, at a tenth of its cost."""
+    return getattr(x, "shape", ())
 
 
-def tracking_error(pose, ref):
-    """Eq. 5-6: the robot-frame error ``(e1, e2, e3)``, shape ``(..., 3)``."""
-    ex, ey, theta = ref.x - pose[..., 0], ref.y - pose[..., 1], pose[..., 2]
-    c, s = np.cos(theta), np.sin(theta)
-    return _stack(c * ex + s * ey, -s * ex + c * ey, wrap_angle(ref.theta - theta))
+def components(x) -> list:
+    """The last axis of ``x`` as a list: float32 scalars for one robot (``x`` of shape
+    ``(n,)``), ``(robots,)`` views for many (``(robots, n)``). The laws below compute on
+    these components, so one robot's arithmetic runs on NumPy scalars (a tenth of the cost
+    of a NumPy call on a small array) and many robots' on arrays, with the same float32
+    operations in the same order either way."""
+    t = x.T
+    return [t[i] for i in range(t.shape[0])]
 
 
-def error_rates(e, velocity, ref):
-    """Eq. 7-9 at body velocity ``(v, w)``."""
-    v, w = velocity[..., 0], velocity[..., 1]
-    e1, e2, e3 = e[..., 0], e[..., 1], e[..., 2]
-    return _stack(e2 * w - v + ref.v * np.cos(e3), -e1 * w + ref.v * np.sin(e3), ref.w - w)
-
-
-def feed_forward(e, ref):
-    """``(v_d cos e3, w_d)``."""
-    return _stack(ref.v * np.cos(e[..., 2]), ref.w)
-
-
-def kanayama_command(g, e, ref):
-    """Kanayama's law: feed-forward plus ``(kx e1, v_d (ky e2 + ktheta sin e3))``."""
-    ff = feed_forward(e, ref)
-    v = ff[..., 0] + g["kx"] * e[..., 0]
-    w = ff[..., 1] + ref.v * (g["ky"] * e[..., 1] + g["ktheta"] * np.sin(e[..., 2]))
-    return _stack(v, w)
-
-
-def pd_command(kp, kd, e, rates, ref, ff=None):
-    """The PD law of eq. 14: ``v = v_d cos e3 + Kp1 e1 + Kd1 de1``,
-    ``w = w_d + Kp2 e2 + Kp3 e3 + Kd2 de2 + Kd3 de3``."""
-    ff = feed_forward(e, ref) if ff is None else ff
-    p, d = kp * e, kd * rates  # the six products, per error component
-    v = ff[..., 0] + p[..., 0] + d[..., 0]
-    w = ff[..., 1] + (p[..., 1] + p[..., 2]) + (d[..., 1] + d[..., 2])
-    return _stack(v, w)
+def _where(condition, a, b):
+    """``np.where`` that stays a scalar for one robot."""
+    if isinstance(condition, np.bool_):
+        return a if condition else b
+    return np.where(condition, a, b)
 
 
 def _clip(x, low, high):
+    """``min(max(x, low), high)``, NaN kept; a scalar for one robot."""
+    if isinstance(x, np.floating):
+        return min(max(x, low), high)
     return np.minimum(np.maximum(x, low), high)
 
 
-def smc_command(lam, eta, phi, e, ref, ff=None):
-    """The corrected SMC (eq. 25-30; ``jaxtrack.controllers.smc``): ``u_eq`` of eq. 27,
-    ``s = de(u_eq) + lambda e`` and ``u = u_eq + eta sat(s / phi)`` (``ff``: the
-    feed-forward, if already computed)."""
-    ff = feed_forward(e, ref) if ff is None else ff
-    e1, e2 = e[..., 0], e[..., 1]
-    lam_e = lam * e[..., :2]  # (lambda1 e1, lambda2 e2)
-    u_eq = ff + lam_e
-    v_eq, w_eq = u_eq[..., 0], u_eq[..., 1]
-    # ff[..., 0] is v_d cos e3
-    s = _stack(e2 * w_eq - v_eq + ff[..., 0], -e1 * w_eq + ref.v * np.sin(e[..., 2])) + lam_e
-    return u_eq + eta * _clip(s / phi, -1, 1)
+_ONE = F32(1)
+
+
+def wrap_angle(a):
+    """To (-pi, pi], as ``jaxtrack.robot.wrap_angle``: ``a - 2 pi round(a / 2 pi)``."""
+    w = a - 2 * _PI * np.rint(a / (2 * _PI))
+    return _where(w <= -_PI, w + 2 * _PI, w)
+
+
+def tracking_error(pose, ref) -> list:
+    """Eq. 5-6: the robot-frame error ``[e1, e2, e3]`` (:func:`components`) of the pose
+    ``(..., 3)``."""
+    x, y, theta = components(pose)
+    ex, ey = ref.x - x, ref.y - y
+    c, s = np.cos(theta), np.sin(theta)
+    return [c * ex + s * ey, -s * ex + c * ey, wrap_angle(ref.theta - theta)]
+
+
+def error_rates(e, velocity, ref) -> list:
+    """Eq. 7-9 at body velocity ``(v, w)`` (``(..., 2)``), as components."""
+    v, w = components(velocity)
+    e1, e2, e3 = e
+    return [e2 * w - v + ref.v * np.cos(e3), -e1 * w + ref.v * np.sin(e3), ref.w - w]
+
+
+def feed_forward(e, ref) -> list:
+    """``[v_d cos e3, w_d]``."""
+    return [ref.v * np.cos(e[2]), ref.w]
+
+
+def kanayama_command(g, e, ref) -> list:
+    """Kanayama's law: feed-forward plus ``(kx e1, v_d (ky e2 + ktheta sin e3))``."""
+    ff_v, ff_w = feed_forward(e, ref)
+    v = ff_v + g["kx"] * e[0]
+    w = ff_w + ref.v * (g["ky"] * e[1] + g["ktheta"] * np.sin(e[2]))
+    return [v, w]
+
+
+def pd_command(kp, kd, e, rates, ref, ff=None) -> list:
+    """The PD law of eq. 14 on the gains' components ``kp, kd`` (3 each):
+    ``v = v_d cos e3 + Kp1 e1 + Kd1 de1``, ``w = w_d + Kp2 e2 + Kp3 e3 + Kd2 de2 + Kd3 de3``."""
+    ff_v, ff_w = feed_forward(e, ref) if ff is None else ff
+    p = [k * x for k, x in zip(kp, e, strict=True)]  # the six products, per error component
+    d = [k * x for k, x in zip(kd, rates, strict=True)]
+    return [ff_v + p[0] + d[0], ff_w + (p[1] + p[2]) + (d[1] + d[2])]
+
+
+def smc_command(lam, eta, phi, e, ref, ff=None) -> list:
+    """The corrected SMC (eq. 25-30; ``jaxtrack.controllers.smc``) on the gains'
+    components (2 each): ``u_eq`` of eq. 27, ``s = de(u_eq) + lambda e`` and
+    ``u = u_eq + eta sat(s / phi)`` (``ff``: the feed-forward, if already computed)."""
+    ff_v, ff_w = feed_forward(e, ref) if ff is None else ff
+    e1, e2, e3 = e
+    lam_e1, lam_e2 = lam[0] * e1, lam[1] * e2
+    v_eq, w_eq = ff_v + lam_e1, ff_w + lam_e2
+    # ff_v is v_d cos e3
+    s1 = e2 * w_eq - v_eq + ff_v + lam_e1
+    s2 = -e1 * w_eq + ref.v * np.sin(e3) + lam_e2
+    return [
+        v_eq + eta[0] * _clip(s1 / phi[0], -_ONE, _ONE),
+        w_eq + eta[1] * _clip(s2 / phi[1], -_ONE, _ONE),
+    ]
 
 
 def _locate(axis, x):
@@ -118,7 +155,7 @@ def _locate(axis, x):
     return i, (x - axis[i]) / (axis[i + 1] - axis[i])
 
 
-def lqr_command(p, e, ref):
+def lqr_command(p, e, ref) -> list:
     """The scheduled LQR: ``(v_d cos e3, w_d) - K(max(v_d, v_floor), w_d) e`` with ``K``
     interpolated bilinearly in the exported gain table (clamped to its grid)."""
     v_sched = np.maximum(ref.v, p["lqr_v_floor"])
@@ -128,7 +165,7 @@ def lqr_command(p, e, ref):
     a, b = a[..., None, None], b[..., None, None]
     k = (1 - a) * (1 - b) * t[i, j] + a * (1 - b) * t[i + 1, j]
     k = k + (1 - a) * b * t[i, j + 1] + a * b * t[i + 1, j + 1]
-    return feed_forward(e, ref) - (k @ e[..., None])[..., 0]
+    return components(_stack(*feed_forward(e, ref)) - (k @ _stack(*e)[..., None])[..., 0])
 
 
 def softmax(x):

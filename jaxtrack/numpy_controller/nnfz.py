@@ -14,6 +14,8 @@ from .laws import (
     F32,
     Reference,
     SMCGains,
+    _stack,
+    components,
     error_rates,
     feed_forward,
     pd_command,
@@ -47,6 +49,25 @@ def nnfz_init_state(p, shape=()):
 
 #: ``x.sum(axis)`` without the Python wrapper of ``ndarray.sum`` (the same reduction).
 _sum = np.add.reduce
+try:  # ``np.einsum`` without its dispatch wrapper (NumPy 2; ``np.einsum`` calls it)
+    from numpy._core.multiarray import c_einsum as _einsum
+except ImportError:  # pragma: no cover - other NumPy versions
+    _einsum = np.einsum
+#: For ``n`` inputs, the axes of the membership grid ``(..., n_mfs, ..., n_mfs)`` other than
+#: each input's own (a channel reads one to three of the errors).
+_OTHER_AXES = {n: [tuple(a - n for a in range(n) if a != i) for i in range(n)] for n in range(1, 4)}
+
+
+def _gather(a, index, rank):
+    """``a[..., index, :, ...]`` on the axis ``-rank``, for ``a`` of one robot (``rank``
+    axes) or of many (one more, leading). One robot: ``a.take(index, -rank)``, a fifth of
+    the cost of fancy indexing on arrays this small; many: fancy indexing, which is faster
+    on large ones. The two lay the result out differently in memory, and the order in which
+    a later reduction adds depends on that layout, so a robot alone and the same robot in
+    a batch can differ by float32 rounding."""
+    if a.ndim == rank:
+        return a.take(index, -rank)
+    return a[(Ellipsis, index) + (slice(None),) * (rank - 1)]
 
 
 def _log_firing(log_mu):
@@ -59,7 +80,7 @@ def _log_firing(log_mu):
 
 def _combine(coefficients, phi):
     """``sum_i coefficients[i] phi_i``: ``coefficients`` ``(..., 4, 2, R)``, ``phi`` (..., 4)."""
-    return np.einsum("...icr,...i->...cr", coefficients, phi)
+    return _einsum("...icr,...i->...cr", coefficients, phi)
 
 
 def nnfz_step(p, s, x, target):
@@ -67,7 +88,7 @@ def nnfz_step(p, s, x, target):
     normalised correction ``target`` (..., 2): the a-priori output ``y`` (..., 2), then the
     local RLS on the consequents and ``premise -= eta(k) dE/dpremise`` (eq. 22-24)."""
     centres, log_widths, theta = s["centres"], s["log_widths"], s["consequents"]
-    x_rule = x[..., p["nnfz_inputs"]]  # (..., 2, n_in)
+    x_rule = _gather(x, p["nnfz_inputs"], 1)  # (..., 2, n_in)
     phi = np.empty(x.shape[:-1] + (1 + x.shape[-1],), F32)  # (1, x)
     phi[..., 0], phi[..., 1:] = 1, x
     inv_var = np.exp(-2 * log_widths)
@@ -83,21 +104,21 @@ def nnfz_step(p, s, x, target):
     g = -(target - y)[..., None] * wbar * (f - y[..., None])
     g = g.reshape(g.shape[:-1] + (n_mfs,) * n_in)
     d_log_mu = np.empty(g.shape[:-n_in] + (n_in, n_mfs), F32)  # the batch of g, not the state's
-    for i in range(n_in):  # sum over every input's membership but the i-th
-        _sum(g, tuple(-n_in + a for a in range(n_in) if a != i), out=d_log_mu[..., i, :])
+    for i, others in enumerate(_OTHER_AXES[n_in]):  # sum over every input's membership but the i-th
+        _sum(g, others, out=d_log_mu[..., i, :])
     # Local RLS with forgetting, P_j packed (jaxtrack.controllers.anfis.rls).
     cov = s["covariance"]  # (..., 10, 2, R)
-    full = cov[..., _UNPACK, :, :]  # (..., 4, 4, 2, R)
-    p_phi = np.einsum("...ijcr,...j->...icr", full, phi)  # (..., 4, 2, R)
+    full = _gather(cov, _UNPACK, 3)  # (..., 4, 4, 2, R)
+    p_phi = _einsum("...ijcr,...j->...icr", full, phi)  # (..., 4, 2, R)
     phi_b = phi[..., :, None, None]
     forgetting, p_max = p["forgetting"], p["p_max"]
     scale = wbar / (forgetting + wbar * _sum(p_phi * phi_b, -3))
     error = target[..., None] - f
     theta = theta + (scale * error)[..., None, :, :] * p_phi
-    trace = _sum(cov[..., _DIAG, :, :], -3) - scale * _sum(p_phi * p_phi, -3)
+    trace = _sum(_gather(cov, _DIAG, 3), -3) - scale * _sum(p_phi * p_phi, -3)
     factor = np.minimum(1 / forgetting, 4 * p_max / trace)
     outer = (factor * scale)[..., None, :, :]
-    cov = factor[..., None, :, :] * cov - outer * p_phi[..., _PI_, :, :] * p_phi[..., _PJ_, :, :]
+    cov = factor[..., None, :, :] * cov - outer * _gather(p_phi, _PI_, 3) * _gather(p_phi, _PJ_, 3)
     # Eq. 22 with the rate of eq. 24, widths floored.
     eta = p["eta0"] / (1 + p["beta"] * np.sqrt(s["k"].astype(F32)))
     eta = eta[..., None, None, None]
@@ -116,34 +137,50 @@ def nnfz_step(p, s, x, target):
 def nnfz_command(
     p: dict[str, Any],
     s: dict[str, np.ndarray],
-    e: np.ndarray,
+    e: list,
     ref: Reference,
     teacher: SMCGains,
-    ff: np.ndarray | None = None,
-    u_smc: np.ndarray | None = None,
-) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    ff: list | None = None,
+    u_smc: list | None = None,
+) -> tuple[list, dict[str, np.ndarray]]:
     """``u = (v_d cos e3, w_d) + OUTPUT_SCALES y`` (eq. 21 on the feed-forward) with the
     teacher SMC's gains ``teacher`` (its command ``u_smc``, if already computed) driving
-    the update of eq. 22-24 (feedback-error learning)."""
+    the update of eq. 22-24 (feedback-error learning); errors, gains and commands as
+    :func:`~.laws.components`."""
     ff = feed_forward(e, ref) if ff is None else ff
-    out = p["nnfz_output_scales"]
+    out = p["nnfz_output_components"]
     u_smc = smc_command(*teacher, e, ref, ff) if u_smc is None else u_smc
-    target = (u_smc - ff) / out
-    y, s = nnfz_step(p, s, e / p["nnfz_input_scales"], target)
-    return ff + out * y, s
+    target = _stack(*((u - f) / o for u, f, o in zip(u_smc, ff, out, strict=True)))
+    y, s = nnfz_step(p, s, _stack(*e) / p["nnfz_input_scales"], target)
+    return [f + o * y_c for f, o, y_c in zip(ff, out, components(y), strict=True)], s
+
+
+def _softmax(logits: list) -> list:
+    """:func:`~.laws.softmax` of the stacked ``logits``, on their components (the same
+    float32 operations: the largest subtracted, ``exp``, the sum taken in order)."""
+    top = logits[0]
+    for x in logits[1:]:
+        top = max(top, x) if isinstance(x, np.floating) else np.maximum(top, x)
+    z = [np.exp(x - top) for x in logits]
+    total = z[0]
+    for x in z[1:]:
+        total = total + x
+    return [x / total for x in z]
 
 
 def hybrid_command(p, gains, s, e, velocity, ref, rates=None):
     """Eq. 31-32: ``u = softmax(alpha) . (u_TD3, u_NNFZ, u_SMC)`` for the flat gains
-    ``(kp 3, kd 3, lam 2, eta 2, logits 3)`` (eq. 14); the SMC with the agent's
-    ``lambda, eta`` is also the NNFZ's teacher."""
-    kp, kd, lam = gains[..., 0:3], gains[..., 3:6], gains[..., 6:8]
-    eta, logits = gains[..., 8:10], gains[..., 10:13]
+    ``(kp 3, kd 3, lam 2, eta 2, logits 3)`` (eq. 14; an array ``(..., 13)``); the SMC with
+    the agent's ``lambda, eta`` is also the NNFZ's teacher. ``u`` is an array ``(..., 2)``;
+    the weighted sum is taken in the order of ``weights @ commands``."""
+    g = components(gains)
+    kp, kd, lam, eta, logits = g[0:3], g[3:6], g[6:8], g[8:10], g[10:13]
+    phi = p["phi_components"]
     ff = feed_forward(e, ref)
     rates = error_rates(e, velocity, ref) if rates is None else rates
     u_td3 = pd_command(kp, kd, e, rates, ref, ff)
-    u_smc = smc_command(lam, eta, p["phi"], e, ref, ff)
-    u_nnfz, s = nnfz_command(p, s, e, ref, SMCGains(lam, eta, p["phi"]), ff, u_smc)
-    commands = np.empty(u_td3.shape[:-1] + (3, 2), F32)
-    commands[..., 0, :], commands[..., 1, :], commands[..., 2, :] = u_td3, u_nnfz, u_smc
-    return (softmax(logits)[..., None, :] @ commands)[..., 0, :], s
+    u_smc = smc_command(lam, eta, phi, e, ref, ff)
+    u_nnfz, s = nnfz_command(p, s, e, ref, SMCGains(lam, eta, phi), ff, u_smc)
+    w_td3, w_nnfz, w_smc = _softmax(logits)
+    u = [(w_td3 * a + w_nnfz * b) + w_smc * c for a, b, c in zip(u_td3, u_nnfz, u_smc, strict=True)]
+    return _stack(*u), s

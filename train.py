@@ -2,6 +2,7 @@
 
     python train.py --num-envs 512
     python train.py --controller td3 --seed 1 --total-steps 500000 --out runs/td3-short
+    python train.py --algorithm apg --num-envs 128 --apg.max-seconds 180   # analytic gradients
     python train.py --out runs/hybrid-seed0 --resume       # continue after an interruption
     python evaluate.py --controllers runs/hybrid-seed0 kanayama smc lqr nnfz hybrid-fixed
 

@@ -242,6 +242,80 @@ def test_the_selected_model_is_the_best_validation_not_the_last(tmp_path, monkey
     chex.assert_trees_all_equal(last.actor_params, seen[2])
 
 
+#: A tiny run of the analytic-gradient trainer: 6 updates of 4 robots x 3 decisions.
+TINY_APG = [
+    "--algorithm",
+    "apg",
+    "--num-envs",
+    "4",
+    "--apg.iterations",
+    "6",
+    "--apg.horizon",
+    "3",
+    "--validate-every",
+    "2",
+    "--validation-references",
+    "2",
+    "--validation-duration",
+    "1.0",
+    "--no-progress",
+]
+
+
+@pytest.mark.slow
+def test_an_apg_run_selects_its_best_validation_and_loads_like_a_td3_run(tmp_path):
+    """``--algorithm apg``: a validator that scores update 4 best makes its actor the
+    selected model (summary.json, best_actor.msgpack, load_run), metrics.csv has one row
+    per update with the validations where they ran, the actor moved from its start, and
+    the run is a controller of its structure."""
+    import tyro
+
+    argv = [*TINY_APG, "--no-final-evaluation", "--out", str(tmp_path / "apg")]
+    plan = driver.prepare(tyro.cli(learned.TrainConfig, args=argv))
+    seen: dict[int, object] = {}
+    scores = iter([0.30, 0.25, 0.20, 0.40])  # the zero action, updates 2, 4, 6
+
+    def validate(actor_params):
+        seen[len(seen)] = jax.tree_util.tree_map(np.asarray, actor_params)
+        rmse = next(scores)
+        return {"val_rmse": rmse, "val_rmse_nominal": rmse, "val_rmse_noise": rmse}
+
+    result = driver.run_plan(dataclasses.replace(plan, validate=validate), log=lambda _: None)
+    assert result.summary["algorithm"] == "apg"
+    assert result.summary["selected"] == {"chunk": 4, "val_rmse": 0.20}
+    assert result.summary["env_steps"] == 6 * 4 * 3
+    rows = rows_of(result.run_dir)
+    assert [int(r["chunk"]) for r in rows] == [1, 2, 3, 4, 5, 6]
+    assert [r["val_rmse"] != "" for r in rows] == [False, True, False, True, False, True]
+    assert all(float(r["grad_norm"]) > 0 for r in rows)
+    chex.assert_trees_all_equal(result.actor_params, seen[2])
+    loaded = learned.load_run(result.run_dir)
+    assert loaded.step == 4 and loaded.config.algorithm == "apg"
+    chex.assert_trees_all_equal(loaded.actor_params, seen[2])
+    moved = jax.tree_util.tree_map(lambda a, b: np.max(np.abs(a - b)), seen[1], seen[3])
+    assert max(jax.tree_util.tree_leaves(moved)) > 0  # the updates changed the actor
+    controller = learned.load_controller(result.run_dir)
+    assert controller.name.endswith("hybrid")
+    with pytest.raises(ValueError, match="apg run, whose only actor is its selected one"):
+        learned.load_run(result.run_dir, checkpoint="last")
+
+
+def test_apg_options_that_do_not_apply_are_refused_in_one_sentence(tmp_path, capsys):
+    """--seeds and --resume with --algorithm apg, and an unknown algorithm: exit 2, one
+    sentence, nothing written."""
+    out = tmp_path / "run"
+    cases = [
+        (["--algorithm", "apg", "--seeds", "2"], "trains one seed per run"),
+        (["--algorithm", "apg", "--resume"], "does not resume"),
+        (["--algorithm", "ppo"], "unknown algorithm 'ppo'; choose from td3, apg."),
+    ]
+    for args, message in cases:
+        assert train.main([*args, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+        assert not out.exists()
+
+
 @pytest.mark.slow
 def test_resume_after_kill_9_ends_with_the_uninterrupted_parameters(tiny_run, tmp_path, env_vars):
     reference, _ = tiny_run

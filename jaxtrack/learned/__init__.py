@@ -1,7 +1,9 @@
 """Training runs of the learned controllers (``train.py``) and run directories as controllers.
 
 One run trains one policy structure (``hybrid``, ``td3`` or ``lqr-rl``, docs/HYBRID.md)
-with the TD3 engine of :mod:`jaxtrack.rl` on the tracking environment of :mod:`jaxtrack.env`:
+with the TD3 engine of :mod:`jaxtrack.rl` (or, ``--algorithm apg``, with analytic gradients
+through the simulator, :mod:`jaxtrack.rl.apg`) on the tracking environment of
+:mod:`jaxtrack.env`:
 
 * :mod:`~jaxtrack.learned.config`: :class:`TrainConfig` and its checks;
 * :mod:`~jaxtrack.learned.policy`: the environment and the policy controller of a config;
@@ -9,6 +11,9 @@ with the TD3 engine of :mod:`jaxtrack.rl` on the tracking environment of :mod:`j
   :func:`load_controller`, :func:`export_model`);
 * :mod:`~jaxtrack.learned.validation`: the validation RMSE during training;
 * :mod:`~jaxtrack.learned.driver`: :func:`train` (``prepare`` then ``run_plan``);
+* :mod:`~jaxtrack.learned.apg_driver`: the run of ``--algorithm apg``;
+* :mod:`~jaxtrack.learned.lifecycle`: what both do around their trainer (the run
+  directory's start, the zero action's validation, the final comparison and summary);
 * :mod:`~jaxtrack.learned.notebook_run`: the run a notebook inspects (a small one if none).
 
 A finished (or interrupted) run is a controller: ``load_controller(run_dir)`` returns it,

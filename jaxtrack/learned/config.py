@@ -19,6 +19,7 @@ from jaxtrack.controllers import REGISTRY
 from jaxtrack.controllers.registry import STRUCTURES
 from jaxtrack.env import EnvConfig
 from jaxtrack.rl import BATCHING, TD3Config
+from jaxtrack.rl.apg import APGConfig
 from jaxtrack.seeds import MAX_SEED, check_seed
 
 #: Keys an exported model adds to its train_config.json
@@ -37,6 +38,9 @@ RUNTIME_FIELDS = (
     "eval_seed",
     "baselines",
 )
+#: The trainers: the paper's TD3 (the default) and analytic policy gradients through the
+#: simulator (docs/RL.md, "Analytic policy gradients").
+ALGORITHMS = ("td3", "apg")
 #: Settings of the engine that train_config.json keeps at its top level (``--num-envs``,
 #: ``--total-steps``), as every run directory has them.
 TOP_LEVEL_TD3 = ("num_envs", "total_steps")
@@ -73,6 +77,9 @@ class TrainConfig:
 
     controller: str = "hybrid"
     """Policy structure to train: hybrid, td3 or lqr-rl (docs/HYBRID.md)."""
+    algorithm: str = "td3"
+    """Trainer: td3 (the paper's) or apg (analytic gradients through the simulator, the
+    --apg.* options; docs/RL.md, "Analytic policy gradients")."""
     seed: int = 0
     """Root seed of the run (networks, exploration, episode draws)."""
     seeds: int = 1
@@ -109,6 +116,9 @@ class TrainConfig:
     td3: TD3Config = DEFAULT_TD3
     """TD3 hyper-parameters (docs/RL.md); its robots in parallel and environment steps of
     the run are named at the top level of train.py's options."""
+    apg: APGConfig = APGConfig()
+    """The analytic-gradient trainer's settings (with --algorithm apg; its actor and
+    --num-envs are the same options as TD3's)."""
     env: EnvConfig = EnvConfig()
     """The tracking environment: decision interval, episode, reward weights,
     randomisation (docs/HYBRID.md)."""
@@ -152,6 +162,7 @@ class TrainConfig:
         d["baselines"] = list(self.baselines)
         d["td3"] = {k: v for k, v in self.td3.to_dict().items() if k not in TOP_LEVEL_TD3}
         d.update({k: getattr(self.td3, k) for k in TOP_LEVEL_TD3})
+        d["apg"] = self.apg.to_dict()
         d["env"] = self.env.to_dict()
         return d
 
@@ -163,6 +174,9 @@ class TrainConfig:
         d["baselines"] = tuple(d["baselines"])
         engine = {**d["td3"], **{k: d.pop(k) for k in TOP_LEVEL_TD3}}
         d["td3"] = TD3Config.from_dict(engine)
+        # a run written before the second trainer existed is a TD3 run
+        d["algorithm"] = d.get("algorithm", "td3")
+        d["apg"] = APGConfig.from_dict(d["apg"]) if "apg" in d else APGConfig()
         d["env"] = EnvConfig.from_dict(d["env"])
         return cls(**d)
 
@@ -181,6 +195,17 @@ def check_config(config: TrainConfig) -> TD3Config:
     if config.controller not in names:
         raise ValueError(
             f"unknown controller {config.controller!r}; choose from {', '.join(names)}."
+        )
+    if config.algorithm not in ALGORITHMS:
+        raise ValueError(
+            f"unknown algorithm {config.algorithm!r}; choose from {', '.join(ALGORITHMS)}."
+        )
+    if config.algorithm == "apg" and config.seeds != 1:
+        raise ValueError("--algorithm apg trains one seed per run; leave --seeds at 1.")
+    if config.algorithm == "apg" and config.resume:
+        raise ValueError(
+            "--algorithm apg does not resume (its run keeps the selected actor, not a "
+            "checkpoint); start a new run, or --overwrite this one."
         )
     positive_int(config.seeds, "--seeds")
     check_seed(config.seed, "--seed")

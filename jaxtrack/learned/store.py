@@ -319,6 +319,13 @@ def load_run(
             _check_fits(run / BEST_FILE, config, best["actor"], template)
             actor = jax.tree_util.tree_map(jnp.asarray, best["actor"])
             return LoadedRun(run, config, actor, best["chunk"])
+    if config.algorithm == "apg":  # no checkpoints: the selected actor is the run's only one
+        missing = "it has none yet (no validation finished)" if checkpoint == "best" else ""
+        raise ValueError(
+            f"{run} is an apg run, whose only actor is its selected one ({BEST_FILE}); "
+            + (missing or "load it as the best, not the last checkpoint")
+            + "."
+        )
     check_checkpoint_shapes(run, trainer, config.seed, config.controller)
     ckpt = Checkpointer(run, trainer.config)
     try:

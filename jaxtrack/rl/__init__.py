@@ -5,9 +5,11 @@ jaxtrack is imported here. Modules: :mod:`~jaxtrack.rl.loop` (the pure loop),
 :mod:`~jaxtrack.rl.trainer` (one agent), :mod:`~jaxtrack.rl.many` (K agents),
 :mod:`~jaxtrack.rl.rundir` (the run-directory layer), :mod:`~jaxtrack.rl.metrics`
 (``metrics.csv``), :mod:`~jaxtrack.rl.progress`, :mod:`~jaxtrack.rl.checkpoint`,
-:mod:`~jaxtrack.rl.returns`.
+:mod:`~jaxtrack.rl.returns`; and a second trainer, :mod:`~jaxtrack.rl.apg` (analytic policy
+gradients through a differentiable environment).
 """
 
+from jaxtrack.rl.apg import APG, APGConfig, APGMetrics, APGState
 from jaxtrack.rl.buffer import BufferState, Transition, buffer_add, buffer_init, buffer_sample
 from jaxtrack.rl.checkpoint import Checkpointer, CorruptCheckpointError, quiet_orbax, verify_step
 from jaxtrack.rl.config import TD3Config
@@ -26,9 +28,13 @@ from jaxtrack.rl.trainer import Trainer, make_train
 from jaxtrack.rl.wrappers import BatchedAutoReset, BatchState, StepResult
 
 __all__ = [
+    "APG",
     "BATCHING",
     "METRIC_FIELDS",
     "Actor",
+    "APGConfig",
+    "APGMetrics",
+    "APGState",
     "AgentState",
     "AgentValues",
     "BatchState",

@@ -1,0 +1,77 @@
+"""The analytic-gradient trainer (jaxtrack.rl.apg): its gradient is the derivative of the
+window's loss (against a central finite difference along a random direction), one update
+lowers the loss of the same window, and bad settings are refused with one sentence."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxtrack.env import TrackingEnv
+from jaxtrack.env_config import EnvConfig
+from jaxtrack.rl import Pendulum
+from jaxtrack.rl.apg import APG, APGConfig
+
+
+def _along_the_gradient(apg: APG, params, envs, eps: float) -> tuple[float, float]:
+    """The window loss's derivative along its gradient's direction ``d = g / |g|``: by
+    autodiff (``|g|``) and by a central difference of step ``eps`` (a wrong gradient, in
+    size or direction, makes the two differ)."""
+    loss = jax.jit(lambda p: apg.window_loss(p, envs)[0])
+    grad = jax.jit(jax.grad(lambda p: apg.window_loss(p, envs)[0]))(params)
+    norm = float(jnp.sqrt(sum(jnp.sum(g**2) for g in jax.tree_util.tree_leaves(grad))))
+    moved = lambda s: jax.tree_util.tree_map(lambda p, g: p + s * g / norm, params, grad)  # noqa: E731
+    numeric = (float(loss(moved(eps))) - float(loss(moved(-eps)))) / (2 * eps)
+    return norm, numeric
+
+
+def _one_update_lowers_the_loss(apg: APG, state) -> tuple[float, float]:
+    before = float(apg.window_loss(state.actor_params, state.envs)[0])
+    new, metrics = jax.jit(apg.update)(state)
+    assert float(metrics.loss) == pytest.approx(before, rel=1e-5)  # the window it stepped on
+    after = float(apg.window_loss(new.actor_params, state.envs)[0])
+    return before, after
+
+
+def test_the_gradient_and_one_update_on_the_pendulum():
+    """Gymnasium's pendulum, 4 environments, 5 steps per window, a small actor at full
+    output scale (actions away from the clip)."""
+    apg = APG(APGConfig(horizon=5, learning_rate=1e-3), Pendulum(), 4, (16,), 0.3)
+    state = apg.init(jax.random.key(0))
+    analytic, numeric = _along_the_gradient(apg, state.actor_params, state.envs, 1e-2)
+    assert analytic > 1e-3  # the check is not of a flat loss
+    assert numeric == pytest.approx(analytic, rel=2e-2)
+    before, after = _one_update_lowers_the_loss(apg, state)
+    assert after < before
+
+
+@pytest.mark.slow
+def test_the_gradient_and_one_update_through_the_tracking_environment():
+    """The hybrid structure's environment (plant, PD, SMC, the adapting NNFZ and the fusion
+    inside each decision), 2 robots, 2 decisions per window (20 control samples)."""
+    env = TrackingEnv(EnvConfig(), "hybrid")
+    apg = APG(APGConfig(horizon=2, learning_rate=1e-3), env, 2, (8,), 0.5)
+    state = apg.init(jax.random.key(3))
+    # 3 s of the zero action first: at an episode's start the wheel's rate limits saturate
+    # and the command's derivative in the action is zero (so is the gradient, correctly)
+    step = jax.jit(apg.envs.step)
+    zero = jnp.zeros((2, env.action_size), jnp.float32)
+    for _ in range(30):
+        envs, _ = step(state.envs, zero)
+        state = state.replace(envs=envs)
+    analytic, numeric = _along_the_gradient(apg, state.actor_params, state.envs, 1e-2)
+    assert analytic > 1e-4  # measured 1.4e-3; the difference agreed to 0.1 %
+    assert numeric == pytest.approx(analytic, rel=2e-2)
+    before, after = _one_update_lowers_the_loss(apg, state)
+    assert after < before
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("iterations", 0), ("horizon", -1), ("learning_rate", 0.0), ("max_grad_norm", np.inf)],
+)
+def test_bad_settings_are_refused_with_one_sentence(field, value):
+    with pytest.raises(ValueError, match=rf"^apg\.{field} must be a positive .*\.$"):
+        APGConfig(**{field: value})

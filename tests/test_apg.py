@@ -4,10 +4,12 @@ lowers the loss of the same window, and bad settings are refused with one senten
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import struct
 
 from jaxtrack.env import TrackingEnv
 from jaxtrack.env_config import EnvConfig
@@ -66,6 +68,41 @@ def test_the_gradient_and_one_update_through_the_tracking_environment():
     assert numeric == pytest.approx(analytic, rel=2e-2)
     before, after = _one_update_lowers_the_loss(apg, state)
     assert after < before
+
+
+@struct.dataclass
+class _MaskedInfinity:
+    """One step, reward ``-a^2``, beside a masked branch ``exp(1000 a)`` that is infinite
+    for the actions taken: forward finite, backward ``0 * inf``."""
+
+    obs: jax.Array
+    reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    info: dict
+
+
+class _MaskedInfinityEnv:
+    observation_size, action_size = 1, 1
+
+    def reset(self, key):
+        zero = jnp.zeros((), jnp.float32)
+        return _MaskedInfinity(jnp.ones((1,), jnp.float32), zero, zero, zero, {})
+
+    def step(self, state, action):
+        a = action[0]
+        reward = jnp.where(state.obs[0] > 2.0, jnp.exp(1000.0 * a), -(a**2))
+        return state.replace(reward=reward)
+
+
+def test_a_non_finite_gradient_is_not_applied():
+    apg = APG(APGConfig(horizon=2), _MaskedInfinityEnv(), 4, (8,), 1.0)
+    state = apg.init(jax.random.key(5))
+    new, metrics = jax.jit(apg.update)(state)
+    assert np.isfinite(float(metrics.loss)) and not np.isfinite(float(metrics.grad_norm))
+    chex.assert_trees_all_equal(new.actor_params, state.actor_params)
+    chex.assert_trees_all_equal(new.opt_state, state.opt_state)
+    assert int(new.iteration) == 1
 
 
 @pytest.mark.parametrize(

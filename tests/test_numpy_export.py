@@ -214,14 +214,20 @@ def test_one_robot_computes_the_same_bits_as_a_batch(exported):
         assert all(type(x) is type(e[0]) for values in out for x in values)  # noqa: E721
         return np.concatenate([np.stack(np.broadcast_arrays(*x), -1) for x in out], -1)
 
+    def bits(x):
+        """The float32 bits, -0 apart from +0; every NaN one NaN (its sign bit is the SIMD
+        loop's or the scalar's, not the law's)."""
+        return np.where(np.isnan(x), np.float32(np.nan), x).view(np.uint32)
+
     batch = laws(pose, velocity, ref, logits)
     for i in range(n):
         ref_i = nc.Reference(*(f[i] for f in ref))
         assert type(nc.tracking_error(pose[i], ref_i)[0]) is np.float32  # scalars, not arrays
         one = laws(pose[i], velocity[i], ref_i, [x[i] for x in logits])
-        np.testing.assert_array_equal(one, batch[i], err_msg=f"robot {i}")
+        np.testing.assert_array_equal(bits(one), bits(batch[i]), f"robot {i}")
     # and the fusion weights are the array softmax's
-    np.testing.assert_array_equal(np.stack(_softmax(logits), -1), nc.softmax(np.stack(logits, -1)))
+    weights = np.stack(_softmax(logits), -1)
+    np.testing.assert_array_equal(bits(weights), bits(nc.softmax(np.stack(logits, -1))))
 
 
 def test_the_exported_controller_runs_without_jax(exported, tmp_path):

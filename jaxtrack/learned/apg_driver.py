@@ -83,7 +83,7 @@ def run_apg(plan: Plan, *, log: Callable[[str], None] = print) -> RunResult:
             t0 = time.perf_counter()
             scores = plan.validate(jax.tree_util.tree_map(jnp.copy, state.actor_params))
             row.update(scores)
-            if best is None or scores["val_rmse"] < best[1]:
+            if scores["val_rmse"] < (math.inf if best is None else best[1]):  # as TD3's
                 best = (it, scores["val_rmse"])
                 write_best(run, jax.device_get(state.actor_params), it, scores["val_rmse"])
             timings["validation_s"] += time.perf_counter() - t0

@@ -138,6 +138,11 @@ def check_run_dir(config: TrainConfig) -> Path:
             "(--overwrite replaces only training runs)."
         )
     if not config.overwrite:
+        if config.algorithm == "apg":  # an apg run does not resume (check_config)
+            raise ValueError(
+                f"{run} already holds a training run; choose another --out, or pass "
+                "--overwrite to replace it (an apg run does not resume)."
+            )
         raise ValueError(
             f"{run} already holds a training run; pass --resume to continue it or "
             "--overwrite to replace it."

@@ -34,7 +34,9 @@ What it computes, in float32 like the JAX controller (the equations are the pape
 
 The laws take the errors and gains as lists of their :func:`components` and return the
 command the same way (NumPy scalars for one robot, so a cycle costs scalar arithmetic rather
-than a NumPy call per small array; arrays for many); ``step`` returns ``u`` as an array.
+than a NumPy call per small array; arrays for many); ``hybrid_command`` (the fusion) and
+``step`` return ``u`` as an array. The NNFZ's and the hybrid's functions take a loaded
+controller's ``params`` (:class:`NumpyController` derives some of their entries).
 
 One module per job, every public name re-exported here: :mod:`.laws` (the errors and the
 fixed laws), :mod:`.nnfz` (the adapting ANFIS and the hybrid's fusion), :mod:`.controller`

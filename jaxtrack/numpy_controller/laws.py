@@ -63,11 +63,11 @@ def _shape(x) -> tuple:
 
 def components(x) -> list:
     """The last axis of ``x`` as a list: float32 scalars for one robot (``x`` of shape
-    ``(n,)``), ``(robots,)`` views for many (``(robots, n)``). The laws below compute on
-    these components, so one robot's arithmetic runs on NumPy scalars (a tenth of the cost
-    of a NumPy call on a small array) and many robots' on arrays, with the same float32
-    operations in the same order either way."""
-    t = x.T
+    ``(n,)``), arrays of the leading shape for many (``(robots, n)``). The laws below
+    compute on these components, so one robot's arithmetic runs on NumPy scalars (much
+    cheaper than a NumPy call on a small array) and many robots' on arrays, with the same
+    float32 operations in the same order either way."""
+    t = x.T if x.ndim <= 2 else np.moveaxis(x, -1, 0)
     return [t[i] for i in range(t.shape[0])]
 
 
@@ -88,10 +88,15 @@ def _clip(x, low, high):
 _ONE = F32(1)
 
 
+#: pi and 2 pi in float32: what NumPy 2 rounds the Python floats to next to a float32
+#: value, and NumPy 1 would instead promote to float64 on the one-robot (scalar) path.
+_PI_32, _TWO_PI_32 = F32(_PI), F32(2 * _PI)
+
+
 def wrap_angle(a):
     """To (-pi, pi], as ``jaxtrack.robot.wrap_angle``: ``a - 2 pi round(a / 2 pi)``."""
-    w = a - 2 * _PI * np.rint(a / (2 * _PI))
-    return _where(w <= -_PI, w + 2 * _PI, w)
+    w = a - _TWO_PI_32 * np.rint(a / _TWO_PI_32)
+    return _where(w <= -_PI_32, w + _TWO_PI_32, w)
 
 
 def tracking_error(pose, ref) -> list:

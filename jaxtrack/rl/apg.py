@@ -152,17 +152,25 @@ class APG:
 
     def update(self, state: APGState) -> tuple[APGState, APGMetrics]:
         """One window and one clipped Adam step; the environments go on from where the
-        window left them, with the gradient cut there."""
+        window left them (the gradient reaches back to the window's start only). A gradient
+        with a non-finite entry is not applied (actor and optimiser state kept; its norm,
+        NaN or inf, is in the metrics): a masked branch that is infinite, a diverged robot's
+        state inside ``jnp.where``, gives ``0 * inf`` in the backward pass."""
         grad_fn = jax.value_and_grad(self.window_loss, has_aux=True)
         (loss, (envs, episodes, returns)), grads = grad_fn(state.actor_params, state.envs)
         updates, opt_state = self.optimizer.update(grads, state.opt_state, state.actor_params)
+        norm = optax.tree.norm(grads)
+        finite = jnp.isfinite(norm)
+        keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
         new = APGState(
-            actor_params=optax.apply_updates(state.actor_params, updates),
-            opt_state=opt_state,
-            envs=jax.lax.stop_gradient(envs),
+            actor_params=jax.tree_util.tree_map(
+                keep, optax.apply_updates(state.actor_params, updates), state.actor_params
+            ),
+            opt_state=jax.tree_util.tree_map(keep, opt_state, state.opt_state),
+            envs=envs,
             iteration=state.iteration + 1,
         )
-        return new, APGMetrics(loss, optax.tree.norm(grads), episodes, returns)
+        return new, APGMetrics(loss, norm, episodes, returns)
 
     @property
     def env_steps_per_update(self) -> int:

@@ -117,8 +117,8 @@ class TrainConfig:
     """TD3 hyper-parameters (docs/RL.md); its robots in parallel and environment steps of
     the run are named at the top level of train.py's options."""
     apg: APGConfig = APGConfig()
-    """The analytic-gradient trainer's settings (with --algorithm apg; its actor and
-    --num-envs are the same options as TD3's)."""
+    """The analytic-gradient trainer's settings (with --algorithm apg; its actor and its
+    number of robots are the same options as TD3's)."""
     env: EnvConfig = EnvConfig()
     """The tracking environment: decision interval, episode, reward weights,
     randomisation (docs/HYBRID.md)."""

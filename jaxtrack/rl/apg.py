@@ -37,8 +37,7 @@ from jaxtrack.rl.wrappers import BatchedAutoReset, BatchState
 class APGConfig:
     """Hyper-parameters of the analytic-gradient trainer (docs/RL.md, "Analytic policy
     gradients"). The actor (its hidden sizes and initial output scale) and the number of
-    environments are the run's, shared with TD3 (``train.py --num-envs``,
-    ``--td3.hidden-sizes``, ``--td3.actor-output-scale``)."""
+    robots are the run's, shared with TD3 (train.py's options of those names)."""
 
     iterations: int = 300
     """Gradient steps of the run; each runs every environment for ``horizon`` steps."""

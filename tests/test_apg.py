@@ -30,9 +30,14 @@ def _along_the_gradient(apg: APG, params, envs, eps: float) -> tuple[float, floa
 
 
 def _one_update_lowers_the_loss(apg: APG, state) -> tuple[float, float]:
+    """The loss of the same window before and after one update; the update also carried the
+    environments on by the window (the next update starts where this one ended)."""
     before = float(apg.window_loss(state.actor_params, state.envs)[0])
     new, metrics = jax.jit(apg.update)(state)
     assert float(metrics.loss) == pytest.approx(before, rel=1e-5)  # the window it stepped on
+    np.testing.assert_array_equal(
+        new.envs.episode_length, state.envs.episode_length + apg.config.horizon
+    )
     after = float(apg.window_loss(new.actor_params, state.envs)[0])
     return before, after
 
